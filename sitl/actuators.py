@@ -1,0 +1,110 @@
+"""Rotor and mass-servo models: first order with saturation and a rate (slew) limit.
+
+Each actuator follows ``x' = clamp((u - x) / tau, -slew, slew)`` towards its command ``u``,
+which is first clamped to the actuator's range. Over a physics step the command is held,
+so the response has a closed form (a ramp at the slew rate, then an exponential tail
+with continuous rate); :func:`first_order_response` evaluates it exactly at any time in
+the step, which the integrator uses at its stages.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from .airframe import Airframe
+from .dynamics import SCALAR_OPS
+from .messages import ActuatorCommand
+
+__all__ = ["ActuatorLimits", "first_order_response", "limits_from_airframe", "sanitize_command", "CommandError"]
+
+
+class CommandError(ValueError):
+    """An actuator command is not a finite number (it is rejected, never applied)."""
+
+
+@dataclass(frozen=True, slots=True)
+class ActuatorLimits:
+    """Ranges and dynamics of the four actuators."""
+
+    rotor_min_rad_s: float
+    rotor_max_rad_s: float
+    rotor_tau_s: float
+    travel_m: float
+    servo_tau_s: float
+    servo_slew_m_s: float
+
+
+def limits_from_airframe(airframe: Airframe) -> ActuatorLimits:
+    """The actuator limits an airframe declares."""
+    return ActuatorLimits(
+        rotor_min_rad_s=airframe.rotor_speed_min_rad_s,
+        rotor_max_rad_s=airframe.rotor_speed_max_rad_s,
+        rotor_tau_s=airframe.rotor_time_constant_s,
+        travel_m=airframe.mass_travel_m,
+        servo_tau_s=airframe.servo_time_constant_s,
+        servo_slew_m_s=airframe.servo_slew_m_s,
+    )
+
+
+def sanitize_command(command: ActuatorCommand, limits: ActuatorLimits) -> tuple[float, float, float, float]:
+    """Clamp a command to the actuator ranges: (omega1, omega2, chi, upsilon) set-points.
+
+    Out-of-range values are clamped (the documented behaviour of a real ESC or servo);
+    a disarmed command stops the rotors and holds the masses where commanded.
+
+    Raises
+    ------
+    CommandError
+        If any value is NaN or infinite; the caller keeps the previous command.
+    """
+    values = (*command.rotor_speed_rad_s, *command.mass_position_m)
+    if len(values) != 4:
+        raise CommandError(f"expected 2 rotor speeds and 2 mass positions, got {values!r}")
+    for value in values:
+        if not isinstance(value, (int, float)) or not math.isfinite(value):
+            raise CommandError(f"actuator command must be finite numbers, got {values!r}")
+    om1, om2, chi, ups = (float(v) for v in values)
+    lo, hi, travel = limits.rotor_min_rad_s, limits.rotor_max_rad_s, limits.travel_m
+    if command.armed:
+        om1 = min(max(om1, lo), hi)
+        om2 = min(max(om2, lo), hi)
+    else:
+        om1 = om2 = 0.0
+    return om1, om2, min(max(chi, -travel), travel), min(max(ups, -travel), travel)
+
+
+def first_order_response(x0, u, tau, slew, t, ops=SCALAR_OPS):
+    """Position, rate and acceleration at time ``t`` after starting at ``x0`` with command ``u``.
+
+    Parameters
+    ----------
+    x0, u : float or array
+        Initial value and (held) command.
+    tau : float
+        Time constant (s).
+    slew : float
+        Largest rate magnitude (a huge value for none).
+    t : float
+        Time since the start of the step (s), >= 0.
+    ops : namespace
+        :data:`sitl.dynamics.SCALAR_OPS` or ``ARRAY_OPS``.
+
+    Returns
+    -------
+    tuple
+        ``(x, x_dot, x_ddot)``.
+    """
+    err = u - x0
+    mag = abs(err)
+    sign = ops.where(err >= 0.0, 1.0, -1.0)
+    knee = slew * tau  # below this error the linear law is inside the slew limit
+    t_ramp = ops.relu(mag - knee) / slew  # time spent at the slew limit
+    tail0 = ops.minimum(mag, knee)  # error at the start of the exponential tail
+    ramping = t < t_ramp
+    decay = ops.exp(-ops.relu(t - t_ramp) / tau)
+    tail = tail0 * decay
+    x = ops.where(ramping, x0 + sign * slew * t, u - sign * tail)
+    rate = ops.where(ramping, sign * slew, sign * tail / tau)
+    accel = ops.where(ramping, 0.0 * err, -sign * tail / (tau * tau))
+    return x, rate, accel

@@ -1,0 +1,110 @@
+"""Environment: steady wind, Dryden-type turbulence and discrete gusts, seeded.
+
+Turbulence follows the first-order (Gauss-Markov) form of the Dryden low-altitude model
+(MIL-F-8785C): each NED component is an exactly discretised AR(1) process with standard
+deviation ``sigma`` and correlation time ``L / V``. The second-order lateral and vertical
+Dryden filters are approximated by first-order ones (documented in docs/model.md).
+Discrete gusts use the standard 1 - cos shape.
+"""
+
+from __future__ import annotations
+
+import math
+import random
+from dataclasses import dataclass, field
+
+__all__ = ["Gust", "Wind", "WindConfig"]
+
+
+@dataclass(frozen=True)
+class Gust:
+    """A 1 - cos gust: the wind adds ``peak_ned_m_s`` at mid-gust, zero at its ends."""
+
+    start_s: float
+    duration_s: float
+    peak_ned_m_s: tuple[float, float, float]
+
+    def __post_init__(self) -> None:
+        values = (self.start_s, self.duration_s, *self.peak_ned_m_s)
+        if len(self.peak_ned_m_s) != 3 or not all(math.isfinite(v) for v in values) or self.duration_s <= 0:
+            raise ValueError(f"gust needs finite start, positive duration and a 3-vector, got {self!r}")
+
+
+@dataclass(frozen=True)
+class WindConfig:
+    """Wind: steady NED vector, turbulence intensities and length scale, and gusts.
+
+    Attributes
+    ----------
+    steady_ned_m_s : tuple of float
+        Mean wind (the velocity of the air, NED).
+    turbulence_sigma_m_s : tuple of float
+        Standard deviation of the turbulence per NED axis (0 disables it).
+    turbulence_length_m : float
+        Dryden length scale; the correlation time is length / max(mean wind speed, 1 m/s).
+    update_rate_hz : float
+        Rate at which the turbulence process is sampled (held in between).
+    gusts : tuple of Gust
+    """
+
+    steady_ned_m_s: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    turbulence_sigma_m_s: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    turbulence_length_m: float = 50.0
+    update_rate_hz: float = 100.0
+    gusts: tuple[Gust, ...] = field(default_factory=tuple)
+
+    def __post_init__(self) -> None:
+        for name in ("steady_ned_m_s", "turbulence_sigma_m_s"):
+            vec = getattr(self, name)
+            if len(vec) != 3 or not all(isinstance(v, (int, float)) and math.isfinite(v) for v in vec):
+                raise ValueError(f"wind {name} must be three finite numbers, got {vec!r}")
+        if any(s < 0 for s in self.turbulence_sigma_m_s):
+            raise ValueError("wind turbulence sigma must be >= 0")
+        if not (self.turbulence_length_m > 0 and self.update_rate_hz > 0):
+            raise ValueError("wind turbulence length and update rate must be positive")
+
+    @classmethod
+    def authors(cls) -> "WindConfig":
+        """The authors' model: band-limited white noise of covariance (0.1, 0.01, 0.01) at 0.1 s."""
+        return cls(turbulence_sigma_m_s=(math.sqrt(0.1), math.sqrt(0.01), math.sqrt(0.01)),
+                   turbulence_length_m=1.0, update_rate_hz=10.0)
+
+
+class Wind:
+    """Seeded wind generator; :meth:`at` is called with non-decreasing times."""
+
+    def __init__(self, config: WindConfig | None = None, seed: int = 0) -> None:
+        self.config = config or WindConfig()
+        self._rng = random.Random(seed)
+        self._turb = [0.0, 0.0, 0.0]
+        self._next_update_s = 0.0
+        steady = math.sqrt(sum(v * v for v in self.config.steady_ned_m_s))
+        dt = 1.0 / self.config.update_rate_hz
+        tau = self.config.turbulence_length_m / max(steady, 1.0)
+        self._phi = math.exp(-dt / tau)
+        self._drive = math.sqrt(1.0 - self._phi * self._phi)
+        self._active = any(s > 0 for s in self.config.turbulence_sigma_m_s)
+        sig = self.config.turbulence_sigma_m_s
+        if self._active:
+            self._turb = [s * self._rng.gauss(0.0, 1.0) for s in sig]
+
+    def at(self, t_s: float) -> tuple[float, float, float]:
+        """Air velocity (NED, m/s) at time ``t_s``."""
+        cfg = self.config
+        if self._active:
+            sig = cfg.turbulence_sigma_m_s
+            while t_s >= self._next_update_s:
+                self._next_update_s += 1.0 / cfg.update_rate_hz
+                g = self._rng.gauss
+                self._turb = [self._phi * v + self._drive * s * g(0.0, 1.0) for v, s in zip(self._turb, sig)]
+        wn = cfg.steady_ned_m_s[0] + self._turb[0]
+        we = cfg.steady_ned_m_s[1] + self._turb[1]
+        wd = cfg.steady_ned_m_s[2] + self._turb[2]
+        for gust in cfg.gusts:
+            phase = (t_s - gust.start_s) / gust.duration_s
+            if 0.0 < phase < 1.0:
+                k = 0.5 * (1.0 - math.cos(2.0 * math.pi * phase))
+                wn += k * gust.peak_ned_m_s[0]
+                we += k * gust.peak_ned_m_s[1]
+                wd += k * gust.peak_ned_m_s[2]
+        return (wn, we, wd)

@@ -98,6 +98,7 @@ class DynamicsParams:
     ground_damping_n_s_m: float  # per foot
     ground_friction: float  # Coulomb coefficient
     ground_friction_damping_n_s_m: float  # viscous regularisation per foot
+    contact_reach_m: float  # CoG-to-foot distance bound: below this height contact is checked
 
 
 def params_from_airframe(airframe: Airframe, ground_natural_freq_rad_s: float = 50.0,
@@ -145,6 +146,9 @@ def params_from_airframe(airframe: Airframe, ground_natural_freq_rad_s: float = 
         ground_damping_n_s_m=c_foot,
         ground_friction=0.6,
         ground_friction_damping_n_s_m=c_foot,
+        contact_reach_m=(math.hypot(airframe.frame_side_m / 2.0 + airframe.mass_travel_m,
+                                    airframe.frame_side_m / 2.0 + airframe.mass_travel_m)
+                         + airframe.gear_height_m + abs(airframe.body_cog_z_m) + abs(airframe.mass_plane_z_m)),
     )
 
 
@@ -259,7 +263,11 @@ def derivatives(p: DynamicsParams, y: Sequence, mt: MassTerms, wind: Sequence, o
         qw, qx, qy, qz = y6 + s * k6, y7 + s * k7, y8 + s * k8, y9 + s * k9
         hn, he, hd = y10 + s * k10, y11 + s * k11, y12 + s * k12
     cx, cy, cz, cdx, cdy, i00, i11, i22, i01, i02, i12, hrx, hry, hrz, thrust, tau_yaw = mt
-    r00, r01, r02, r10, r11, r12, r20, r21, r22 = rotation_matrix(qw, qx, qy, qz)
+    xx, yy, zz, xy, xz, yz = qx * qx, qy * qy, qz * qz, qx * qy, qx * qz, qy * qz
+    wqx, wqy, wqz = qw * qx, qw * qy, qw * qz
+    r00, r01, r02 = 1.0 - 2.0 * (yy + zz), 2.0 * (xy - wqz), 2.0 * (xz + wqy)
+    r10, r11, r12 = 2.0 * (xy + wqz), 1.0 - 2.0 * (xx + zz), 2.0 * (yz - wqx)
+    r20, r21, r22 = 2.0 * (xz - wqy), 2.0 * (yz + wqx), 1.0 - 2.0 * (xx + yy)
     # Angular momentum in the body frame, then the body rate.
     hbx = r00 * hn + r10 * he + r20 * hd - hrx
     hby = r01 * hn + r11 * he + r21 * hd - hry
@@ -287,8 +295,7 @@ def derivatives(p: DynamicsParams, y: Sequence, mt: MassTerms, wind: Sequence, o
     te = r10 * tx + r11 * ty + r12 * tz
     td = r20 * tx + r21 * ty + r22 * tz
     # Ground contact at the four feet, only when a foot can reach the ground.
-    reach = p.half_side_m * 1.4143 + p.gear_height_m + abs(cz) + 0.05
-    if ops.any(pd + reach > 0.0):
+    if ops.any(pd + p.contact_reach_m > 0.0):
         gn, ge, gd, gtn, gte, gtd = _ground(p, pd, vn, ve, vd, (r00, r01, r02, r10, r11, r12, r20, r21, r22),
                                             wx, wy, wz, cx, cy, cz, cdx, cdy, ops)
         fn, fe, fdn = fn + gn, fe + ge, fdn + gd

@@ -99,6 +99,14 @@ class DynamicsParams:
     ground_friction: float  # Coulomb coefficient
     ground_friction_damping_n_s_m: float  # viscous regularisation per foot
     contact_reach_m: float  # CoG-to-foot distance bound: below this height contact is checked
+    cog_shift_per_m: float  # k = 2 m / M: CoG shift per metre of mass displacement
+    cog_z_m: float  # CoG height (FRD z), independent of the mass displacements
+    inertia0_xx: float  # J_c with the masses centred
+    inertia0_yy: float
+    inertia0_zz: float
+    inertia_per_m2: float  # 2 m - M k^2: d(J_c,xx)/d(ups^2), d(J_c,yy)/d(chi^2)
+    product_per_m2: float  # M k^2: J_c,xy = M k^2 chi ups
+    cross_per_m: float  # M k cz - 2 m zm: J_c,xz = chi * this, and the z-offset momentum terms
 
 
 def params_from_airframe(airframe: Airframe, ground_natural_freq_rad_s: float = 50.0,
@@ -119,6 +127,11 @@ def params_from_airframe(airframe: Airframe, ground_natural_freq_rad_s: float = 
     c_foot = 2.0 * ground_damping_ratio * ground_natural_freq_rad_s * m_total / 4.0
     tilt = math.radians(airframe.rotor_tilt_deg)
     own = 4.0 * airframe.moving_mass_inertia_kg_m2
+    m, zm, zb = airframe.moving_mass_kg, airframe.mass_plane_z_m, airframe.body_cog_z_m
+    k = 2.0 * m / m_total
+    cz = (4.0 * m * zm + airframe.body_mass_kg * zb) / m_total
+    spread = 2.0 * m * (airframe.frame_side_m / 2.0) ** 2  # masses 1, 3 about x (or 2, 4 about y)
+    szz = 4.0 * m * zm * zm + airframe.body_mass_kg * zb * zb - m_total * cz * cz
     return DynamicsParams(
         total_mass_kg=m_total,
         body_mass_kg=airframe.body_mass_kg,
@@ -149,6 +162,14 @@ def params_from_airframe(airframe: Airframe, ground_natural_freq_rad_s: float = 
         contact_reach_m=(math.hypot(airframe.frame_side_m / 2.0 + airframe.mass_travel_m,
                                     airframe.frame_side_m / 2.0 + airframe.mass_travel_m)
                          + airframe.gear_height_m + abs(airframe.body_cog_z_m) + abs(airframe.mass_plane_z_m)),
+        cog_shift_per_m=k,
+        cog_z_m=cz,
+        inertia0_xx=airframe.body_inertia_xx_kg_m2 + own + spread + szz,
+        inertia0_yy=airframe.body_inertia_yy_kg_m2 + own + spread + szz,
+        inertia0_zz=airframe.body_inertia_zz_kg_m2 + own + 2.0 * spread,
+        inertia_per_m2=2.0 * m - m_total * k * k,
+        product_per_m2=m_total * k * k,
+        cross_per_m=m_total * k * cz - 2.0 * m * zm,
     )
 
 
@@ -178,41 +199,28 @@ def mass_terms(p: DynamicsParams, kin: Sequence, ops=SCALAR_OPS) -> MassTerms:
         reaction torque about body z.
     """
     chi, chid, _, ups, upsd, _, om1, _, om2, _ = kin
-    m, mt = p.moving_mass_kg, p.total_mass_kg
-    zm, zb = p.mass_plane_z_m, p.body_cog_z_m
-    cx = 2.0 * m * chi / mt
-    cy = 2.0 * m * ups / mt
-    cz = (4.0 * m * zm + p.body_mass_kg * zb) / mt
-    cdx = 2.0 * m * chid / mt
-    cdy = 2.0 * m * upsd / mt
-    # Second moments about the frame centre: masses 1, 3 at (chi, +-l/2, zm); 2, 4 at (+-l/2, ups, zm).
-    half2 = 2.0 * m * p.half_side_m * p.half_side_m
-    sxx = 2.0 * m * chi * chi + half2
-    syy = 2.0 * m * ups * ups + half2
-    szz = 4.0 * m * zm * zm + p.body_mass_kg * zb * zb
-    sxz = 2.0 * m * chi * zm
-    syz = 2.0 * m * ups * zm
-    # Inertia about the CoG: own inertias + point masses about the centre - M (|c|^2 E - c c^T).
-    a = p.inertia_const_xx + syy + szz - mt * (cy * cy + cz * cz)
-    b = p.inertia_const_yy + sxx + szz - mt * (cx * cx + cz * cz)
-    c = p.inertia_const_zz + sxx + syy - mt * (cx * cx + cy * cy)
-    d = mt * cx * cy
-    e = -sxz + mt * cx * cz
-    f = -syz + mt * cy * cz
+    # With k = 2m/M the CoG is c = (k chi, k ups, cz). Masses 1, 3 at (chi, +-l/2, zm) and 2, 4 at
+    # (+-l/2, ups, zm) about the centre, shifted to the CoG (M (|c|^2 E - c c^T)), give the
+    # inertia entries below; the constant parts are folded into DynamicsParams (docs/model.md).
+    k, kq, kd, kz = p.cog_shift_per_m, p.inertia_per_m2, p.product_per_m2, p.cross_per_m
+    c2, u2 = chi * chi, ups * ups
+    a = p.inertia0_xx + kq * u2
+    b = p.inertia0_yy + kq * c2
+    c = p.inertia0_zz + kq * (c2 + u2)
+    d = kd * chi * ups
+    e = kz * chi
+    f = kz * ups
     a11 = b * c - f * f
     a12 = e * f - c * d
     a13 = d * f - b * e
     inv_det = 1.0 / (a * a11 + d * a12 + e * a13)
-    # Relative angular momentum about the CoG: sum m r x r' - M c x c' + rotor spin.
-    hx = -2.0 * m * zm * upsd + mt * cz * cdy
-    hy = 2.0 * m * zm * chid - mt * cz * cdx
-    hz = -mt * (cx * cdy - cy * cdx) + p.rotor_inertia * (om1 - om2)
     o1, o2 = om1 * om1, om2 * om2
     return (
-        cx, cy, cz, cdx, cdy,
+        k * chi, k * ups, p.cog_z_m, k * chid, k * upsd,
         a11 * inv_det, (a * c - e * e) * inv_det, (a * b - d * d) * inv_det,
         a12 * inv_det, a13 * inv_det, (d * e - a * f) * inv_det,
-        hx, hy, hz,
+        # Relative angular momentum about the CoG: sum m r x r' - M c x c' + rotor spin.
+        kz * upsd, -kz * chid, kd * (ups * chid - chi * upsd) + p.rotor_inertia * (om1 - om2),
         p.thrust_coeff * (o1 + o2),
         p.drag_torque_coeff * (o2 - o1),
     )

@@ -92,6 +92,8 @@ class Plant:
         self._servo_decay_end = math.exp(-self.dt_s / lim.servo_tau_s)
         self._rotor_decay_mid = math.exp(-0.5 * self.dt_s / lim.rotor_tau_s)
         self._rotor_decay_end = math.exp(-self.dt_s / lim.rotor_tau_s)
+        self._rotor_tau, self._servo_tau = lim.rotor_tau_s, lim.servo_tau_s
+        self._servo_knee = lim.servo_tau_s * lim.servo_slew_m_s
         self.reset(position_ned_m, yaw_rad, on_ground)
 
     # ------------------------------------------------------------------ set-up
@@ -173,31 +175,33 @@ class Plant:
         """Driven coordinates at the start, middle and end of the next physics step."""
         chi0, ups0, om10, om20 = self._act
         om1c, om2c, chic, upsc = self._cmd
-        lim = self.limits
-        # Rotors: pure exponentials with the decay factors precomputed for this step.
-        tr = lim.rotor_tau_s
+        # Rotors: pure exponentials, decay factors precomputed for this step.
+        tr = self._rotor_tau
         e1, e2 = om1c - om10, om2c - om20
+        r1, r2 = e1 / tr, e2 / tr
         dm, de = self._rotor_decay_mid, self._rotor_decay_end
-        rot_mid = (om1c - e1 * dm, e1 * dm / tr, om2c - e2 * dm, e2 * dm / tr)
-        rot_end = (om1c - e1 * de, e1 * de / tr, om2c - e2 * de, e2 * de / tr)
-        rot_start = (om10, e1 / tr, om20, e2 / tr)
-        servo = []
-        ts, knee = lim.servo_tau_s, lim.servo_tau_s * lim.servo_slew_m_s
-        for x0, u in ((chi0, chic), (ups0, upsc)):
-            err = u - x0
-            if abs(err) <= knee:
-                sm, se = self._servo_decay_mid, self._servo_decay_end
-                servo.append(((x0, err / ts, -err / (ts * ts)),
-                              (u - err * sm, err * sm / ts, -err * sm / (ts * ts)),
-                              (u - err * se, err * se / ts, -err * se / (ts * ts))))
-            else:
-                servo.append(tuple(first_order_response(x0, u, ts, lim.servo_slew_m_s, t)
-                                   for t in (0.0, 0.5 * self.dt_s, self.dt_s)))
-        (c0, cm, c1), (u0, um, u1) = servo
-        kin0 = (*c0, *u0, rot_start[0], rot_start[1], rot_start[2], rot_start[3])
-        kinm = (*cm, *um, *rot_mid)
-        kin1 = (*c1, *u1, *rot_end)
-        return kin0, kinm, kin1
+        ec, eu = chic - chi0, upsc - ups0
+        knee = self._servo_knee
+        if -knee <= ec <= knee and -knee <= eu <= knee:
+            # Both servos inside their slew limit: exponentials with precomputed decays.
+            ts = self._servo_tau
+            vc, vu = ec / ts, eu / ts
+            sm, se = self._servo_decay_mid, self._servo_decay_end
+            return (
+                (chi0, vc, -vc / ts, ups0, vu, -vu / ts, om10, r1, om20, r2),
+                (chic - ec * sm, vc * sm, -vc * sm / ts, upsc - eu * sm, vu * sm, -vu * sm / ts,
+                 om1c - e1 * dm, r1 * dm, om2c - e2 * dm, r2 * dm),
+                (chic - ec * se, vc * se, -vc * se / ts, upsc - eu * se, vu * se, -vu * se / ts,
+                 om1c - e1 * de, r1 * de, om2c - e2 * de, r2 * de),
+            )
+        lim, h = self.limits, self.dt_s
+        out = []
+        for t, rotor in ((0.0, (om10, r1, om20, r2)), (0.5 * h, (om1c - e1 * dm, r1 * dm, om2c - e2 * dm, r2 * dm)),
+                         (h, (om1c - e1 * de, r1 * de, om2c - e2 * de, r2 * de))):
+            c = first_order_response(chi0, chic, lim.servo_tau_s, lim.servo_slew_m_s, t)
+            u = first_order_response(ups0, upsc, lim.servo_tau_s, lim.servo_slew_m_s, t)
+            out.append((*c, *u, *rotor))
+        return tuple(out)
 
     # ------------------------------------------------------------------ outputs
     @property

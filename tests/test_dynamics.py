@@ -54,10 +54,27 @@ def body_points(p, y, kin):
     return np.array([origin + r @ np.array(q) for q in local]), np.array(masses), r
 
 
-def test_free_fall_with_moving_masses_conserves_momentum():
+def spinning_rotor_kinematics(t):
+    """The mass profiles, plus rotors spinning up and down at different rates (no thrust)."""
+    om1, om1d = 150.0 + 40.0 * math.sin(2.0 * t), 80.0 * math.cos(2.0 * t)
+    om2, om2d = 120.0 - 30.0 * math.sin(3.0 * t), -90.0 * math.cos(3.0 * t)
+    return profile_kinematics(t)[:6] + (om1, om1d, om2, om2d)
+
+
+@pytest.mark.parametrize("case", ["rotors off", "z offsets, spinning rotors"])
+def test_free_fall_with_moving_masses_conserves_momentum(case):
     dt, steps = 1e-3, 5000
     p = dataclasses.replace(P, drag_x=0.0, drag_y=0.0, drag_z=0.0)  # a vacuum
-    kin0 = profile_kinematics(0.0)
+    if case == "rotors off":
+        profile = profile_kinematics
+    else:
+        # Rotor spin changes are internal torques: with no aerodynamic thrust or drag torque
+        # (coefficients zeroed), the rotors' gyroscopic coupling must conserve H too.
+        af = dataclasses.replace(AF, body_cog_z_m=0.03, mass_plane_z_m=-0.02)
+        p = dataclasses.replace(dyn.params_from_airframe(af), drag_x=0.0, drag_y=0.0, drag_z=0.0,
+                                thrust_coeff=0.0, drag_torque_coeff=0.0)
+        profile = spinning_rotor_kinematics
+    kin0 = profile(0.0)
     q0 = np.array([0.9, 0.1, -0.3, 0.2])
     q0 = tuple((q0 / np.linalg.norm(q0)).tolist())
     y = state_from_body(p, kin0, (0.0, 0.0, -1000.0), (1.0, -2.0, -3.0), q0, (0.8, -1.1, 2.5))
@@ -68,7 +85,7 @@ def test_free_fall_with_moving_masses_conserves_momentum():
     worst_h = 0.0
     for k in range(steps):
         t = k * dt
-        kin = (profile_kinematics(t), profile_kinematics(t + dt / 2), profile_kinematics(t + dt))
+        kin = (profile(t), profile(t + dt / 2), profile(t + dt))
         y = dyn.rk4_step(p, y, dt, *kin, (0.0, 0.0, 0.0))
         d = system_diagnostics(p, y, kin[2])
         worst_h = max(worst_h, np.linalg.norm(np.array(d["angular_momentum_cog_ned"]) - h0) / np.linalg.norm(h0))
@@ -89,6 +106,7 @@ def test_free_fall_with_moving_masses_conserves_momentum():
     masses = np.array([p.body_mass_kg] + [p.moving_mass_kg] * 4)
     own = np.diag([AF.body_inertia_xx_kg_m2, AF.body_inertia_yy_kg_m2, AF.body_inertia_zz_kg_m2])
     own_m = np.eye(3) * AF.moving_mass_inertia_kg_m2
+    rotor_axis = [rs[i] @ np.array([0.0, 0.0, p.rotor_inertia]) for i in range(len(rs))]
     worst_fd = 0.0
     for i in range(100, steps - 100, 450):
         v = (-pts[i + 2] + 8 * pts[i + 1] - 8 * pts[i - 1] + pts[i - 2]) / (12 * dt)
@@ -98,7 +116,8 @@ def test_free_fall_with_moving_masses_conserves_momentum():
         c = masses @ pts[i] / masses.sum()
         vc = masses @ v / masses.sum()
         h = sum(m * np.cross(x - c, vel - vc) for m, x, vel in zip(masses, pts[i], v))
-        h = h + rs[i] @ ((own + 4 * own_m) @ w)
+        kin_i = profile((i + 1) * dt)
+        h = h + rs[i] @ ((own + 4 * own_m) @ w) + rotor_axis[i] * (kin_i[6] - kin_i[8])
         worst_fd = max(worst_fd, np.linalg.norm(h - h0) / np.linalg.norm(h0))
     assert worst_fd < 1e-7
 
@@ -115,26 +134,38 @@ def test_hover_equilibrium_holds_still():
     assert np.allclose(truth.specific_force_imu_frd_m_s2, (0.0, 0.0, -AF.gravity_m_s2), atol=1e-9)
 
 
-def test_inertia_about_cog_equals_parallel_axis_sum():
+@pytest.mark.parametrize("z_offsets", [(0.0, 0.0), (0.03, -0.02)])
+def test_inertia_about_cog_equals_parallel_axis_sum(z_offsets):
     rng = np.random.default_rng(3)
-    af = reference_airframe()
+    af = dataclasses.replace(reference_airframe(), body_cog_z_m=z_offsets[0], mass_plane_z_m=z_offsets[1])
+    p = dyn.params_from_airframe(af)
+    zb, zm = z_offsets
     for _ in range(20):
-        chi, ups = rng.uniform(-0.2, 0.2, 2)
-        kin = (chi, 0.0, 0.0, ups, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
-        mt = dyn.mass_terms(P, kin)
+        chi, ups, chid, upsd = rng.uniform(-0.2, 0.2, 4)
+        kin = (chi, chid, 0.0, ups, upsd, 0.0, 0.0, 0.0, 0.0, 0.0)
+        mt = dyn.mass_terms(p, kin)
         j = np.linalg.inv(np.array([[mt[5], mt[8], mt[9]], [mt[8], mt[6], mt[10]], [mt[9], mt[10], mt[7]]]))
         h = af.frame_side_m / 2
         m, mb = af.moving_mass_kg, af.body_mass_kg
-        positions = np.array([(0, 0, 0), (chi, h, 0), (h, ups, 0), (chi, -h, 0), (-h, ups, 0)], dtype=float)
+        positions = np.array([(0, 0, zb), (chi, h, zm), (h, ups, zm), (chi, -h, zm), (-h, ups, zm)], dtype=float)
+        rates = np.array([(0, 0, 0), (chid, 0, 0), (0, upsd, 0), (chid, 0, 0), (0, upsd, 0)], dtype=float)
         masses = np.array([mb, m, m, m, m])
         c = masses @ positions / masses.sum()
-        assert np.allclose(c, [2 * af.mass_ratio * chi, 2 * af.mass_ratio * ups, 0.0])
+        cdot = masses @ rates / masses.sum()
+        assert np.allclose(mt[:3], c) and np.allclose(mt[3:5], cdot[:2])
+        if zb == zm == 0.0:
+            assert np.allclose(c, [2 * af.mass_ratio * chi, 2 * af.mass_ratio * ups, 0.0])
+        # Relative angular momentum about the CoG, by direct sum.
+        h_rel = sum(mass * np.cross(pos - c, rate - cdot) for mass, pos, rate in zip(masses, positions, rates))
+        assert np.allclose(mt[11:14], h_rel, atol=1e-15)
         direct = np.diag([af.body_inertia_xx_kg_m2, af.body_inertia_yy_kg_m2, af.body_inertia_zz_kg_m2])
         direct = direct + 4 * af.moving_mass_inertia_kg_m2 * np.eye(3)
         for mass, pos in zip(masses, positions):
             rr = pos - c
             direct = direct + mass * (rr @ rr * np.eye(3) - np.outer(rr, rr))
         assert np.allclose(j, direct, rtol=1e-12, atol=1e-15)
+        if zb != 0.0 or zm != 0.0:
+            continue
         # The paper's eq. 24 (with its sigma_7/sigma_8 slip in the xx and yy entries corrected).
         mu = af.mass_ratio
         ib = np.diag([af.body_inertia_xx_kg_m2, af.body_inertia_yy_kg_m2, af.body_inertia_zz_kg_m2])

@@ -26,6 +26,7 @@ PARAM_MODULES = (
     "firmware_py.control.params",
     "firmware_py.estimation.params",
     "firmware_py.commander_params",
+    "firmware_py.battery",
 )
 
 
@@ -91,7 +92,7 @@ def all_param_defs(modules: Iterable[str] = PARAM_MODULES) -> tuple[ParamDef, ..
     """Collect the ``PARAMS`` declarations of the given modules (names must be unique)."""
     defs: list[ParamDef] = []
     seen: set[str] = set()
-    for module_name in modules:
+    for module_name in dict.fromkeys(modules):  # a module listed twice is read once
         for definition in importlib.import_module(module_name).PARAMS:
             if definition.name in seen:
                 raise ParamError(f"parameter {definition.name} declared twice")

@@ -1,0 +1,244 @@
+"""Lockstep benchmark: ``python bench/lockstep.py`` (results are kept in docs/performance.md).
+
+Measured in one run, so that the figures can be compared with each other:
+
+* the *bare floor*: a HIL_SENSOR / HIL_ACTUATOR_CONTROLS round trip between two Python
+  processes over loopback with bare pymavlink objects and the link's own sockets, no
+  simulation (the cost of the transport alone);
+* the two-process SITL: ``mmc-vehicle`` and ``mmc-autopilot`` at ``--speedup 0``, 1 kHz
+  physics, 250 Hz frames, sensors, truth messages at 50 Hz, a scripted take-off and hover;
+  real-time factor from the vehicle's own account (lockstep time only);
+* the same vehicle and flight software in one process (:class:`sitl.vehicle_main.InProcessPeer`);
+* the vehicle alone (plant + sensors per frame, no autopilot) and the autopilot step
+  alone, which bound what the lockstep can reach;
+* RSS of both processes over a long simulated flight (``--long``), sampled from /proc.
+
+The machines are shared and noisy: read ratios and orders of magnitude.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
+
+from sitl.link import (  # noqa: E402
+    AUTOPILOT_COMPONENT, ID_HIL_ACTUATOR_CONTROLS, ID_HIL_SENSOR, VEHICLE_COMPONENT, DatagramParser, LinkStats,
+    UdpEndpoint, pack_messages,
+)
+
+PY = sys.executable
+FRAME_S = 0.004
+
+
+def _free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _echo(port: int, spin_s: float) -> None:
+    """Child of the floor measurement: answer each HIL_SENSOR with HIL_ACTUATOR_CONTROLS."""
+    stats = LinkStats()
+    endpoint = UdpEndpoint(port, stats, spin_s)
+    parser = DatagramParser(1, VEHICLE_COMPONENT, (ID_HIL_SENSOR,), stats)
+    mav = mavlink2.MAVLink(None, 1, AUTOPILOT_COMPONENT)
+    while True:
+        got = endpoint.receive(3.0)
+        if got is None:
+            return
+        for m in parser.parse(got[0]):
+            answer = mavlink2.MAVLink_hil_actuator_controls_message(m.time_usec, [0.5] * 4 + [0.0] * 12, 128, 1)
+            endpoint.send(pack_messages(mav, [answer]), got[1])
+
+
+def bench_floor(frames: int, spin_s: float) -> float:
+    """Median-of-3 round trip in microseconds of the bare HIL_SENSOR / HIL_ACTUATOR_CONTROLS exchange."""
+    port = _free_port()
+    child = subprocess.Popen([PY, __file__, "--echo", str(port), "--spin", repr(spin_s)], start_new_session=True)
+    try:
+        time.sleep(0.5)
+        stats = LinkStats()
+        endpoint = UdpEndpoint(0, stats, spin_s)
+        parser = DatagramParser(1, AUTOPILOT_COMPONENT, (ID_HIL_ACTUATOR_CONTROLS,), stats)
+        mav = mavlink2.MAVLink(None, 1, VEHICLE_COMPONENT)
+        runs = []
+        t_us = 0
+        for _ in range(3):
+            t0 = time.perf_counter()
+            for _ in range(frames):
+                t_us += 4000
+                sensor = mavlink2.MAVLink_hil_sensor_message(t_us, *([0.1] * 9), 1013.0, 0.0, 100.0, 20.0, 0x1FFF, 0)
+                endpoint.send(pack_messages(mav, [sensor]), ("127.0.0.1", port))
+                while True:
+                    got = endpoint.receive(1.0)
+                    if got is None:
+                        raise RuntimeError("echo process did not answer")
+                    if any(m.time_usec == t_us for m in parser.parse(got[0])):
+                        break
+            runs.append((time.perf_counter() - t0) / frames * 1e6)
+        endpoint.close()
+        return statistics.median(runs)
+    finally:
+        os.killpg(child.pid, signal.SIGKILL)
+        child.wait(5)
+
+
+def _rss_kb(pid: int) -> int | None:
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1])
+    except OSError:
+        return None
+    return None
+
+
+def bench_two_process(sim_s: float, autopilot: str, spin_s: float, rss_every_s: float | None = None) -> dict:
+    """Run a two-process flight of ``sim_s`` vehicle seconds; RTF and (optionally) RSS samples."""
+    sensors = "mocap" if autopilot == "standin" else "gps"
+    port = _free_port()
+    with tempfile.TemporaryDirectory() as tmp:
+        vstats = Path(tmp) / "v.json"
+        common = ["--spin", repr(spin_s), "--peer-timeout", "5"]
+        vehicle = subprocess.Popen(
+            [PY, "-m", "sitl.vehicle_main", "--sensors", sensors, "--speedup", "0", "--duration", repr(sim_s),
+             "--port", str(port), "--stats-json", str(vstats), *common],
+            cwd=ROOT, start_new_session=True, stderr=subprocess.DEVNULL)
+        pilot = subprocess.Popen(
+            [PY, "-m", "firmware_py.autopilot_main", "--autopilot", autopilot, "--script", "takeoff-hover-land",
+             "--script-hover", repr(sim_s), "--script-give-up", repr(sim_s + 60), "--vehicle-port", str(port),
+             *common], cwd=ROOT, start_new_session=True, stderr=subprocess.DEVNULL)
+        samples = []
+        try:
+            next_sample = time.monotonic()
+            while vehicle.poll() is None:
+                if rss_every_s is not None and time.monotonic() >= next_sample:
+                    samples.append((time.monotonic(), _rss_kb(vehicle.pid), _rss_kb(pilot.pid)))
+                    next_sample += rss_every_s
+                time.sleep(0.05)
+            pilot.wait(10)
+        finally:
+            for p in (vehicle, pilot):
+                if p.poll() is None:
+                    os.killpg(p.pid, signal.SIGKILL)
+                    p.wait(5)
+        result = json.loads(vstats.read_text())
+    result["rtf"] = result["sim_time_s"] / result["wall_s"]
+    result["rss"] = samples
+    return result
+
+
+def bench_inprocess(sim_s: float, autopilot: str) -> float:
+    """Real-time factor of the same flight with vehicle and flight software in this process."""
+    from firmware_py.autopilot_main import add_software_options, build_software
+    from sitl.airframe import reference_airframe
+    from sitl.vehicle_main import InProcessPeer, build_parser, build_vehicle
+
+    sensors = "mocap" if autopilot == "standin" else "gps"
+    sim, scale = build_vehicle(build_parser().parse_args(["--sensors", sensors]))
+    p = argparse.ArgumentParser()
+    add_software_options(p)
+    args = p.parse_args(["--autopilot", autopilot, "--script", "takeoff-hover-land", "--script-hover", repr(sim_s),
+                         "--script-give-up", repr(sim_s + 60)])
+    software = build_software(args, reference_airframe(), sim.home)
+    return sim.run(InProcessPeer(software, scale, sim.home), sim_s, 0.0).real_time_factor
+
+
+def bench_parts(frames: int, autopilot: str) -> tuple[float, float]:
+    """Per-frame cost in microseconds of the vehicle alone (plant + sensors) and of the autopilot step."""
+    from firmware_py.autopilot_main import StandInAutopilot
+    from sitl.link import quantise_frame
+    from sitl.messages import ActuatorCommand
+    from sitl.plant import Plant
+    from sitl.sensors import SensorSuite
+
+    plant = Plant(on_ground=False, position_ned_m=(0.0, 0.0, -2.0))
+    sensors = SensorSuite("mocap" if autopilot == "standin" else "gps")
+    hover = plant.airframe.hover_rotor_speed_rad_s
+    command = ActuatorCommand((hover, hover), (0.0, 0.0))
+    recorded = []
+    t0 = time.perf_counter()
+    for _ in range(frames):
+        recorded.append(sensors.sample(plant.truth))
+        plant.step(command, FRAME_S)
+    vehicle_us = (time.perf_counter() - t0) / frames * 1e6
+    if autopilot == "standin":
+        pilot = StandInAutopilot()
+    else:
+        from firmware_py.autopilot import Autopilot
+
+        pilot = Autopilot()
+    frames_q = [quantise_frame(f) for f in recorded]
+    t0 = time.perf_counter()
+    for f in frames_q:
+        pilot.step(f)
+    return vehicle_us, (time.perf_counter() - t0) / frames * 1e6
+
+
+def _real_available() -> bool:
+    try:
+        from firmware_py.autopilot import Autopilot
+
+        Autopilot()
+        return True
+    except Exception:  # the stack is under construction elsewhere: measure what runs
+        return False
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--sim", type=float, default=30.0, help="simulated seconds of each RTF run")
+    parser.add_argument("--long", type=float, default=600.0, help="simulated seconds of the RSS run (0: skip)")
+    parser.add_argument("--spin", type=float, default=0.0, help="busy-poll time of both programs (their default: 0)")
+    parser.add_argument("--echo", type=int, help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+    if args.echo is not None:
+        _echo(args.echo, args.spin)
+        return 0
+    kinds = ["standin"] + (["real"] if _real_available() else [])
+    print(f"lockstep benchmark: 1 kHz physics, 250 Hz frames, speedup 0, spin {args.spin * 1e6:.0f} us; "
+          f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
+    for spin in sorted({0.0, args.spin, 0.0005}):
+        floor = bench_floor(2000, spin)
+        print(f"bare floor (spin {spin * 1e6:.0f} us): {floor:.0f} us per HIL_SENSOR/HIL_ACTUATOR_CONTROLS round trip"
+              f" -> at most {FRAME_S * 1e6 / floor:.0f}x real time for the transport alone")
+    for kind in kinds:
+        vehicle_us, pilot_us = bench_parts(1000, kind)
+        print(f"[{kind}] vehicle alone {vehicle_us:.0f} us/frame, autopilot step {pilot_us:.0f} us/frame "
+              f"-> serial compute bound {FRAME_S * 1e6 / (vehicle_us + pilot_us):.1f}x")
+        two = bench_two_process(args.sim, kind, args.spin)
+        print(f"[{kind}] two-process: {two['rtf']:.1f}x real time ({two['frames']} frames, "
+              f"{two['wall_s'] / two['frames'] * 1e6:.0f} us/frame; resent {two['link']['resent']})")
+        print(f"[{kind}] in-process:  {bench_inprocess(args.sim, kind):.1f}x real time")
+    if args.long > 0:
+        for kind in kinds:
+            run = bench_two_process(args.long, kind, args.spin, rss_every_s=2.0)
+            rss = [(t, v, a) for t, v, a in run["rss"] if v and a]
+            if rss:
+                skip = max(1, len(rss) // 10)
+                first, last = rss[skip], rss[-1]
+                vmax = max(v for _, v, _ in rss)
+                amax = max(a for _, _, a in rss)
+                print(f"[{kind}] RSS over {args.long:.0f} s simulated ({run['wall_s']:.0f} s wall, {run['rtf']:.1f}x): "
+                      f"vehicle {first[1] / 1024:.1f} -> {last[1] / 1024:.1f} MB (max {vmax / 1024:.1f}), "
+                      f"autopilot {first[2] / 1024:.1f} -> {last[2] / 1024:.1f} MB (max {amax / 1024:.1f})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,112 @@
+"""One autopilot step: a sensor frame in, actuator commands out.
+
+:class:`Autopilot` is the whole flight software behind one function call. It runs the
+estimator on every IMU frame, and the commander (mode logic, references) and the
+controller (LQR or the paper's baseline) at ``SYS_CTRL_RATE``, all timed by the frames'
+``time_us``; between control updates it repeats the last command. The same object runs
+in-process (:mod:`sitl.inprocess`) and behind the MAVLink links.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from typing import Callable
+
+from sitl.airframe import Airframe, reference_airframe
+from sitl.geodesy import Home
+from sitl.messages import ActuatorCommand, SensorFrame, TruthState
+
+from firmware_py.commander import Commander
+from firmware_py.estimation.state import EstimatorState
+from firmware_py.params import ParamStore
+
+__all__ = ["Autopilot"]
+
+log = logging.getLogger(__name__)
+
+_STOP = ActuatorCommand((0.0, 0.0), (0.0, 0.0), armed=False)
+
+
+class Autopilot:
+    """The flight software of one vehicle.
+
+    Parameters
+    ----------
+    airframe : Airframe, optional
+        The *nominal* airframe the control design uses (default: the reference airframe).
+    params : ParamStore, optional
+        Parameters; a fresh store of all declared parameters by default.
+    home : Home, optional
+        Geodetic origin of the NED frame (for GPS).
+    controller : {"lqr", "paper"}, optional
+        Overrides SYS_CTRL_MODE: this autopilot's LQR tracking controller, or the paper's
+        baseline.
+    truth_source : callable, optional
+        Debugging only: a function returning the plant's :class:`TruthState`; when given,
+        the estimator is bypassed and control uses the truth.
+    """
+
+    def __init__(self, airframe: Airframe | None = None, params: ParamStore | None = None,
+                 home: Home | None = None, controller: str | None = None,
+                 truth_source: Callable[[], TruthState] | None = None) -> None:
+        from firmware_py.control.controller import Controller, PaperBaselineController
+        from firmware_py.estimation.estimator import Estimator, from_truth
+
+        self.airframe = airframe or reference_airframe()
+        self.params = params if params is not None else ParamStore()
+        self.home = home or Home()
+        if controller is not None:
+            if controller not in ("lqr", "paper"):
+                raise ValueError(f"controller must be 'lqr' or 'paper', got {controller!r}")
+            self.params.set("SYS_CTRL_MODE", 0 if controller == "lqr" else 1)
+        self.estimator = Estimator(self.params, self.home)
+        self._from_truth = from_truth
+        self.truth_source = truth_source
+        self.commander = Commander(self.params)
+        self._controllers = {0: Controller(self.airframe, self.params), 1: PaperBaselineController(self.airframe)}
+        self.command = _STOP
+        self.estimate: EstimatorState | None = None
+        self.reference = None
+        self._next_control_us: int | None = None
+        self._last_control_us: int | None = None
+        self.frames = 0
+        self.control_steps = 0
+
+    @property
+    def controller(self):
+        """The active position/attitude controller."""
+        return self._controllers[int(self.params["SYS_CTRL_MODE"])]
+
+    def step(self, frame: SensorFrame) -> ActuatorCommand:
+        """Consume one IMU frame; return the actuator command to hold until the next frame."""
+        self.frames += 1
+        est = self.estimator.update(frame)
+        if self.truth_source is not None:
+            est = self._from_truth(self.truth_source())
+        self.estimate = est
+        t_us = frame.time_us
+        period_us = int(round(1e6 / int(self.params["SYS_CTRL_RATE"])))
+        if self._next_control_us is None:
+            self._next_control_us = t_us
+        if t_us < self._next_control_us:
+            return self.command
+        self._next_control_us += period_us
+        if self._next_control_us <= t_us:  # frames came late or the rate changed: re-phase
+            self._next_control_us = t_us + period_us
+        dt_s = period_us * 1e-6 if self._last_control_us is None else (t_us - self._last_control_us) * 1e-6
+        self._last_control_us = t_us
+        self.control_steps += 1
+        point, enabled = self.commander.update(t_us * 1e-6, est)
+        self.reference = point
+        if not enabled:
+            for c in self._controllers.values():
+                c.reset()
+            self.command = _STOP
+            return self.command
+        command = self.controller.update(est, point, dt_s)
+        if not all(math.isfinite(v) for v in (*command.rotor_speed_rad_s, *command.mass_position_m)):
+            log.error("controller produced a non-finite command; holding the previous one")
+            return self.command
+        self.command = command
+        return command

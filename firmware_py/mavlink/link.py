@@ -1,0 +1,255 @@
+"""One MAVLink 2 UDP endpoint of the autopilot: non-blocking, loopback by default.
+
+A :class:`UdpLink` binds a local UDP socket, sends first to a configured remote (the
+ground station or API port: both QGroundControl and MAVSDK wait to hear the vehicle
+first) and answers every peer that talks to it. Each received datagram is parsed on its
+own (a frame cut at the end of a datagram is dropped, never glued to the next sender's
+bytes); a datagram larger than :data:`MAX_DATAGRAM` is dropped unparsed, and reading stops
+after a per-poll budget of datagrams and time, so a flood cannot starve the control loop
+(the kernel drops what does not fit in the socket buffer). Every drop is counted in
+:attr:`UdpLink.counters`.
+"""
+
+from __future__ import annotations
+
+import errno
+import ipaddress
+import logging
+import socket
+import time
+from dataclasses import dataclass, field
+
+from .dialect import mavlink
+from .signing import Signing
+
+__all__ = ["LinkConfig", "LinkCounters", "UdpLink", "MAX_DATAGRAM"]
+
+log = logging.getLogger(__name__)
+
+#: Largest datagram parsed (bytes); MAVLink over UDP keeps datagrams below the MTU.
+MAX_DATAGRAM = 8192
+
+
+@dataclass
+class LinkConfig:
+    """Where one link listens and whom it talks to first.
+
+    Attributes
+    ----------
+    name : str
+        ``"gcs"``, ``"api"``, ... (for logs and counters).
+    local : (str, int)
+        Bind address; port 0 picks a free port (see :attr:`UdpLink.local_address`).
+    remote : (str, int) or None
+        Peer sent to from the start (QGroundControl on 14550, MAVSDK on 14540).
+    signing : Signing, optional
+        Signing state; None means this link never signs and ignores SETUP_SIGNING.
+    max_peers : int
+        Peers remembered besides ``remote``; the one heard least recently is dropped.
+    peer_timeout_s : float
+        A learnt peer silent this long (wall clock) is forgotten.
+    """
+
+    name: str
+    local: tuple[str, int] = ("127.0.0.1", 0)
+    remote: tuple[str, int] | None = None
+    signing: Signing | None = None
+    max_peers: int = 8
+    peer_timeout_s: float = 30.0
+
+    @property
+    def loopback(self) -> bool:
+        """True if the link is bound to a loopback address."""
+        try:
+            return ipaddress.ip_address(self.local[0]).is_loopback
+        except ValueError:
+            return self.local[0] == "localhost"
+
+
+@dataclass
+class LinkCounters:
+    """Traffic and rejection counts of one link."""
+
+    rx_datagrams: int = 0
+    rx_bytes: int = 0
+    rx_messages: int = 0
+    rx_bad: int = 0
+    rx_truncated: int = 0
+    rx_oversized: int = 0
+    rx_mavlink1: int = 0
+    rx_rejected_signing: int = 0
+    rx_budget_deferred: int = 0
+    tx_messages: int = 0
+    tx_errors: int = 0
+    by_reason: dict = field(default_factory=dict)
+
+    def reject(self, reason: str) -> None:
+        """Count one rejected message under ``reason``."""
+        self.by_reason[reason] = self.by_reason.get(reason, 0) + 1
+
+
+class UdpLink:
+    """A non-blocking MAVLink 2 UDP endpoint.
+
+    Parameters
+    ----------
+    config : LinkConfig
+    system_id, component_id : int
+        Identity stamped on outgoing frames.
+    """
+
+    def __init__(self, config: LinkConfig, system_id: int, component_id: int = 1) -> None:
+        self.config = config
+        self.name = config.name
+        self.signing = config.signing
+        self.counters = LinkCounters()
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 18)
+            self.sock.bind(config.local)
+        except OSError:
+            self.sock.close()
+            raise
+        self.sock.setblocking(False)
+        self.local_address: tuple[str, int] = self.sock.getsockname()
+        self._tx = mavlink.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
+        self._rx = mavlink.MAVLink(None)
+        self._rx.robust_parsing = True
+        self.peers: dict[tuple[str, int], float] = {}
+        self._closed = False
+        log.info("MAVLink link %s on udp://%s:%d, first peer %s", self.name, *self.local_address, config.remote)
+
+    # ------------------------------------------------------------------ receive
+    def receive(self, now_wall_s: float, max_datagrams: int = 64, max_time_s: float = 0.003):
+        """Read what is waiting, within the budget.
+
+        Returns
+        -------
+        list of (message, (host, port), frame bytes)
+            Decoded messages that passed the signing check, in arrival order.
+        """
+        out = []
+        if self._closed:
+            return out
+        deadline = time.perf_counter() + max_time_s
+        c = self.counters
+        for _ in range(max_datagrams):
+            if time.perf_counter() > deadline:
+                c.rx_budget_deferred += 1
+                return out
+            try:
+                data, addr = self.sock.recvfrom(65536)
+            except BlockingIOError:
+                return out
+            except OSError as exc:  # ICMP port unreachable of an earlier send, etc.
+                if exc.errno not in (errno.ECONNREFUSED, errno.EHOSTUNREACH, errno.ENETUNREACH):
+                    log.debug("link %s: recv error %s", self.name, exc)
+                continue
+            c.rx_datagrams += 1
+            c.rx_bytes += len(data)
+            if len(data) > MAX_DATAGRAM:
+                c.rx_oversized += 1
+                c.reject("datagram too large")
+                continue
+            if self._parse(data, addr, out):
+                self._remember(addr, now_wall_s)
+        c.rx_budget_deferred += 1
+        return out
+
+    def _remember(self, addr: tuple[str, int], now_wall_s: float) -> None:
+        if addr not in self.peers and len(self.peers) >= self.config.max_peers:
+            del self.peers[min(self.peers, key=self.peers.get)]
+        self.peers[addr] = now_wall_s
+
+    def _parse(self, data: bytes, addr, out: list) -> bool:
+        """Parse one datagram; return True if it held at least one accepted message."""
+        c = self.counters
+        rx = self._rx
+        rx.buf = bytearray()
+        rx.buf_index = 0
+        rx.expected_length = mavlink.HEADER_LEN_V1 + 2
+        rx.have_prefix_error = False
+        try:
+            msgs = rx.parse_buffer(data) or []
+        except Exception as exc:  # a parser bug must not take the autopilot down
+            c.rx_bad += 1
+            c.reject("parser error")
+            log.debug("link %s: parser error %s", self.name, exc)
+            return False
+        if rx.buf_len() > 0:
+            c.rx_truncated += 1
+            c.reject("truncated frame")
+        good = False
+        for msg in msgs:
+            msg_id = msg.get_msgId()
+            if msg_id < 0:  # BAD_DATA or UNKNOWN
+                c.rx_bad += 1
+                c.reject("bad data" if msg_id == mavlink.MAVLINK_MSG_ID_BAD_DATA else "unknown message")
+                continue
+            frame = msg.get_msgbuf()
+            if frame[0] != 0xFD:
+                c.rx_mavlink1 += 1
+            if self.signing is not None:
+                why = self.signing.check(frame, msg_id)
+                if why is not None:
+                    c.rx_rejected_signing += 1
+                    c.reject(why)
+                    continue
+            if frame[1] > type(msg).unpacker.size:
+                c.rx_oversized += 1
+            c.rx_messages += 1
+            good = True
+            out.append((msg, addr, frame))
+        return good
+
+    # ------------------------------------------------------------------ send
+    def destinations(self) -> list[tuple[str, int]]:
+        """The configured remote plus every peer heard recently."""
+        dests = list(self.peers)
+        remote = self.config.remote
+        if remote is not None and remote not in self.peers:
+            dests.append(remote)
+        return dests
+
+    def expire_peers(self, now_wall_s: float) -> None:
+        """Forget learnt peers silent longer than ``peer_timeout_s``."""
+        limit = now_wall_s - self.config.peer_timeout_s
+        for addr in [a for a, t in self.peers.items() if t < limit]:
+            del self.peers[addr]
+
+    def pack(self, msg) -> bytes:
+        """Encode ``msg`` as this link's next frame (sequence number, signature)."""
+        tx = self._tx
+        sig = self.signing
+        if sig is not None and sig.key is not None:
+            tx.signing.secret_key = sig.key
+            tx.signing.sign_outgoing = True
+            tx.signing.link_id = sig.link_id
+            tx.signing.timestamp = max(tx.signing.timestamp, sig.timestamp)
+        else:
+            tx.signing.secret_key = None
+            tx.signing.sign_outgoing = False
+        buf = msg.pack(tx)
+        tx.seq = (tx.seq + 1) & 0xFF
+        if sig is not None and sig.key is not None:
+            sig.timestamp = max(sig.timestamp, tx.signing.timestamp)
+        return buf
+
+    def send(self, msg, addr: tuple[str, int] | None = None) -> None:
+        """Send ``msg`` to ``addr``, or to every destination."""
+        if self._closed:
+            return
+        buf = self.pack(msg)
+        for dest in ([addr] if addr is not None else self.destinations()):
+            try:
+                self.sock.sendto(buf, dest)
+                self.counters.tx_messages += 1
+            except OSError as exc:
+                self.counters.tx_errors += 1
+                log.debug("link %s: send to %s failed: %s", self.name, dest, exc)
+
+    def close(self) -> None:
+        """Close the socket (idempotent)."""
+        if not self._closed:
+            self._closed = True
+            self.sock.close()

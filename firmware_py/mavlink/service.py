@@ -1,0 +1,503 @@
+"""The ground-station service of the autopilot: every MAVLink link and protocol, one poll.
+
+:class:`GcsService` owns the UDP links and serves telemetry, commands, parameters,
+missions, offboard set-points and signing for one :class:`~firmware_py.autopilot.Autopilot`.
+It is driven entirely by :meth:`GcsService.poll`, which the autopilot's main loop calls
+once per step (in-process or two-process), right after ``autopilot.step(frame)``::
+
+    service = GcsService(autopilot)              # default links, instance 0
+    while running:
+        command = autopilot.step(frame)
+        service.poll(time.monotonic(), frame)   # non-blocking
+    service.close()
+
+``poll`` never blocks: it reads what the sockets hold (within a budget), answers, runs the
+failsafe checks that belong to the link (ground-station heartbeat loss, measured in wall
+clock; battery) and sends what is due. All state changes go through the commander's
+requests, in the thread that steps the autopilot, so no locking is needed.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from typing import Callable, Sequence
+
+from firmware_py.battery import SimulatedBattery
+
+from .commands import CommandService
+from .dialect import mavlink
+from .link import LinkConfig, UdpLink
+from .mission_service import MissionService
+from .modes import decode_custom_mode
+from .offboard import OffboardInput, SetpointError
+from .param_service import ParamService
+from .signing import Signing
+from .telemetry import Telemetry
+
+__all__ = ["GcsService", "default_links", "GCS_PORT", "API_PORT"]
+
+log = logging.getLogger(__name__)
+
+#: QGroundControl's UDP port (the GCS link sends there first).
+GCS_PORT = 14550
+#: MAVSDK's "SDK port" (the API link sends to API_PORT + instance first).
+API_PORT = 14540
+#: Local ports, as PX4 SITL binds them: GCS link 18570 + instance, API link 14580 + instance.
+GCS_LOCAL_PORT = 18570
+API_LOCAL_PORT = 14580
+
+_SEVERITY = {"info": mavlink.MAV_SEVERITY_INFO, "warning": mavlink.MAV_SEVERITY_WARNING,
+             "critical": mavlink.MAV_SEVERITY_CRITICAL}
+_STATUSTEXT_LEN = 50
+_FTP_ACK, _FTP_NAK, _FTP_ERR_UNKNOWN_COMMAND = 128, 129, 7
+
+
+def default_links(instance: int = 0, host: str = "127.0.0.1", gcs_port: int = GCS_PORT, api_port: int = API_PORT,
+                  gcs_local_port: int = GCS_LOCAL_PORT, api_local_port: int = API_LOCAL_PORT,
+                  gcs_signing: Signing | None = None) -> list[LinkConfig]:
+    """The two standard links of vehicle ``instance`` (PX4's port plan).
+
+    Parameters
+    ----------
+    instance : int
+        Adds ``instance`` to the API remote port and to both local ports (a local port of
+        0 stays 0: any free port).
+    host : str
+        Where the ground station and API clients run (and where the links bind).
+    gcs_port, api_port : int
+        Remote ports sent to first (QGroundControl 14550, MAVSDK 14540).
+    gcs_local_port, api_local_port : int
+        Local ports.
+    gcs_signing : Signing, optional
+        Signing of the GCS link (the API link never signs: MAVSDK cannot).
+    """
+    def offset(port: int) -> int:
+        return port + instance if port else 0
+
+    return [
+        LinkConfig("gcs", (host, offset(gcs_local_port)), (host, gcs_port), signing=gcs_signing),
+        LinkConfig("api", (host, offset(api_local_port)), (host, offset(api_port))),
+    ]
+
+
+class GcsService:
+    """MAVLink endpoint of one autopilot.
+
+    Parameters
+    ----------
+    autopilot : Autopilot
+        The flight software served (its ``commander``, ``params``, ``estimate``,
+        ``reference``, ``command``, ``airframe`` and ``home``).
+    links : sequence of LinkConfig, optional
+        Default: :func:`default_links` of ``instance``.
+    instance : int
+        Vehicle instance: system id ``1 + instance`` and the port offsets.
+    system_id : int, optional
+        Overrides ``1 + instance``.
+    unix_clock : callable
+        Unix time in seconds (signing timestamps, SYSTEM_TIME).
+    max_datagrams_per_poll : int
+        Read budget per link and poll.
+    allow_unsigned_remote : bool
+        Permit an unsigned link on a non-loopback address next to a signed one (refused by
+        default: it would bypass the signing).
+
+    Attributes
+    ----------
+    counters : dict
+        Messages ignored by the service, by reason (wrong target, unhandled, ...).
+    """
+
+    def __init__(self, autopilot, links: Sequence[LinkConfig] | None = None, *, instance: int = 0,
+                 system_id: int | None = None, unix_clock: Callable[[], float] = time.time,
+                 max_datagrams_per_poll: int = 64, allow_unsigned_remote: bool = False) -> None:
+        configs = list(links) if links is not None else default_links(instance)
+        if any(c.signing is not None for c in configs) and not allow_unsigned_remote:
+            for c in configs:
+                if c.signing is None and not c.loopback:
+                    raise ValueError(f"link {c.name} is unsigned and bound to {c.local[0]}: bind it to loopback "
+                                     "or pass allow_unsigned_remote=True")
+        self.autopilot = autopilot
+        self.system_id = int(system_id if system_id is not None else 1 + instance)
+        if not 1 <= self.system_id <= 254:
+            raise ValueError(f"system id {self.system_id} outside [1, 254]")
+        self.component_id = mavlink.MAV_COMP_ID_AUTOPILOT1
+        self.unix_clock = unix_clock
+        self.max_datagrams_per_poll = int(max_datagrams_per_poll)
+        self.links: list[UdpLink] = []
+        try:
+            for config in configs:
+                self.links.append(UdpLink(config, self.system_id, self.component_id))
+        except OSError:
+            self.close()
+            raise
+        af = autopilot.airframe
+        self.battery = SimulatedBattery(autopilot.params, af.drag_torque_coeff_n_m_s2 * af.rotor_efficiency)
+        self.telemetry = Telemetry(self)
+        for link in self.links:
+            self.telemetry.add_link(link)
+        self.params = ParamService(self, autopilot.params)
+        self.missions = MissionService(self)
+        self.commands = CommandService(self)
+        self.offboard = OffboardInput()
+        self.counters: dict[str, int] = {}
+        self.vehicle_time_us = 0
+        self.last_gps = None
+        self._last_pose_us: int | None = None
+        self._frames = 0
+        self._gcs_heard_s: float | None = None
+        self.link_lost = False
+        self._next_heartbeat_s = -math.inf
+        self._next_heartbeat_us = 0
+        self._heartbeat_key = None
+        self._next_battery_us = 0
+        self._next_report_us = 0
+        self._next_expiry_s = -math.inf
+        self._home = None
+        self._closed = False
+        self._dispatch = {
+            "HEARTBEAT": self._on_heartbeat,
+            "PING": self._on_ping,
+            "TIMESYNC": self._on_timesync,
+            "COMMAND_LONG": self._on_command,
+            "COMMAND_INT": self._on_command,
+            "PARAM_REQUEST_LIST": lambda l, a, m: self.params.handle_request_list(l, a, m),
+            "PARAM_REQUEST_READ": lambda l, a, m: self.params.handle_request_read(l, a, m),
+            "PARAM_SET": lambda l, a, m: self.params.handle_set(l, a, m),
+            "MISSION_COUNT": lambda l, a, m: self.missions.handle_count(l, a, m, self._now),
+            "MISSION_ITEM_INT": lambda l, a, m: self.missions.handle_item(l, a, m, self._now),
+            "MISSION_ITEM": lambda l, a, m: self.missions.handle_item(l, a, m, self._now),
+            "MISSION_REQUEST_LIST": lambda l, a, m: self.missions.handle_request_list(l, a, m),
+            "MISSION_REQUEST_INT": lambda l, a, m: self.missions.handle_request(l, a, m),
+            "MISSION_REQUEST": lambda l, a, m: self.missions.handle_request(l, a, m),
+            "MISSION_ACK": lambda l, a, m: self.missions.handle_ack(l, a, m),
+            "MISSION_CLEAR_ALL": lambda l, a, m: self.missions.handle_clear_all(l, a, m),
+            "MISSION_SET_CURRENT": lambda l, a, m: self.missions.handle_set_current(l, a, m),
+            "SET_POSITION_TARGET_LOCAL_NED": self._on_setpoint,
+            "SET_MODE": self._on_set_mode,
+            "SETUP_SIGNING": self._on_setup_signing,
+            "FILE_TRANSFER_PROTOCOL": self._on_ftp,
+        }
+        self._now = 0.0
+        self._text_id = 0
+
+    # ------------------------------------------------------------------ lifecycle
+    def close(self) -> None:
+        """Close every socket (idempotent)."""
+        self._closed = True
+        for link in self.links:
+            link.close()
+
+    def __enter__(self) -> "GcsService":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    @property
+    def on_reboot(self):
+        """Called with ``"reboot"`` or ``"shutdown"`` after a PREFLIGHT_REBOOT_SHUTDOWN is accepted
+        (None: the command is answered UNSUPPORTED)."""
+        return self.commands.on_reboot
+
+    @on_reboot.setter
+    def on_reboot(self, callback) -> None:
+        self.commands.on_reboot = callback
+
+    def link(self, name: str) -> UdpLink:
+        """The link called ``name``."""
+        for link in self.links:
+            if link.name == name:
+                return link
+        raise KeyError(name)
+
+    def _count(self, reason: str) -> None:
+        self.counters[reason] = self.counters.get(reason, 0) + 1
+
+    # ------------------------------------------------------------------ the poll
+    def poll(self, now_wall_s: float, frame=None) -> None:
+        """Serve the links once; call after every ``autopilot.step(frame)``.
+
+        Parameters
+        ----------
+        now_wall_s : float
+            A monotonic wall clock in seconds (``time.monotonic()``): link-loss and
+            protocol retries are timed by it.
+        frame : SensorFrame, optional
+            The frame just stepped: gives GPS_RAW_INT its fix and SYS_STATUS which
+            position sensors exist. Without frames, a converged estimate is reported as GPS.
+        """
+        if self._closed:
+            return
+        self._now = now_wall_s
+        ap = self.autopilot
+        if frame is not None:
+            self._frames += 1
+            if frame.gps is not None:
+                self.last_gps = frame.gps
+            if frame.pose is not None:
+                self._last_pose_us = frame.time_us
+        est = ap.estimate
+        if est is not None:
+            self.vehicle_time_us = est.time_us
+        elif frame is not None:
+            self.vehicle_time_us = frame.time_us
+        unix = self.unix_clock()
+        for link in self.links:
+            if link.signing is not None:
+                link.signing.tick(unix)
+            for msg, addr, _ in link.receive(now_wall_s, self.max_datagrams_per_poll):
+                self._handle(link, addr, msg)
+        self._vehicle_checks(now_wall_s)
+        self.params.poll()
+        self.missions.poll(now_wall_s)
+        self._heartbeat(now_wall_s)
+        self.telemetry.poll(self.vehicle_time_us if est is not None else None)
+        if now_wall_s >= self._next_expiry_s:
+            self._next_expiry_s = now_wall_s + 1.0
+            for link in self.links:
+                link.expire_peers(now_wall_s)
+
+    def __call__(self, software, frame, command) -> None:
+        """Link-service hook of :class:`firmware_py.hil_link.FlightSoftware`: poll now."""
+        self.poll(time.monotonic(), frame)
+
+    def _handle(self, link: UdpLink, addr, msg) -> None:
+        if msg.get_srcSystem() == self.system_id and msg.get_srcComponent() == self.component_id:
+            self._count("own system id")
+            link.counters.reject("own system id")
+            return
+        target = getattr(msg, "target_system", None)
+        if target is not None and target not in (0, self.system_id):
+            self._count("wrong target system")
+            link.counters.reject("wrong target")
+            return
+        comp = getattr(msg, "target_component", None)
+        if comp is not None and comp not in (0, self.component_id) and msg.get_type() != "PING":
+            self._count("wrong target component")
+            link.counters.reject("wrong target")
+            return
+        handler = self._dispatch.get(msg.get_type())
+        if handler is None:
+            self._count("unhandled")
+            return
+        try:
+            handler(link, addr, msg)
+        except Exception:  # one bad message must not stop the service
+            self._count("handler error")
+            log.exception("error handling %s from %s", msg.get_type(), addr)
+
+    # ------------------------------------------------------------------ sending
+    def broadcast(self, msg) -> None:
+        """Send ``msg`` on every link to every destination."""
+        for link in self.links:
+            link.send(msg)
+
+    def statustext(self, severity: int, text: str, link: UdpLink | None = None, addr=None) -> None:
+        """STATUSTEXT (chunked above 50 characters) to one peer, or to everyone."""
+        data = text.encode("ascii", errors="replace")
+        chunks = [data[i:i + _STATUSTEXT_LEN] for i in range(0, len(data), _STATUSTEXT_LEN)] or [b""]
+        if len(chunks) > 1 and len(chunks[-1]) == _STATUSTEXT_LEN:
+            chunks.append(b"")
+        self._text_id = self._text_id % 65535 + 1
+        text_id = self._text_id if len(chunks) > 1 else 0
+        for i, chunk in enumerate(chunks):
+            msg = mavlink.MAVLink_statustext_message(severity, chunk, text_id, i)
+            if link is None:
+                self.broadcast(msg)
+            else:
+                link.send(msg, addr)
+
+    def home_changed(self) -> None:
+        """Send HOME_POSITION now (home was set or moved)."""
+        self._home = self.autopilot.commander.home_ned_m
+        msg = self.telemetry.builders[mavlink.MAVLINK_MSG_ID_HOME_POSITION]()
+        if msg is not None:
+            self.broadcast(msg)
+
+    # ------------------------------------------------------------------ vehicle state
+    def active_failsafes(self) -> set:
+        """Names of the commander's active failsafes (it has no public accessor yet)."""
+        return set(getattr(self.autopilot.commander, "_failsafes", ()))
+
+    def prearm_ok(self) -> bool:
+        """The commander's pre-arm checks would pass (SYS_STATUS PREARM_CHECK health)."""
+        est = self.autopilot.estimate
+        c = self.autopilot.commander
+        if c.armed:
+            return True
+        return est is not None and est.healthy and est.converged and c.landed
+
+    def position_sources(self, healthy: bool = False) -> tuple[bool, bool]:
+        """(GNSS, external pose) present, or with ``healthy`` recently received."""
+        est = self.autopilot.estimate
+        if self._frames == 0:
+            ok = est is not None and (est.converged or not healthy)
+            return ok, False
+        now = self.vehicle_time_us
+        gps = self.last_gps is not None
+        pose = self._last_pose_us is not None
+        if healthy:
+            gps = gps and self.last_gps.fix_type >= 3 and now - self.last_gps.time_us < 2_000_000
+            pose = pose and now - self._last_pose_us < 1_000_000
+        return gps, pose
+
+    def system_status(self) -> int:
+        """HEARTBEAT.system_status."""
+        if self.commands.reboot_request == "shutdown":
+            return mavlink.MAV_STATE_POWEROFF
+        ap = self.autopilot
+        est = ap.estimate
+        if est is None:
+            return mavlink.MAV_STATE_BOOT
+        c = ap.commander
+        if not c.armed:
+            return mavlink.MAV_STATE_STANDBY
+        if not est.healthy:
+            return mavlink.MAV_STATE_EMERGENCY
+        if self.active_failsafes():
+            return mavlink.MAV_STATE_CRITICAL
+        return mavlink.MAV_STATE_ACTIVE
+
+    def outside_fence(self, target) -> str:
+        """Why ``target`` (NED) is outside the geofence, or ``""``."""
+        c = self.autopilot.commander
+        home = c.home_ned_m or c.point.position
+        p = self.autopilot.params
+        radius, ceiling = float(p["GF_MAX_HOR_DIST"]), float(p["GF_MAX_VER_DIST"])
+        if radius > 0.0 and math.hypot(target[0] - home[0], target[1] - home[1]) > radius:
+            return f"outside the geofence radius {radius:g} m"
+        if ceiling > 0.0 and home[2] - target[2] > ceiling:
+            return f"above the geofence ceiling {ceiling:g} m"
+        return ""
+
+    def _vehicle_checks(self, now_wall_s: float) -> None:
+        ap = self.autopilot
+        c = ap.commander
+        est = ap.estimate
+        t_us = self.vehicle_time_us
+        if est is not None and c.home_ned_m is None and est.converged and est.healthy and not c.armed:
+            c.set_home(est.position_ned_m)
+        if c.home_ned_m != self._home:
+            self.home_changed()
+        if est is not None and t_us >= self._next_battery_us:
+            self._next_battery_us = t_us + 20_000
+            self.battery.update(t_us * 1e-6, est.rotor_speed_rad_s, running=c.armed)
+            if t_us >= self._next_report_us:
+                self._next_report_us = t_us + 100_000
+                c.report_battery(self.battery.state.remaining)
+        if self._gcs_heard_s is not None:
+            silent = now_wall_s - self._gcs_heard_s
+            if not self.link_lost and silent > float(ap.params["COM_DL_LOSS_T"]):
+                self.link_lost = True
+                log.warning("no ground-station heartbeat for %.1f s (wall clock)", silent)
+                c.report_link_lost()
+        for event in c.pop_events():
+            if event.text == "mission complete":  # the commander's announcement: the last item is done
+                self.missions.completed()
+            self.statustext(_SEVERITY.get(event.severity, mavlink.MAV_SEVERITY_INFO), event.text)
+
+    def _heartbeat(self, now_wall_s: float) -> None:
+        c = self.autopilot.commander
+        est = self.autopilot.estimate
+        key = (c.mode, est is None or est.healthy, len(self.active_failsafes()), self.commands.reboot_request)
+        t_us = self.vehicle_time_us
+        if now_wall_s >= self._next_heartbeat_s or t_us >= self._next_heartbeat_us or key != self._heartbeat_key:
+            self._next_heartbeat_s = now_wall_s + 1.0
+            self._next_heartbeat_us = t_us + 1_000_000
+            self._heartbeat_key = key
+            self.broadcast(self.telemetry.heartbeat())
+
+    # ------------------------------------------------------------------ message handlers
+    def _on_heartbeat(self, link, addr, msg) -> None:
+        if msg.type != mavlink.MAV_TYPE_GCS:
+            return
+        self._gcs_heard_s = self._now
+        if self.link_lost:
+            self.link_lost = False
+            log.info("ground-station heartbeat back on link %s", link.name)
+            self.autopilot.commander.clear_failsafe("link")
+
+    def _on_ping(self, link, addr, msg) -> None:
+        if msg.target_system == 0 and msg.target_component == 0:
+            link.send(mavlink.MAVLink_ping_message(msg.time_usec, msg.seq, msg.get_srcSystem(),
+                                                   msg.get_srcComponent()), addr)
+
+    def _on_timesync(self, link, addr, msg) -> None:
+        if msg.tc1 == 0:
+            link.send(mavlink.MAVLink_timesync_message(int(self.vehicle_time_us * 1000), msg.ts1), addr)
+
+    def _on_command(self, link, addr, msg) -> None:
+        self.commands.handle(link, addr, msg, self._now)
+
+    def _on_set_mode(self, link, addr, msg) -> None:
+        if not msg.base_mode & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            self._count("SET_MODE without custom mode")
+            return
+        info = decode_custom_mode(float(msg.custom_mode))
+        if info is None:
+            self.statustext(mavlink.MAV_SEVERITY_WARNING, f"unknown mode 0x{msg.custom_mode:08x}", link=link,
+                            addr=addr)
+            return
+        outcome = self.commands.mode_request(info)
+        if not outcome:
+            self.statustext(mavlink.MAV_SEVERITY_WARNING, outcome.reason, link=link, addr=addr)
+
+    def _on_setpoint(self, link, addr, msg) -> None:
+        ap = self.autopilot
+        est = ap.estimate
+        if est is None:
+            self._count("set-point before the first estimate")
+            return
+        c = ap.commander
+        try:
+            point = self.offboard.convert(msg, self.vehicle_time_us * 1e-6, est, float(ap.params["COM_OF_LOSS_T"]))
+        except SetpointError as exc:
+            self._count("set-point refused")
+            log.debug("set-point refused: %s", exc)
+            return
+        if not c.set_offboard_point(point):
+            self._count("set-point refused")
+
+    def _on_setup_signing(self, link, addr, msg) -> None:
+        if link.signing is None:
+            self._count("SETUP_SIGNING on an unsigned link")
+            return
+        link.signing.set_key(bytes(msg.secret_key), msg.initial_timestamp)
+        state = "on" if link.signing.required else "off"
+        log.info("signing %s on link %s (SETUP_SIGNING from %d/%d)", state, link.name, msg.get_srcSystem(),
+                 msg.get_srcComponent())
+        self.statustext(mavlink.MAV_SEVERITY_NOTICE, f"signing {state} on link {link.name}")
+
+    def _on_ftp(self, link, addr, msg) -> None:
+        # No MAVLink FTP here: NAK every request with ErrUnknownCommand, so clients that try it
+        # anyway (MAVProxy's parameter download) fall back at once instead of timing out.
+        req = bytes(msg.payload[:12])
+        if len(req) < 12 or req[3] in (_FTP_ACK, _FTP_NAK):
+            return
+        seq = (req[0] | req[1] << 8) + 1
+        reply = bytearray(251)
+        reply[0:2] = (seq & 0xFFFF).to_bytes(2, "little")
+        reply[2] = req[2]  # session
+        reply[3] = _FTP_NAK
+        reply[4] = 1  # size
+        reply[5] = req[3]  # req_opcode
+        reply[12] = _FTP_ERR_UNKNOWN_COMMAND
+        link.send(mavlink.MAVLink_file_transfer_protocol_message(0, msg.get_srcSystem(), msg.get_srcComponent(),
+                                                                 list(reply)), addr)
+
+    # ------------------------------------------------------------------ diagnostics
+    def stats(self) -> dict:
+        """Counters of the service and of every link (for logs and tests)."""
+        out = {"service": dict(self.counters), "params_rejected": self.params.rejected,
+               "mission_results": dict(self.missions.results)}
+        for link in self.links:
+            c = link.counters
+            entry = {k: v for k, v in vars(c).items() if k != "by_reason"}
+            entry["by_reason"] = dict(c.by_reason)
+            if link.signing is not None:
+                entry["signing"] = dict(vars(link.signing.counters))
+            out[link.name] = entry
+        return out

@@ -1,0 +1,77 @@
+"""In-process lockstep: the vehicle and an autopilot exchange frames by function call.
+
+The same frame sequence as the two-process SITL (one sensor frame, one actuator answer,
+then the physics advances one IMU period), with no sockets: for batch work and tests.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable, Protocol
+
+from .messages import ActuatorCommand, SensorFrame, TruthState
+from .plant import Plant
+from .sensors import SensorSuite
+
+__all__ = ["AutopilotLike", "InProcessSim", "Sample"]
+
+
+class AutopilotLike(Protocol):
+    """Anything that answers a sensor frame with an actuator command."""
+
+    def step(self, frame: SensorFrame) -> ActuatorCommand: ...
+
+
+@dataclass(frozen=True, slots=True)
+class Sample:
+    """One lockstep exchange: the truth the frame was made from, the frame and the answer."""
+
+    truth: TruthState
+    frame: SensorFrame
+    command: ActuatorCommand
+
+
+class InProcessSim:
+    """Plant + sensors + autopilot in one process.
+
+    Parameters
+    ----------
+    plant : Plant
+    sensors : SensorSuite
+    autopilot : AutopilotLike
+    imu_rate_hz : float
+        Frame rate of the lockstep (the physics runs ``physics_rate / imu_rate`` RK4 steps
+        per frame).
+    """
+
+    def __init__(self, plant: Plant, sensors: SensorSuite, autopilot: AutopilotLike, imu_rate_hz: float = 250.0):
+        self.plant = plant
+        self.sensors = sensors
+        self.autopilot = autopilot
+        self.frame_s = 1.0 / imu_rate_hz
+        steps = self.frame_s / plant.dt_s
+        if abs(steps - round(steps)) > 1e-9 or round(steps) < 1:
+            raise ValueError(f"IMU rate {imu_rate_hz} Hz must divide the physics rate {1 / plant.dt_s:g} Hz")
+
+    def step(self) -> Sample:
+        """One frame: sample the sensors, ask the autopilot, advance the plant."""
+        truth = self.plant.truth
+        frame = self.sensors.sample(truth)
+        command = self.autopilot.step(frame)
+        self.plant.step(command, self.frame_s)
+        return Sample(truth, frame, command)
+
+    def run(self, duration_s: float, on_sample: Callable[[Sample], bool | None] | None = None) -> float:
+        """Run for ``duration_s`` of vehicle time, or until ``on_sample`` returns True.
+
+        Returns
+        -------
+        float
+            The vehicle time at the end.
+        """
+        end = self.plant.time_s + duration_s - 1e-9
+        while self.plant.time_s < end:
+            sample = self.step()
+            if on_sample is not None and on_sample(sample):
+                break
+        return self.plant.time_s

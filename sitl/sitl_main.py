@@ -1,0 +1,218 @@
+"""``mmc-sitl``: start the simulated vehicle and the autopilot, side by side, and stop both.
+
+Starts ``mmc-vehicle`` and ``mmc-autopilot`` as child processes in one process group of
+their own (so the terminal's Ctrl-C reaches only this launcher, which stops them in order),
+prints where to connect QGroundControl and MAVSDK, and on Ctrl-C, SIGTERM or SIGHUP
+stops both: SIGTERM to each child, SIGKILL after a grace period. The children
+also get SIGTERM if the launcher itself dies (``PR_SET_PDEATHSIG``), so none is orphaned.
+When one child ends (end of the run, or an error), the other is given the time to
+notice and end too, then stopped.
+
+``--inprocess`` runs the same vehicle and flight software in this one process instead,
+with no sockets (batch work; same trajectory for the same seed).
+"""
+
+from __future__ import annotations
+
+import argparse
+import ctypes
+import logging
+import signal
+import subprocess
+import sys
+import time
+
+from .link import (
+    EXIT_ERROR, EXIT_OK, EXIT_PEER_ABORTED, EXIT_USAGE, PeerAborted, nonnegative_float, parse_home, positive_float,
+    sim_port, system_id,
+)
+from .vehicle_main import add_vehicle_options
+
+__all__ = ["autopilot_argv", "build_parser", "main", "vehicle_argv"]
+
+log = logging.getLogger("mmc-sitl")
+
+_GRACE_S = 3.0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Command line of ``mmc-sitl``."""
+    from firmware_py.autopilot_main import add_software_options
+
+    parser = argparse.ArgumentParser(prog="mmc-sitl", description=__doc__.split("\n\n")[0].replace("``", ""))
+    add_vehicle_options(parser)
+    add_software_options(parser)
+    parser.add_argument("-i", "--instance", type=int, default=0,
+                        help="instance N: sim port 4560+N, system id 1+N, MAVSDK port 14540+N")
+    parser.add_argument("--speedup", type=nonnegative_float, default=1.0,
+                        help="1: real time (default), N: N times faster, 0: as fast as possible")
+    parser.add_argument("--duration", type=positive_float, help="stop after this many seconds of vehicle time")
+    parser.add_argument("--peer-timeout", type=positive_float, default=1.5,
+                        help="wall-clock seconds without the peer before either program gives up")
+    parser.add_argument("--start-timeout", type=positive_float, default=30.0,
+                        help="wall-clock seconds the programs wait for each other at start")
+    parser.add_argument("--spin", type=nonnegative_float, default=0.0,
+                        help="seconds each program busy-polls its socket before blocking")
+    parser.add_argument("--log", help="trajectory log file of the vehicle")
+    parser.add_argument("--inprocess", action="store_true", help="run vehicle and autopilot in this process")
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging in both programs")
+    return parser
+
+
+def _common(args: argparse.Namespace) -> list[str]:
+    out = ["-i", str(args.instance), "--peer-timeout", repr(args.peer_timeout),
+           "--start-timeout", repr(args.start_timeout), "--spin", repr(args.spin)]
+    return out + (["-v"] if args.verbose else [])
+
+
+def vehicle_argv(args: argparse.Namespace) -> list[str]:
+    """Command line of the vehicle child for the launcher's options."""
+    argv = [sys.executable, "-m", "sitl.vehicle_main", "--condition", args.condition, "--wind", args.wind,
+            "--seed", str(args.seed), "--sensors", args.sensors, "--home", args.home, "--imu-rate", repr(args.imu_rate),
+            "--physics-rate", repr(args.physics_rate), "--truth-rate", repr(args.truth_rate),
+            "--speedup", repr(args.speedup)]
+    if args.airframe:
+        argv += ["--airframe", args.airframe]
+    if args.duration is not None:
+        argv += ["--duration", repr(args.duration)]
+    if args.log:
+        argv += ["--log", args.log]
+    return argv + _common(args)
+
+
+def autopilot_argv(args: argparse.Namespace) -> list[str]:
+    """Command line of the autopilot child for the launcher's options."""
+    argv = [sys.executable, "-m", "firmware_py.autopilot_main", "--home", args.home, "--autopilot", args.autopilot,
+            "--gcs-port", str(args.gcs_port), "--api-port", str(args.api_port)]
+    if args.airframe:
+        argv += ["--airframe", args.airframe]
+    if args.controller:
+        argv += ["--controller", args.controller]
+    if args.script:
+        argv += ["--script", args.script, "--script-alt", repr(args.script_alt),
+                 "--script-hover", repr(args.script_hover), "--script-give-up", repr(args.script_give_up)]
+    return argv + _common(args)
+
+
+def _die_with_parent() -> None:
+    """In the child before exec: get SIGTERM when the launcher dies (Linux)."""
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
+def _run_inprocess(args: argparse.Namespace) -> int:
+    from firmware_py.autopilot_main import build_software
+
+    from .airframe import load_airframe, reference_airframe
+    from .vehicle_main import InProcessPeer, TrajectoryLog, build_vehicle
+
+    try:
+        sim, scale = build_vehicle(args)
+        airframe = load_airframe(args.airframe) if args.airframe else reference_airframe()
+        software = build_software(args, airframe, sim.home)
+    except Exception as exc:  # report any build failure of either side readably
+        log.error("cannot build the simulation (%s: %s)", type(exc).__name__, exc)
+        return EXIT_USAGE
+    trajectory = TrajectoryLog(args.log) if args.log else None
+    try:
+        result = sim.run(InProcessPeer(software, scale, sim.home), args.duration, args.speedup, trajectory)
+    except PeerAborted as exc:
+        log.error("%s", exc)
+        return EXIT_PEER_ABORTED
+    except KeyboardInterrupt:
+        log.info("stopped at t = %.3f s", sim.plant.time_s)
+        return EXIT_OK
+    finally:
+        if trajectory is not None:
+            trajectory.close()
+    log.info("in-process run ended (%s%s): %d frames, %.3f s vehicle time, %.2f s wall, %.1fx real time",
+             result.ended_by, f": {result.reason}" if result.reason else "", result.frames, result.sim_time_s,
+             result.wall_s, result.real_time_factor)
+    return EXIT_OK
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run ``mmc-sitl``; returns the exit status (the first failing child's, else 0)."""
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
+                        format="%(asctime)s mmc-sitl %(levelname)s: %(message)s", stream=sys.stderr)
+    try:
+        sysid = system_id(args.instance)
+        parse_home(args.home)
+    except ValueError as exc:
+        log.error("%s", exc)
+        return EXIT_USAGE
+    from firmware_py.autopilot_main import API_PORT, GCS_PORT
+
+    if args.gcs_port is None:
+        args.gcs_port = GCS_PORT
+    if args.api_port is None:
+        args.api_port = API_PORT + args.instance
+    if args.inprocess:
+        return _run_inprocess(args)
+
+    stop = {"signal": None}
+
+    def on_signal(signum, _frame):
+        stop["signal"] = signum
+
+    for signum in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+        signal.signal(signum, on_signal)
+    children: dict[str, subprocess.Popen] = {}
+    try:
+        children["vehicle"] = subprocess.Popen(vehicle_argv(args), process_group=0, preexec_fn=_die_with_parent)
+        group = children["vehicle"].pid
+        children["autopilot"] = subprocess.Popen(autopilot_argv(args), process_group=group,
+                                                 preexec_fn=_die_with_parent)
+    except OSError as exc:
+        log.error("cannot start the simulation: %s", exc)
+        _stop(children, 0.0)
+        return EXIT_ERROR
+    print(f"mmc-sitl: instance {args.instance}, system id {sysid}; vehicle pid {children['vehicle'].pid}, "
+          f"autopilot pid {children['autopilot'].pid}, process group {group}\n"
+          f"  sim link:       udp 127.0.0.1:{sim_port(args.instance)} (vehicle) <-> autopilot\n"
+          f"  QGroundControl: UDP {args.gcs_port} (QGroundControl's default; it connects by itself)\n"
+          f"  MAVSDK:         udpin://0.0.0.0:{args.api_port}\n"
+          f"  speedup {args.speedup:g}; Ctrl-C stops both", flush=True)
+    while stop["signal"] is None:
+        done = [name for name, p in children.items() if p.poll() is not None]
+        if done:
+            log.info("%s exited with status %d", done[0], children[done[0]].returncode)
+            _stop(children, args.peer_timeout + 1.0)
+            break
+        time.sleep(0.05)
+    if stop["signal"] is not None:
+        log.info("stopping (%s)", signal.Signals(stop["signal"]).name)
+        _stop(children, 0.0)
+        return EXIT_OK
+    for name in ("vehicle", "autopilot"):
+        code = children[name].returncode
+        if code:
+            log.error("%s exited with status %d", name, code)
+            return code if code > 0 else EXIT_ERROR
+    return EXIT_OK
+
+
+def _stop(children: dict[str, subprocess.Popen], patience_s: float) -> None:
+    """Wait ``patience_s`` for the children to end, then SIGTERM them, then SIGKILL them."""
+    deadline = time.monotonic() + patience_s
+    while time.monotonic() < deadline and any(p.poll() is None for p in children.values()):
+        time.sleep(0.05)
+    for sig in (signal.SIGTERM, signal.SIGKILL):
+        alive = [p for p in children.values() if p.poll() is None]
+        if not alive:
+            return
+        for p in alive:
+            p.send_signal(sig)
+        deadline = time.monotonic() + _GRACE_S
+        while time.monotonic() < deadline and any(p.poll() is None for p in alive):
+            time.sleep(0.05)
+    for p in children.values():
+        if p.poll() is None:
+            log.error("child %d did not stop", p.pid)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,761 @@
+"""Ground-station protocol tests with a raw pymavlink client against the in-process vehicle.
+
+The vehicle is stepped by the test (vehicle time), the client talks real UDP on loopback.
+Covers identity, telemetry, commands, parameters, missions (every NACK path) and offboard.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import struct
+
+import pytest
+
+from firmware_py.commander import Mode
+from firmware_py.mavlink.dialect import mavlink as M
+from firmware_py.mavlink.mission_items import MAV_CMD_MMC_FIGURE8, MissionItem
+from firmware_py.mavlink.modes import MODES
+from firmware_py.mavlink.telemetry import CAPABILITIES
+from sitl.geodesy import ned_to_geodetic
+
+from test_gcs_support import Client, make_vehicle, param_store
+
+NAN = float("nan")
+
+
+@pytest.fixture
+def vehicle():
+    v = make_vehicle()
+    try:
+        yield v
+    finally:
+        v.close()
+
+
+@pytest.fixture
+def flying(vehicle):
+    vehicle.arm_and_take_off(1.5)
+    return vehicle
+
+
+def ack_of(vehicle, client, command, since=None, timeout_s=1.0):
+    return vehicle.wait_message(client, "COMMAND_ACK", lambda m: m.command == command, timeout_s, since)
+
+
+def send_command(vehicle, client, command, *params, **kw):
+    since = len(client.received)
+    client.command_long(command, *params, **kw)
+    return ack_of(vehicle, client, command, since)
+
+
+# ---------------------------------------------------------------------------------- identity
+def test_heartbeat_identity_and_first_contact(vehicle):
+    g, a = vehicle.clients["gcs"], vehicle.clients["api"]
+    vehicle.run(1.2)
+    for client in (g, a):  # both links sent first, before hearing anything
+        hb = client.of_type("HEARTBEAT")[-1]
+        assert (hb.get_srcSystem(), hb.get_srcComponent()) == (1, 1)
+        assert hb.type == M.MAV_TYPE_COAXIAL and hb.autopilot == M.MAV_AUTOPILOT_GENERIC
+        assert hb.base_mode & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+        assert not hb.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED
+        assert hb.custom_mode == (4 << 16) | (1 << 24)  # AUTO.READY
+        assert hb.get_msgbuf()[0] == 0xFD  # MAVLink 2
+    assert vehicle.clients["gcs"].of_type("HEARTBEAT")[-1].system_status == M.MAV_STATE_STANDBY
+
+
+def test_instance_offsets_system_id_and_ports():
+    from firmware_py.mavlink import default_links
+
+    links = default_links(instance=3)
+    assert links[0].local[1] == 18573 and links[0].remote[1] == 14550
+    assert links[1].local[1] == 14583 and links[1].remote[1] == 14543
+    v = make_vehicle(instance=2)
+    try:
+        v.run(0.3)
+        assert v.clients["gcs"].of_type("HEARTBEAT")[-1].get_srcSystem() == 3
+    finally:
+        v.close()
+
+
+def test_autopilot_version_capabilities_and_answers_whoever_talks(vehicle):
+    stranger = Client(sysid=250, compid=191)
+    try:
+        stranger.target = vehicle.service.link("gcs").local_address
+        vehicle.clients["stranger"] = stranger
+        since = len(stranger.received)
+        stranger.command_long(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
+        ack = ack_of(vehicle, stranger, M.MAV_CMD_REQUEST_MESSAGE, since)
+        assert ack.result == M.MAV_RESULT_ACCEPTED and (ack.target_system, ack.target_component) == (250, 191)
+        version = vehicle.wait_message(stranger, "AUTOPILOT_VERSION", since=since)
+        for cap in ("MAVLINK2", "MISSION_INT", "COMMAND_INT", "PARAM_ENCODE_BYTEWISE", "SET_POSITION_TARGET_LOCAL_NED"):
+            assert version.capabilities & getattr(M, "MAV_PROTOCOL_CAPABILITY_" + cap)
+        assert version.capabilities == CAPABILITIES
+        vehicle.run(1.1)  # the stranger now gets the telemetry too
+        assert stranger.of_type("HEARTBEAT", since) and stranger.of_type("ATTITUDE", since)
+    finally:
+        del vehicle.clients["stranger"]
+        stranger.close()
+
+
+def test_available_modes_match_heartbeat_encoding(vehicle):
+    g = vehicle.clients["gcs"]
+    since = len(g.received)
+    g.command_long(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_AVAILABLE_MODES, 0)
+    vehicle.run(0.1)
+    modes = g.of_type("AVAILABLE_MODES", since)
+    assert [m.mode_index for m in modes] == list(range(1, len(MODES) + 1))
+    names = {m.mode_name: m.custom_mode for m in modes}
+    assert names["Hold"] == (4 << 16) | (3 << 24) and names["Offboard"] == 6 << 16
+    assert names["Mission"] == (4 << 16) | (4 << 24)
+
+
+# ---------------------------------------------------------------------------------- telemetry
+def test_streams_rates_interval_and_request_message(vehicle):
+    g, a = vehicle.clients["gcs"], vehicle.clients["api"]
+    vehicle.run(3.0)
+    since = len(g.received)
+    vehicle.run(2.0)
+    counts = {name: len(g.of_type(name, since)) for name in
+              ("ATTITUDE", "ATTITUDE_QUATERNION", "GLOBAL_POSITION_INT", "LOCAL_POSITION_NED", "SYS_STATUS",
+               "EXTENDED_SYS_STATE", "BATTERY_STATUS", "VFR_HUD", "GPS_RAW_INT", "POSITION_TARGET_LOCAL_NED",
+               "ACTUATOR_OUTPUT_STATUS", "SERVO_OUTPUT_RAW", "MISSION_CURRENT", "HEARTBEAT")}
+    assert 39 <= counts["ATTITUDE"] <= 41 and 39 <= counts["ATTITUDE_QUATERNION"] <= 41
+    assert 19 <= counts["GLOBAL_POSITION_INT"] <= 21 and 19 <= counts["LOCAL_POSITION_NED"] <= 21
+    assert 2 <= counts["SYS_STATUS"] <= 3 and 2 <= counts["EXTENDED_SYS_STATE"] <= 3
+    assert 2 <= counts["BATTERY_STATUS"] <= 3 and 7 <= counts["VFR_HUD"] <= 9 and counts["GPS_RAW_INT"] >= 8
+    assert counts["POSITION_TARGET_LOCAL_NED"] >= 19 and counts["ACTUATOR_OUTPUT_STATUS"] >= 39
+    assert counts["MISSION_CURRENT"] >= 2 and counts["HEARTBEAT"] >= 2
+    # 50 Hz of ATTITUDE on the GCS link only; LOCAL_POSITION_NED off.
+    assert send_command(vehicle, g, M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_ATTITUDE, 20000).result == 0
+    assert send_command(vehicle, g, M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_LOCAL_POSITION_NED, -1).result == 0
+    since_g, since_a = len(g.received), len(a.received)
+    vehicle.run(1.0)
+    assert 49 <= len(g.of_type("ATTITUDE", since_g)) <= 51
+    assert 19 <= len(a.of_type("ATTITUDE", since_a)) <= 21
+    assert not g.of_type("LOCAL_POSITION_NED", since_g)
+    since = len(g.received)
+    g.command_long(M.MAV_CMD_GET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_ATTITUDE)
+    assert vehicle.wait_message(g, "MESSAGE_INTERVAL", since=since).interval_us == 20000
+    # Back to the default rate, a one-shot request, and unknowns.
+    assert send_command(vehicle, g, M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_ATTITUDE, 0).result == 0
+    since = len(g.received)
+    g.command_long(M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_SYSTEM_TIME, 1e6)
+    vehicle.run(1.5)
+    assert g.of_type("SYSTEM_TIME", since)
+    assert send_command(vehicle, g, M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE).result == 0
+    assert send_command(vehicle, g, M.MAV_CMD_SET_MESSAGE_INTERVAL, 9999, 1000).result == M.MAV_RESULT_UNSUPPORTED
+    for msg_id in (397, 395, 12345):  # COMPONENT_METADATA, COMPONENT_INFORMATION (QGC asks), unknown
+        assert send_command(vehicle, g, M.MAV_CMD_REQUEST_MESSAGE, msg_id).result == M.MAV_RESULT_UNSUPPORTED
+
+
+def test_telemetry_content_in_flight(flying):
+    v = flying
+    g = v.clients["gcs"]
+    since = len(g.received)
+    v.run(1.0)
+    est = v.autopilot.estimate
+    truth = v.sim.plant.truth
+    home = v.autopilot.commander.home_ned_m
+    pos = g.of_type("GLOBAL_POSITION_INT", since)[-1]
+    lat, lon, alt = ned_to_geodetic(v.autopilot.home, *est.position_ned_m)
+    assert pos.lat == pytest.approx(lat * 1e7, abs=20) and pos.lon == pytest.approx(lon * 1e7, abs=20)
+    assert pos.relative_alt / 1000.0 == pytest.approx(home[2] - truth.position_ned_m[2], abs=0.1)
+    assert pos.relative_alt / 1000.0 == pytest.approx(1.5, abs=0.15)
+    local = g.of_type("LOCAL_POSITION_NED", since)[-1]
+    assert local.z == pytest.approx(truth.position_ned_m[2], abs=0.1)
+    att = g.of_type("ATTITUDE", since)[-1]
+    q = g.of_type("ATTITUDE_QUATERNION", since)[-1]
+    assert abs(att.roll) < 0.1 and abs(att.pitch) < 0.1
+    assert math.hypot(q.q1, q.q2, q.q3, q.q4) == pytest.approx(1.0, abs=1e-5)
+    assert g.of_type("EXTENDED_SYS_STATE", since)[-1].landed_state == M.MAV_LANDED_STATE_IN_AIR
+    hb = g.of_type("HEARTBEAT", since)[-1]
+    assert hb.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED and hb.system_status == M.MAV_STATE_ACTIVE
+    assert hb.custom_mode == (4 << 16) | (3 << 24)  # AUTO.LOITER = hold
+    sys = g.of_type("SYS_STATUS", since)[-1]
+    for bit in ("SENSOR_3D_GYRO", "SENSOR_3D_ACCEL", "SENSOR_3D_MAG", "SENSOR_GPS", "AHRS", "PREARM_CHECK",
+                "SENSOR_VISION_POSITION"):
+        flag = getattr(M, "MAV_SYS_STATUS_" + bit)
+        assert sys.onboard_control_sensors_present & flag and sys.onboard_control_sensors_health & flag, bit
+    target = g.of_type("POSITION_TARGET_LOCAL_NED", since)[-1]
+    assert target.z == pytest.approx(home[2] - 1.5, abs=1e-3)
+    act = g.of_type("ACTUATOR_OUTPUT_STATUS", since)[-1]
+    hover = v.autopilot.airframe.hover_rotor_speed_rad_s
+    assert act.actuator[0] == pytest.approx(hover, rel=0.1) and act.actuator[4] == pytest.approx(hover, rel=0.1)
+    assert abs(act.actuator[2]) < 0.05 and abs(act.actuator[6]) < 0.05
+    servo = g.of_type("SERVO_OUTPUT_RAW", since)[-1]
+    assert 1500 < servo.servo1_raw < 2000 and 1400 < servo.servo3_raw < 1600
+    gps = g.of_type("GPS_RAW_INT", since)[-1]
+    assert gps.fix_type >= 3 and gps.satellites_visible > 0
+    home_msg = g.of_type("HOME_POSITION")[-1]
+    assert home_msg.z == pytest.approx(home[2], abs=1e-4)
+    vfr = g.of_type("VFR_HUD", since)[-1]
+    assert 20 < vfr.throttle < 80 and vfr.alt == pytest.approx(alt, abs=0.2)
+
+
+def test_battery_drains_with_rotor_power(vehicle):
+    g = vehicle.clients["gcs"]
+    vehicle.run(2.0)
+    idle = g.of_type("BATTERY_STATUS")[-1]
+    assert idle.voltages[0] == pytest.approx(16800, abs=50) and idle.voltages[1] == 65535
+    assert idle.battery_remaining == 100
+    vehicle.arm_and_take_off(1.5)
+    state = vehicle.service.battery.state
+    d = vehicle.autopilot.airframe.drag_torque_coeff_n_m_s2
+    expect = 2 * d * vehicle.autopilot.airframe.hover_rotor_speed_rad_s ** 3 / 0.7 + 5.0
+    assert state.power_w == pytest.approx(expect, rel=0.15)
+    used = state.consumed_mah
+    vehicle.run(5.0)
+    drawn = vehicle.service.battery.state.consumed_mah - used
+    assert drawn == pytest.approx(state.current_a * 5.0 / 3.6, rel=0.1)
+    flying = g.of_type("BATTERY_STATUS")[-1]
+    assert flying.current_battery > 3000 and flying.current_consumed > 0 and flying.voltages[0] < idle.voltages[0]
+
+
+# ---------------------------------------------------------------------------------- commands
+def test_unknown_and_misdirected_commands(vehicle):
+    g = vehicle.clients["gcs"]
+    vehicle.step()
+    result = send_command(vehicle, g, M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_HOME_POSITION).result
+    assert result == M.MAV_RESULT_TEMPORARILY_REJECTED  # no home before the estimate converges
+    assert send_command(vehicle, g, 31999).result == M.MAV_RESULT_UNSUPPORTED
+    since = len(g.received)
+    g.command_int(31999)
+    assert ack_of(vehicle, g, 31999, since).result == M.MAV_RESULT_UNSUPPORTED
+    since = len(g.received)
+    g.command_long(M.MAV_CMD_COMPONENT_ARM_DISARM, 1, target=(7, 1))
+    g.command_long(M.MAV_CMD_COMPONENT_ARM_DISARM, 1, target=(1, 50))
+    vehicle.run(0.3)
+    assert not g.of_type("COMMAND_ACK", since) and not vehicle.autopilot.commander.armed
+    assert vehicle.service.counters["wrong target system"] == 1
+    assert vehicle.service.counters["wrong target component"] == 1
+
+
+def test_arm_prearm_force_disarm_and_idempotence(vehicle):
+    g = vehicle.clients["gcs"]
+    vehicle.run(0.1)
+    since = len(g.received)
+    ack = send_command(vehicle, g, M.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    assert ack.result == M.MAV_RESULT_DENIED  # estimator not converged yet
+    assert any("arming denied" in t.text for t in g.of_type("STATUSTEXT", since))
+    c = vehicle.autopilot.commander
+    vehicle.run_until(lambda: vehicle.autopilot.estimate.converged, 20.0)
+    assert send_command(vehicle, g, M.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == 0 and c.armed
+    # A retry (confirmation 1) and a repeat are both ACCEPTED without side effects.
+    assert send_command(vehicle, g, M.MAV_CMD_COMPONENT_ARM_DISARM, 1, confirmation=1).result == 0
+    assert send_command(vehicle, g, M.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == 0 and c.mode is Mode.IDLE
+    assert send_command(vehicle, g, M.MAV_CMD_COMPONENT_ARM_DISARM, 0).result == 0 and not c.armed
+    assert send_command(vehicle, g, M.MAV_CMD_COMPONENT_ARM_DISARM, 7).result == M.MAV_RESULT_DENIED
+
+
+def test_takeoff_modes_land_and_retries(vehicle):
+    g = vehicle.clients["gcs"]
+    c = vehicle.autopilot.commander
+    vehicle.run_until(lambda: vehicle.autopilot.estimate.converged, 20.0)
+    assert send_command(vehicle, g, M.MAV_CMD_NAV_TAKEOFF, *[NAN] * 7).result == M.MAV_RESULT_DENIED  # disarmed
+    send_command(vehicle, g, M.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    home_d = c.home_ned_m[2]
+    assert send_command(vehicle, g, M.MAV_CMD_NAV_TAKEOFF, *[NAN] * 6, 2.0).result == 0
+    assert send_command(vehicle, g, M.MAV_CMD_NAV_TAKEOFF, *[NAN] * 6, 2.0, confirmation=1).result == 0
+    vehicle.run_until(lambda: c.mode is Mode.HOLD, 20.0, "take-off to 2 m")
+    assert vehicle.sim.plant.truth.position_ned_m[2] == pytest.approx(home_d - 2.0, abs=0.15)
+    # PX4-style DO_SET_MODE: unknown main mode, POSCTL (not here), hold again, land.
+    assert send_command(vehicle, g, M.MAV_CMD_DO_SET_MODE, 129, 3, 0).result == M.MAV_RESULT_DENIED
+    assert send_command(vehicle, g, M.MAV_CMD_DO_SET_MODE, 129, 4, 3).result == 0 and c.mode is Mode.HOLD
+    assert send_command(vehicle, g, M.MAV_CMD_DO_SET_MODE, 0, 4, 3).result == M.MAV_RESULT_DENIED  # not custom
+    # A whole custom_mode in param2 (QGC with AVAILABLE_MODES, MAVProxy "mode <n>") selects land.
+    assert send_command(vehicle, g, M.MAV_CMD_DO_SET_MODE, 1, (4 << 16) | (6 << 24)).result == 0
+    assert c.mode is Mode.LAND
+    assert send_command(vehicle, g, M.MAV_CMD_NAV_LAND, *[NAN] * 7).result == 0  # already landing: accepted
+    vehicle.run_until(lambda: not c.armed, 30.0, "landed and disarmed")
+    assert send_command(vehicle, g, M.MAV_CMD_NAV_LAND, *[NAN] * 7).result == M.MAV_RESULT_DENIED
+
+
+def test_takeoff_default_altitude_and_geofence_ceiling(vehicle):
+    g = vehicle.clients["gcs"]
+    c = vehicle.autopilot.commander
+    vehicle.autopilot.params.set("MIS_TAKEOFF_ALT", 1.2)
+    vehicle.run_until(lambda: vehicle.autopilot.estimate.converged, 20.0)
+    send_command(vehicle, g, M.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    assert send_command(vehicle, g, M.MAV_CMD_NAV_TAKEOFF, *[NAN] * 6, 45.0).result == M.MAV_RESULT_DENIED
+    assert send_command(vehicle, g, M.MAV_CMD_NAV_TAKEOFF, *[NAN] * 7).result == 0
+    vehicle.run_until(lambda: c.mode is Mode.HOLD, 20.0)
+    assert c.point.position[2] == pytest.approx(c.home_ned_m[2] - 1.2, abs=1e-6)
+
+
+def test_rtl_reposition_speed_home_and_command_int(flying):
+    v = flying
+    g = v.clients["gcs"]
+    c = v.autopilot.commander
+    origin = v.autopilot.home
+    lat, lon, _ = ned_to_geodetic(origin, 3.0, 1.0, 0.0)
+    # DO_CHANGE_SPEED then DO_REPOSITION as COMMAND_INT (relative altitude 2 m).
+    assert send_command(v, g, M.MAV_CMD_DO_CHANGE_SPEED, 1, 0.8, -1).result == 0
+    assert send_command(v, g, M.MAV_CMD_DO_CHANGE_SPEED, 1, 50.0, -1).result == M.MAV_RESULT_DENIED
+    since = len(g.received)
+    g.command_int(M.MAV_CMD_DO_REPOSITION, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, (-1, 1, 0, NAN),
+                  int(round(lat * 1e7)), int(round(lon * 1e7)), 2.0)
+    assert ack_of(v, g, M.MAV_CMD_DO_REPOSITION, since).result == 0
+    assert c.mode is Mode.HOLD and c.reference.end.position == pytest.approx((3.0, 1.0, c.home_ned_m[2] - 2.0),
+                                                                            abs=0.01)
+    v.run(8.0)
+    assert v.sim.plant.truth.position_ned_m[0] == pytest.approx(3.0, abs=0.3)
+    far_lat, far_lon, _ = ned_to_geodetic(origin, 500.0, 0.0, 0.0)
+    since = len(g.received)
+    g.command_int(M.MAV_CMD_DO_REPOSITION, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, (-1, 1, 0, NAN),
+                  int(round(far_lat * 1e7)), int(round(far_lon * 1e7)), 2.0)
+    assert ack_of(v, g, M.MAV_CMD_DO_REPOSITION, since).result == M.MAV_RESULT_DENIED  # outside the fence
+    # DO_SET_HOME: a position, then "current position".
+    hl, hn, ha = ned_to_geodetic(origin, 1.0, 0.0, c.home_ned_m[2])
+    since = len(g.received)
+    assert send_command(v, g, M.MAV_CMD_DO_SET_HOME, 0, 0, 0, 0, hl, hn, ha).result == 0
+    # COMMAND_LONG carries degrees as float32 (~0.5 m here): COMMAND_INT is the precise form.
+    assert c.home_ned_m == pytest.approx((1.0, 0.0, c.home_ned_m[2]), abs=0.6)
+    since = len(g.received)
+    g.command_int(M.MAV_CMD_DO_SET_HOME, M.MAV_FRAME_GLOBAL_INT, (0, 0, 0, 0), int(round(hl * 1e7)),
+                  int(round(hn * 1e7)), ha)
+    assert ack_of(v, g, M.MAV_CMD_DO_SET_HOME, since).result == 0
+    assert c.home_ned_m == pytest.approx((1.0, 0.0, c.home_ned_m[2]), abs=0.02)
+    assert v.wait_message(g, "HOME_POSITION", since=since).x == pytest.approx(1.0, abs=0.02)
+    assert send_command(v, g, M.MAV_CMD_NAV_RETURN_TO_LAUNCH).result == 0 and c.mode is Mode.RETURN
+    assert send_command(v, g, M.MAV_CMD_NAV_RETURN_TO_LAUNCH).result == 0 and c.mode is Mode.RETURN
+    v.run_until(lambda: c.mode is Mode.LAND, 30.0, "return leg done")
+    assert c.point.position[0] == pytest.approx(1.0, abs=0.05)
+    assert c.point.position[1] == pytest.approx(0.0, abs=0.05)
+
+
+def test_reboot_needs_a_handler_and_disarmed(vehicle):
+    g = vehicle.clients["gcs"]
+    assert send_command(vehicle, g, M.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN, 1).result == M.MAV_RESULT_UNSUPPORTED
+    calls = []
+    vehicle.service.on_reboot = calls.append
+    assert send_command(vehicle, g, M.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN, 3).result == M.MAV_RESULT_UNSUPPORTED
+    assert send_command(vehicle, g, M.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN, 1).result == 0
+    assert calls == ["reboot"]
+
+
+# ---------------------------------------------------------------------------------- parameters
+def param_set(vehicle, client, name, value, ptype):
+    since = len(client.received)
+    client.send(M.MAVLink_param_set_message(1, 1, name.encode(), value, ptype))
+    return vehicle.wait_message(client, "PARAM_VALUE", lambda m: m.param_id == name, 1.0, since), since
+
+
+def as_int_bytes(value: int) -> float:
+    return struct.unpack("<f", struct.pack("<i", value))[0]
+
+
+def test_param_list_read_and_bytewise_encoding(vehicle):
+    g = vehicle.clients["gcs"]
+    store = vehicle.autopilot.params
+    since = len(g.received)
+    g.send(M.MAVLink_param_request_list_message(1, 0))
+    g.send(M.MAVLink_param_request_list_message(1, 0))  # a repeat does not double the list
+    vehicle.run(0.2)
+    values = g.of_type("PARAM_VALUE", since)
+    names = store.names()
+    assert [m.param_index for m in values] == list(range(len(names)))
+    assert all(m.param_count == len(names) for m in values)
+    by_name = {m.param_id: m for m in values}
+    for name in names:
+        m = by_name[name]
+        if store.defs[name].kind == "int":
+            assert m.param_type == M.MAV_PARAM_TYPE_INT32
+            assert struct.unpack("<i", struct.pack("<f", m.param_value))[0] == store[name]
+        else:
+            assert m.param_type == M.MAV_PARAM_TYPE_REAL32 and m.param_value == pytest.approx(store[name], rel=1e-6)
+    since = len(g.received)
+    g.send(M.MAVLink_param_request_read_message(1, 1, b"", 3))
+    g.send(M.MAVLink_param_request_read_message(1, 1, b"NAV_DLL_ACT", -1))
+    g.send(M.MAVLink_param_request_read_message(1, 1, b"NO_SUCH_PARAM", -1))
+    vehicle.run(0.1)
+    got = g.of_type("PARAM_VALUE", since)
+    assert [m.param_id for m in got] == [names[3], "NAV_DLL_ACT"]
+    err = g.of_type("PARAM_ERROR", since)
+    assert err and err[0].error == M.MAV_PARAM_ERROR_DOES_NOT_EXIST
+
+
+def test_param_set_rejections_echo_unchanged_value(vehicle):
+    g = vehicle.clients["gcs"]
+    store = vehicle.autopilot.params
+    old_alt = store["MIS_TAKEOFF_ALT"]
+    echo, since = param_set(vehicle, g, "MIS_TAKEOFF_ALT", 500.0, M.MAV_PARAM_TYPE_REAL32)  # out of range
+    assert echo.param_value == pytest.approx(old_alt) and store["MIS_TAKEOFF_ALT"] == old_alt
+    assert g.of_type("PARAM_ERROR", since)[0].error == M.MAV_PARAM_ERROR_VALUE_OUT_OF_RANGE
+    assert any("MIS_TAKEOFF_ALT" in t.text for t in g.of_type("STATUSTEXT", since))
+    echo, _ = param_set(vehicle, g, "NAV_DLL_ACT", 3.0, M.MAV_PARAM_TYPE_REAL32)  # wrong type
+    assert echo.param_type == M.MAV_PARAM_TYPE_INT32 and store["NAV_DLL_ACT"] == 2
+    echo, _ = param_set(vehicle, g, "NAV_DLL_ACT", as_int_bytes(9), M.MAV_PARAM_TYPE_INT32)  # out of range
+    assert struct.unpack("<i", struct.pack("<f", echo.param_value))[0] == 2
+    echo, _ = param_set(vehicle, g, "NAV_DLL_ACT", as_int_bytes(3), M.MAV_PARAM_TYPE_INT32)  # accepted
+    assert store["NAV_DLL_ACT"] == 3 and struct.unpack("<i", struct.pack("<f", echo.param_value))[0] == 3
+    echo, _ = param_set(vehicle, g, "MIS_TAKEOFF_ALT", NAN, M.MAV_PARAM_TYPE_REAL32)  # not finite
+    assert store["MIS_TAKEOFF_ALT"] == old_alt
+    since = len(g.received)
+    g.send(M.MAVLink_param_set_message(1, 1, b"NO_SUCH_PARAM", 1.0, M.MAV_PARAM_TYPE_REAL32))
+    vehicle.run(0.1)
+    assert not g.of_type("PARAM_VALUE", since) and g.of_type("PARAM_ERROR", since)
+    assert vehicle.service.params.rejected == 5
+
+
+def test_lqr_weight_change_redesigns_gains_in_flight(flying):
+    v = flying
+    g = v.clients["gcs"]
+    controller = v.autopilot.controller
+    before = controller.design_report().gains
+    old = v.autopilot.params["LQR_Q_POS_XY"]
+    echo, _ = param_set(v, g, "LQR_Q_POS_XY", old * 4.0, M.MAV_PARAM_TYPE_REAL32)
+    assert echo.param_value == pytest.approx(old * 4.0)
+    after = controller.design_report().gains
+    assert after != before
+    v.run(3.0)
+    truth = v.sim.plant.truth
+    assert v.autopilot.commander.mode is Mode.HOLD
+    assert truth.position_ned_m[2] == pytest.approx(v.autopilot.commander.point.position[2], abs=0.1)
+
+
+def test_parameters_persist_across_restarts(tmp_path):
+    path = tmp_path / "params.json"
+    v = make_vehicle(params=param_store(path))
+    try:
+        param_set(v, v.clients["gcs"], "COM_DL_LOSS_T", 4.5, M.MAV_PARAM_TYPE_REAL32)
+    finally:
+        v.close()
+    assert json.loads(path.read_text())["COM_DL_LOSS_T"] == 4.5
+    v2 = make_vehicle(params=param_store(path))
+    try:
+        g = v2.clients["gcs"]
+        g.send(M.MAVLink_param_request_read_message(1, 1, b"COM_DL_LOSS_T", -1))
+        assert v2.wait_message(g, "PARAM_VALUE").param_value == pytest.approx(4.5)
+    finally:
+        v2.close()
+
+
+# ---------------------------------------------------------------------------------- missions
+def item(seq, command, frame=M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, params=(0.0, 0.0, 0.0, NAN), x=0, y=0, z=0.0,
+         mission_type=0, target=(1, 1)):
+    return M.MAVLink_mission_item_int_message(target[0], target[1], seq, frame, command, int(seq == 0), 1, *params,
+                                              x, y, z, mission_type)
+
+
+def latlon(vehicle, north, east):
+    lat, lon, _ = ned_to_geodetic(vehicle.autopilot.home, north, east, 0.0)
+    return int(round(lat * 1e7)), int(round(lon * 1e7))
+
+
+def upload(vehicle, client, items, mission_type=0, timeout_s=3.0, answer=None):
+    """Answer the vehicle's MISSION_REQUEST_INTs with ``items``; return the final MISSION_ACK."""
+    since = len(client.received)
+    client.send(M.MAVLink_mission_count_message(1, 1, len(items), mission_type))
+    served = set()
+    end = vehicle.time_s + timeout_s
+    while vehicle.time_s < end:
+        vehicle.step()
+        for m in client.drain():
+            if m.get_type() == "MISSION_REQUEST_INT":
+                assert m.mission_type == mission_type
+                msg = items[m.seq] if answer is None else answer(m.seq)
+                if msg is not None:
+                    client.send(msg)
+                served.add(m.seq)
+            elif m.get_type() == "MISSION_ACK":
+                assert (m.target_system, m.target_component) == (245, 190)
+                return m
+    raise AssertionError(f"no MISSION_ACK (served {sorted(served)}, got {[x.get_type() for x in client.received[since:]]})")
+
+
+def download(vehicle, client, mission_type=0, legacy=False):
+    since = len(client.received)
+    client.send(M.MAVLink_mission_request_list_message(1, 1, mission_type))
+    count = vehicle.wait_message(client, "MISSION_COUNT", since=since)
+    assert count.mission_type == mission_type
+    got = []
+    for seq in range(count.count):
+        since = len(client.received)
+        req = M.MAVLink_mission_request_message if legacy else M.MAVLink_mission_request_int_message
+        client.send(req(1, 1, seq, mission_type))
+        got.append(vehicle.wait_message(client, "MISSION_ITEM_INT", lambda m: m.seq == seq, since=since))
+    client.send(M.MAVLink_mission_ack_message(1, 1, 0, mission_type))
+    return got
+
+
+def basic_mission(vehicle):
+    x, y = latlon(vehicle, 2.0, 0.0)
+    return [
+        item(0, M.MAV_CMD_NAV_TAKEOFF, z=1.5),
+        item(1, M.MAV_CMD_DO_CHANGE_SPEED, M.MAV_FRAME_MISSION, (1, 0.7, -1, 0)),
+        item(2, M.MAV_CMD_NAV_WAYPOINT, params=(1.0, 0.3, 0, NAN), x=x, y=y, z=1.5),
+        item(3, M.MAV_CMD_NAV_LOITER_TIME, params=(1.0, 0, 0, NAN), z=0.0),
+        item(4, M.MAV_CMD_NAV_RETURN_TO_LAUNCH, M.MAV_FRAME_MISSION),
+    ]
+
+
+def test_mission_upload_download_clear_and_types(vehicle):
+    g = vehicle.clients["gcs"]
+    vehicle.run_until(lambda: vehicle.autopilot.commander.home_ned_m is not None, 20.0)
+    items = basic_mission(vehicle)
+    assert upload(vehicle, g, items).type == M.MAV_MISSION_ACCEPTED
+    assert len(vehicle.autopilot.commander.mission) == 5  # take-off, waypoint, loiter, return + land
+    back = download(vehicle, g)
+    assert [(m.command, m.frame, m.x, m.y, m.z) for m in back] == [(i.command, i.frame, i.x, i.y, i.z) for i in items]
+    assert back[0].current == 1 and not any(m.current for m in back[1:])
+    assert [m.command for m in download(vehicle, g, legacy=True)] == [i.command for i in items]
+    # Fence and rally: empty lists, clearing accepted, items refused.
+    assert download(vehicle, g, mission_type=M.MAV_MISSION_TYPE_FENCE) == []
+    fence = [item(0, M.MAV_CMD_NAV_FENCE_CIRCLE_INCLUSION, params=(50, 0, 0, 0), mission_type=1)]
+    assert upload(vehicle, g, fence, mission_type=1).type == M.MAV_MISSION_UNSUPPORTED
+    since = len(g.received)
+    g.send(M.MAVLink_mission_clear_all_message(1, 1, M.MAV_MISSION_TYPE_RALLY))
+    ack = vehicle.wait_message(g, "MISSION_ACK", since=since)
+    assert ack.type == 0 and ack.mission_type == M.MAV_MISSION_TYPE_RALLY
+    assert len(vehicle.service.missions.items) == 5
+    since = len(g.received)
+    g.send(M.MAVLink_mission_clear_all_message(1, 1, 0))
+    assert vehicle.wait_message(g, "MISSION_ACK", since=since).type == 0
+    assert vehicle.service.missions.items == [] and vehicle.autopilot.commander.mission == []
+    assert download(vehicle, g) == []
+    # An out-of-range download request.
+    since = len(g.received)
+    g.send(M.MAVLink_mission_request_int_message(1, 1, 9, 0))
+    assert vehicle.wait_message(g, "MISSION_ACK", since=since).type == M.MAV_MISSION_INVALID_SEQUENCE
+
+
+@pytest.mark.parametrize("bad, result", [
+    (lambda v, items: items.__setitem__(2, item(2, M.MAV_CMD_NAV_WAYPOINT, frame=M.MAV_FRAME_LOCAL_ENU, z=1.5)),
+     M.MAV_MISSION_UNSUPPORTED_FRAME),
+    (lambda v, items: items.__setitem__(2, item(2, M.MAV_CMD_NAV_LOITER_TURNS, z=1.5)), M.MAV_MISSION_UNSUPPORTED),
+    (lambda v, items: items.__setitem__(2, item(2, M.MAV_CMD_NAV_WAYPOINT, x=950000000, y=1, z=1.5)),
+     M.MAV_MISSION_INVALID_PARAM5_X),
+    (lambda v, items: items.__setitem__(2, item(2, M.MAV_CMD_NAV_WAYPOINT, x=1, y=1850000000, z=1.5)),
+     M.MAV_MISSION_INVALID_PARAM6_Y),
+    (lambda v, items: items.__setitem__(2, item(2, M.MAV_CMD_NAV_WAYPOINT, *([None] * 0),
+                                               params=(-1.0, 0, 0, NAN), x=latlon(v, 1, 0)[0], y=latlon(v, 1, 0)[1],
+                                               z=1.5)), M.MAV_MISSION_INVALID_PARAM1),
+    (lambda v, items: items.__setitem__(2, item(2, M.MAV_CMD_NAV_WAYPOINT, params=(0, -2.0, 0, NAN),
+                                               x=latlon(v, 1, 0)[0], y=latlon(v, 1, 0)[1], z=1.5)),
+     M.MAV_MISSION_INVALID_PARAM2),
+    (lambda v, items: items.__setitem__(2, item(2, M.MAV_CMD_NAV_WAYPOINT, x=latlon(v, 1, 0)[0],
+                                               y=latlon(v, 1, 0)[1], z=80.0)), M.MAV_MISSION_INVALID_PARAM7),
+    (lambda v, items: items.__setitem__(2, item(2, M.MAV_CMD_NAV_WAYPOINT, x=latlon(v, 400, 0)[0],
+                                               y=latlon(v, 400, 0)[1], z=2.0)), M.MAV_MISSION_INVALID_PARAM5_X),
+    (lambda v, items: items.__setitem__(0, item(0, M.MAV_CMD_NAV_TAKEOFF, z=-3.0)), M.MAV_MISSION_INVALID_PARAM7),
+    (lambda v, items: items.__setitem__(1, item(1, M.MAV_CMD_DO_CHANGE_SPEED, M.MAV_FRAME_MISSION, (1, 99, -1, 0))),
+     M.MAV_MISSION_INVALID_PARAM2),
+    (lambda v, items: items.__setitem__(3, item(3, MAV_CMD_MMC_FIGURE8, M.MAV_FRAME_MISSION, (3.0, 1.0, 1.0, 0.0),
+                                               x=0, y=1, z=NAN)), M.MAV_MISSION_INVALID_PARAM1),  # infeasible
+    (lambda v, items: items.__setitem__(3, item(3, MAV_CMD_MMC_FIGURE8, M.MAV_FRAME_MISSION, (0.4, 1.0, 1.0, 0.0),
+                                               x=2, y=1, z=NAN)), M.MAV_MISSION_INVALID_PARAM5_X),
+    (lambda v, items: items.__setitem__(3, item(3, MAV_CMD_MMC_FIGURE8, M.MAV_FRAME_MISSION, (0.4, 1.0, 3.0, 0.0),
+                                               x=0, y=1, z=NAN)), M.MAV_MISSION_INVALID_PARAM3),  # into the ground
+    (lambda v, items: items.__setitem__(2, item(2, M.MAV_CMD_NAV_WAYPOINT, params=(0, 0, 0, float("inf")),
+                                               x=latlon(v, 1, 0)[0], y=latlon(v, 1, 0)[1], z=1.5)),
+     M.MAV_MISSION_INVALID_PARAM4),
+    (lambda v, items: items.__setitem__(3, item(3, M.MAV_CMD_DO_FIGURE_EIGHT, params=(0.0, 1.0, 1, NAN), z=2.0)),
+     M.MAV_MISSION_INVALID_PARAM1),
+    (lambda v, items: items.__setitem__(3, item(3, M.MAV_CMD_DO_FIGURE_EIGHT, params=(2.0, 3.0, 1, NAN), z=2.0)),
+     M.MAV_MISSION_INVALID_PARAM2),
+])
+def test_mission_nack_keeps_previous_mission(vehicle, bad, result):
+    g = vehicle.clients["gcs"]
+    vehicle.run_until(lambda: vehicle.autopilot.commander.home_ned_m is not None, 20.0)
+    good = basic_mission(vehicle)
+    assert upload(vehicle, g, good).type == 0
+    legs = list(vehicle.autopilot.commander.mission)
+    items = list(good)
+    bad(vehicle, items)
+    ack = upload(vehicle, g, items)
+    assert ack.type == result
+    assert vehicle.autopilot.commander.mission == legs
+    assert [m.command for m in download(vehicle, g)] == [i.command for i in good]
+    assert any("mission rejected" in t.text or "mission upload failed" in t.text for t in g.of_type("STATUSTEXT"))
+
+
+def test_mission_protocol_errors(vehicle):
+    g, a = vehicle.clients["gcs"], vehicle.clients["api"]
+    vehicle.run_until(lambda: vehicle.autopilot.commander.home_ned_m is not None, 20.0)
+    items = basic_mission(vehicle)
+    # Too many items.
+    since = len(g.received)
+    g.send(M.MAVLink_mission_count_message(1, 1, 10000, 0))
+    assert vehicle.wait_message(g, "MISSION_ACK", since=since).type == M.MAV_MISSION_NO_SPACE
+    # An unknown mission type.
+    since = len(g.received)
+    g.send(M.MAVLink_mission_count_message(1, 1, 1, 7))
+    assert vehicle.wait_message(g, "MISSION_ACK", since=since).type == M.MAV_MISSION_UNSUPPORTED
+    # An item out of sequence.
+    ack = upload(vehicle, g, items, answer=lambda seq: items[seq] if seq < 2 else item(4, M.MAV_CMD_NAV_LAND))
+    assert ack.type == M.MAV_MISSION_INVALID_SEQUENCE
+    # A second client while an upload is in progress is denied; the first one finishes.
+    g.send(M.MAVLink_mission_count_message(1, 1, len(items), 0))
+    vehicle.run(0.05)
+    since = len(a.received)
+    a.send(M.MAVLink_mission_count_message(1, 1, 1, 0))
+    assert vehicle.wait_message(a, "MISSION_ACK", since=since).type == M.MAV_MISSION_DENIED
+    assert upload(vehicle, g, items).type == 0
+    # The client stops answering: re-requested every second, then cancelled.
+    since = len(g.received)
+    g.send(M.MAVLink_mission_count_message(1, 1, len(items), 0))
+    vehicle.wait_message(g, "MISSION_ACK", timeout_s=30.0, since=since)  # wall clock, at sim speed
+    assert len(g.of_type("MISSION_REQUEST_INT", since)) == 5
+    assert g.of_type("MISSION_ACK", since)[-1].type == M.MAV_MISSION_OPERATION_CANCELLED
+    # Duplicates are ignored, the last item repeated after the ACK gets the ACK again.
+    def twice(seq):
+        g.send(items[seq])
+        return items[seq]
+    assert upload(vehicle, g, items, answer=twice).type == 0
+    since = len(g.received)
+    g.send(items[-1])
+    assert vehicle.wait_message(g, "MISSION_ACK", since=since).type == 0
+    # A client cancelling its upload.
+    g.send(M.MAVLink_mission_count_message(1, 1, len(items), 0))
+    vehicle.run(0.05)
+    g.send(M.MAVLink_mission_ack_message(1, 1, M.MAV_MISSION_OPERATION_CANCELLED, 0))
+    vehicle.run(0.05)
+    assert vehicle.service.missions.upload is None
+
+
+def test_mission_flight_progress_set_current_and_denied_while_running(flying):
+    v = flying
+    g = v.clients["gcs"]
+    c = v.autopilot.commander
+    items = basic_mission(v)
+    assert upload(v, g, items).type == 0
+    since = len(g.received)
+    assert send_command(v, g, M.MAV_CMD_MISSION_START, 0, 0).result == 0 and c.mode is Mode.MISSION
+    assert send_command(v, g, M.MAV_CMD_MISSION_START, 0, 0, confirmation=1).result == 0  # retry: no restart
+    assert upload(v, g, items).type == M.MAV_MISSION_DENIED  # the mission runs
+    v.run_until(lambda: 2 in {m.seq for m in g.of_type("MISSION_ITEM_REACHED", since)}, 40.0, "waypoint reached")
+    assert v.sim.plant.truth.position_ned_m[0] == pytest.approx(2.0, abs=0.3)
+    v.run_until(lambda: c.mode is Mode.RETURN or (c.mode is Mode.MISSION and c.mission[c.mission_leg].index == 4),
+                30.0, "return item")
+    current = g.of_type("MISSION_CURRENT", since)
+    assert [m.seq for m in current if m.mission_state == M.MISSION_STATE_ACTIVE][:1] == [0]
+    assert {0, 2, 3} <= {m.seq for m in g.of_type("MISSION_ITEM_REACHED", since)}
+    # MISSION_SET_CURRENT back to the waypoint: the running mission flies it again.
+    g.send(M.MAVLink_mission_set_current_message(1, 1, 2))
+    v.run(0.1)
+    assert c.mode is Mode.MISSION and c.mission[c.mission_leg].index == 2
+    assert g.of_type("MISSION_CURRENT")[-1].seq == 2
+    since = len(g.received)
+    g.send(M.MAVLink_mission_set_current_message(1, 1, 42))
+    v.run(0.1)
+    assert any("no mission item 42" in t.text for t in g.of_type("STATUSTEXT", since))
+    # Pause (hold) and resume from the current item.
+    assert send_command(v, g, M.MAV_CMD_DO_SET_MODE, 129, 4, 3).result == 0 and c.mode is Mode.HOLD
+    assert g.of_type("MISSION_CURRENT")[-1].mission_state in (M.MISSION_STATE_PAUSED, M.MISSION_STATE_ACTIVE)
+    assert send_command(v, g, M.MAV_CMD_DO_SET_MODE, 129, 4, 4).result == 0 and c.mode is Mode.MISSION
+    v.run_until(lambda: not c.armed, 80.0, "mission flown to the end (return and land)")
+    assert 4 in {m.seq for m in g.of_type("MISSION_ITEM_REACHED", since)}
+
+
+def test_figure8_items_build_the_paper_reference(flying):
+    from firmware_py.navigation.trajectory import Figure8
+
+    v = flying
+    g = v.clients["gcs"]
+    c = v.autopilot.commander
+    x, y = latlon(v, 0.0, 0.0)
+    items = [
+        item(0, MAV_CMD_MMC_FIGURE8, M.MAV_FRAME_MISSION, (0.4, 1.0, 1.0, 0.0), x=0, y=2, z=NAN),
+        item(1, M.MAV_CMD_DO_FIGURE_EIGHT, params=(3.0, 1.0, 1.0, NAN), x=x, y=y, z=2.0),
+    ]
+    assert upload(v, g, items).type == 0
+    back = download(v, g)
+    assert (back[0].command, back[0].x, back[0].y, math.isnan(back[0].z)) == (31010, 0, 2, True)
+    assert send_command(v, g, M.MAV_CMD_MISSION_START, 0, 0).result == 0
+    v.run(0.05)
+    ref = c.reference.parts[-1]
+    assert isinstance(ref, Figure8) and ref.plane == "vertical" and ref.loops == 2.0
+    assert ref.omega == pytest.approx(0.4)
+    assert ref.a1 == 1.0 and ref.a2 == 1.0 and ref.heading == 0.0 and ref.h_axis == pytest.approx((0.0, 1.0, 0.0))
+    assert ref.centre == pytest.approx(c.point.position, abs=0.01)
+    # Skip to the standard item: a horizontal figure-8 about the given centre, at the mission speed.
+    g.send(M.MAVLink_mission_set_current_message(1, 1, 1))
+    v.run(0.05)
+    ref = c.reference.parts[-1]
+    speed = v.autopilot.params["MPC_XY_CRUISE"]
+    assert ref.plane == "horizontal" and ref.a1 == 3.0 and ref.a2 == 1.0
+    assert ref.omega == pytest.approx(speed / math.sqrt(9.0 + 4.0))
+    assert ref.h_axis == pytest.approx((1.0, 0.0, 0.0), abs=1e-9)  # major axis north (orientation NaN)
+    assert ref.centre[2] == pytest.approx(c.home_ned_m[2] - 2.0, abs=1e-6)
+
+
+def test_mavsdk_style_items_and_unknown_do_items_are_accepted(vehicle):
+    g = vehicle.clients["gcs"]
+    vehicle.run_until(lambda: vehicle.autopilot.commander.home_ned_m is not None, 20.0)
+    x, y = latlon(vehicle, 1.0, 1.0)
+    items = [
+        item(0, M.MAV_CMD_NAV_WAYPOINT, M.MAV_FRAME_GLOBAL_RELATIVE_ALT, (NAN, 1.0, 0, NAN), x=x, y=y, z=2.0),
+        item(1, M.MAV_CMD_DO_MOUNT_CONTROL, M.MAV_FRAME_MISSION, (0, 0, 0, 0)),
+        item(2, M.MAV_CMD_NAV_WAYPOINT, M.MAV_FRAME_GLOBAL, (0, 1.0, 0, 90.0), x=x, y=y,
+             z=vehicle.autopilot.home.alt_m + 2.5),
+        item(3, M.MAV_CMD_NAV_LAND, M.MAV_FRAME_GLOBAL_RELATIVE_ALT, (0, 0, 0, NAN), x=x, y=y),
+    ]
+    assert upload(vehicle, g, items).type == 0
+    legs = vehicle.autopilot.commander.mission
+    assert [leg.index for leg in legs] == [0, 2, 3, 3]
+    stored = [MissionItem.from_message(i) for i in items]
+    assert [repr(i) for i in vehicle.service.missions.items] == [repr(i) for i in stored]
+
+
+# ---------------------------------------------------------------------------------- offboard
+def setpoint(mask, frame=M.MAV_FRAME_LOCAL_NED, pos=(0.0, 0.0, 0.0), vel=(0.0, 0.0, 0.0), acc=(0.0, 0.0, 0.0),
+             yaw=0.0, yaw_rate=0.0):
+    return M.MAVLink_set_position_target_local_ned_message(0, 1, 1, frame, mask, *pos, *vel, *acc, yaw, yaw_rate)
+
+
+POSITION_ONLY = 0b100111111000  # 0x9F8: position and yaw (MAVSDK set_position_ned)
+VELOCITY_ONLY = 0b100111000111  # velocity and yaw
+
+
+def stream(vehicle, client, msg_fn, seconds, rate_hz=20.0):
+    for _ in range(int(seconds * rate_hz)):
+        client.send(msg_fn())
+        vehicle.run(1.0 / rate_hz)
+
+
+def test_offboard_type_mask_and_fallback_to_hold(flying):
+    v = flying
+    a = v.clients["api"]
+    c = v.autopilot.commander
+    assert send_command(v, a, M.MAV_CMD_DO_SET_MODE, 129, 6, 0).result == M.MAV_RESULT_DENIED  # no set-point yet
+    here = c.point.position
+    target = (here[0] + 1.0, here[1], here[2])
+    a.send(setpoint(POSITION_ONLY, pos=target, yaw=0.3))
+    v.run(0.05)
+    assert send_command(v, a, M.MAV_CMD_DO_SET_MODE, 129, 6, 0).result == 0 and c.mode is Mode.OFFBOARD
+    # A position step is flown along a smooth path (no overshoot), then held.
+    peak = []
+    for _ in range(50):
+        stream(v, a, lambda: setpoint(POSITION_ONLY, pos=target, yaw=0.3), 0.1)
+        peak.append(c.point.position[0])
+    p = c.point
+    assert max(peak) <= target[0] + 1e-9
+    assert p.position == pytest.approx(target, abs=1e-5) and p.velocity == pytest.approx((0.0, 0.0, 0.0), abs=1e-9)
+    assert p.yaw == pytest.approx(0.3)
+    # Velocity only: the reference position integrates the velocity, z held.
+    start = c.point.position
+    stream(v, a, lambda: setpoint(VELOCITY_ONLY, vel=(0.0, 0.5, 0.0), yaw=0.3), 2.0)
+    p = c.point
+    assert p.velocity == (0.0, 0.5, 0.0)
+    assert p.position[1] - start[1] == pytest.approx(1.0, abs=0.06) and p.position[2] == pytest.approx(start[2])
+    # Body-frame velocity at yaw 0.3: forward is rotated into NED; yaw rate integrates the yaw.
+    mask = 0b010111000111  # velocity and yaw rate
+    stream(v, a, lambda: setpoint(mask, frame=M.MAV_FRAME_BODY_NED, vel=(0.4, 0.0, 0.0), yaw_rate=0.1), 1.0)
+    p = c.point
+    yaw = v.autopilot.estimate.euler_rad[2]
+    assert p.velocity[0] == pytest.approx(0.4 * math.cos(yaw), abs=0.02)
+    assert p.velocity[1] == pytest.approx(0.4 * math.sin(yaw), abs=0.02)
+    assert p.yaw_rate == pytest.approx(0.1) and p.yaw == pytest.approx(0.3 + 0.1 * 0.95, abs=0.02)
+    refused = v.service.counters.get("set-point refused", 0)
+    a.send(setpoint(POSITION_ONLY | 512, pos=target))  # force: unsupported
+    a.send(setpoint(POSITION_ONLY, frame=M.MAV_FRAME_GLOBAL_INT, pos=target))  # wrong frame
+    a.send(setpoint(POSITION_ONLY, pos=(NAN, 0.0, -1.0)))  # NaN not masked out
+    v.run(0.05)
+    assert v.service.counters["set-point refused"] == refused + 3
+    # Set-points stop: hold after COM_OF_LOSS_T (0.5 s of vehicle time).
+    v.run(0.4)
+    assert c.mode is Mode.OFFBOARD
+    v.run(0.2)
+    assert c.mode is Mode.HOLD
+    assert any("offboard set-points stopped" in t.text for t in a.of_type("STATUSTEXT"))

@@ -1,0 +1,187 @@
+"""The programs: ``mmc-sitl`` starts and stops both children cleanly, instances, start-up errors.
+
+Every process is started in its own session and killed by pid at teardown (the
+launcher's children too, by the pids it prints); every wait has a wall-clock guard.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sitl.link import EXIT_PEER_TIMEOUT, EXIT_USAGE
+from sitl.vehicle_main import read_trajectory
+
+ROOT = Path(__file__).resolve().parent.parent
+PY = sys.executable
+FLIGHT = ["--sensors", "mocap", "--seed", "3", "--autopilot", "standin", "--script", "takeoff-hover-land",
+          "--script-hover", "0.5", "--script-give-up", "30", "--duration", "40"]
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (OSError, IndexError):
+        return False
+    return state != "Z"
+
+
+def _ours(pid: int) -> bool:
+    try:
+        cmdline = Path(f"/proc/{pid}/cmdline").read_bytes()
+    except OSError:
+        return False
+    return b"sitl.vehicle_main" in cmdline or b"firmware_py.autopilot_main" in cmdline
+
+
+def _free_instance() -> int:
+    """An instance whose sim port is free right now."""
+    for n in range(37, 250, 7):
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            try:
+                s.bind(("127.0.0.1", 4560 + n))
+            except OSError:
+                continue
+        return n
+    pytest.skip("no free sim port")
+
+
+class Launcher:
+    """Runs programs in their own sessions; kills them and the launcher's children at the end."""
+
+    def __init__(self, tmp: Path) -> None:
+        self.tmp = tmp
+        self.procs: list[subprocess.Popen] = []
+        self.child_pids: list[int] = []
+
+    def start(self, name: str, argv: list[str]) -> subprocess.Popen:
+        out = open(self.tmp / f"{name}.out", "wb")
+        err = open(self.tmp / f"{name}.err", "wb")
+        try:
+            p = subprocess.Popen([PY, *argv], cwd=ROOT, stdout=out, stderr=err, start_new_session=True)
+        finally:
+            out.close()
+            err.close()
+        self.procs.append(p)
+        return p
+
+    def text(self, name: str, stream: str = "out") -> str:
+        return (self.tmp / f"{name}.{stream}").read_text(errors="replace")
+
+    def banner_pids(self, name: str, timeout_s: float = 10.0) -> tuple[int, int]:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            m = re.search(r"vehicle pid (\d+), autopilot pid (\d+)", self.text(name))
+            if m:
+                pids = int(m.group(1)), int(m.group(2))
+                self.child_pids.extend(pids)
+                return pids
+            time.sleep(0.02)
+        raise AssertionError(f"no banner from {name}: {self.text(name)} {self.text(name, 'err')}")
+
+    def cleanup(self) -> None:
+        for p in self.procs:
+            if p.poll() is None:
+                try:
+                    os.killpg(p.pid, signal.SIGKILL)
+                except ProcessLookupError:
+                    pass
+            try:
+                p.wait(5)
+            except subprocess.TimeoutExpired:
+                pass
+        for pid in self.child_pids:
+            if _alive(pid) and _ours(pid):
+                os.kill(pid, signal.SIGKILL)
+
+
+@pytest.fixture
+def launcher(tmp_path):
+    runner = Launcher(tmp_path)
+    try:
+        yield runner
+    finally:
+        runner.cleanup()
+
+
+def _wait_gone(pids, timeout_s: float = 3.0) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if not any(_alive(p) for p in pids):
+            return True
+        time.sleep(0.02)
+    return False
+
+
+def test_launcher_runs_an_instance_and_matches_the_inprocess_mode(launcher, tmp_path):
+    n = _free_instance()
+    two = launcher.start("sitl", ["-m", "sitl.sitl_main", *FLIGHT, "--speedup", "0", "-i", str(n),
+                                  "--log", str(tmp_path / "two.traj")])
+    pids = launcher.banner_pids("sitl")
+    assert two.wait(40) == 0, launcher.text("sitl", "err")
+    banner = launcher.text("sitl")
+    assert f"system id {1 + n}" in banner and f"udp 127.0.0.1:{4560 + n}" in banner
+    assert "UDP 14550" in banner and f"udpin://0.0.0.0:{14540 + n}" in banner
+    assert _wait_gone(pids)
+    err = launcher.text("sitl", "err")
+    assert "takeoff-hover-land complete" in err and f"udp 127.0.0.1:{4560 + n} (system id {1 + n})" in err
+    one = launcher.start("inproc", ["-m", "sitl.sitl_main", *FLIGHT, "--speedup", "0", "--inprocess",
+                                    "--log", str(tmp_path / "one.traj")])
+    assert one.wait(40) == 0, launcher.text("inproc", "err")
+    a, b = read_trajectory(tmp_path / "two.traj"), read_trajectory(tmp_path / "one.traj")
+    assert a.shape == b.shape and np.array_equal(a.view(np.uint64), b.view(np.uint64))
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_launcher_stops_both_children_on_a_signal(launcher, sig):
+    n = _free_instance()
+    p = launcher.start("sitl", ["-m", "sitl.sitl_main", "--sensors", "mocap", "--autopilot", "standin",
+                                "--speedup", "1", "-i", str(n)])
+    pids = launcher.banner_pids("sitl")
+    deadline = time.monotonic() + 20
+    while "lockstep started" not in launcher.text("sitl", "err"):
+        assert time.monotonic() < deadline and p.poll() is None, launcher.text("sitl", "err")
+        time.sleep(0.02)
+    os.kill(p.pid, sig)
+    assert p.wait(5) == 0
+    assert _wait_gone(pids, 1.0)
+    assert "stopping" in launcher.text("sitl", "err")
+
+
+def test_children_die_with_a_killed_launcher(launcher):
+    n = _free_instance()
+    p = launcher.start("sitl", ["-m", "sitl.sitl_main", "--sensors", "mocap", "--autopilot", "standin",
+                                "--speedup", "1", "-i", str(n)])
+    pids = launcher.banner_pids("sitl")
+    time.sleep(0.5)
+    os.kill(p.pid, signal.SIGKILL)
+    p.wait(5)
+    assert _wait_gone(pids, 3.0)
+
+
+def test_a_missing_peer_is_a_clear_error(launcher):
+    n = _free_instance()
+    vehicle = launcher.start("vehicle", ["-m", "sitl.vehicle_main", "-i", str(n), "--start-timeout", "0.5"])
+    pilot = launcher.start("autopilot", ["-m", "firmware_py.autopilot_main", "--autopilot", "standin",
+                                         "--vehicle-port", "9", "--start-timeout", "0.5"])
+    assert vehicle.wait(10) == EXIT_PEER_TIMEOUT
+    assert pilot.wait(10) == EXIT_PEER_TIMEOUT
+    assert f"no autopilot heartbeat on udp 127.0.0.1:{4560 + n}" in launcher.text("vehicle", "err")
+    assert "no frame from the vehicle at udp 127.0.0.1:9" in launcher.text("autopilot", "err")
+
+
+def test_a_busy_sim_port_is_a_clear_error(launcher):
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        vehicle = launcher.start("vehicle", ["-m", "sitl.vehicle_main", "--port", str(s.getsockname()[1])])
+        assert vehicle.wait(10) == EXIT_USAGE
+    assert "cannot bind udp 127.0.0.1" in launcher.text("vehicle", "err")

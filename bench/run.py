@@ -8,7 +8,9 @@ from __future__ import annotations
 
 import argparse
 import statistics
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -50,15 +52,63 @@ def bench_batch(repeats: int, n: int = 1000) -> tuple[str, float, str]:
     return f"batch of {n} vehicles, RK4 at 1 kHz", n * 10 / t, "vehicle-steps/s"
 
 
+def bench_closed_loop(frames: int = 2500) -> list[tuple[str, float, str]]:
+    """Sensors, autopilot step and the whole in-process loop, flying the paper's figure-8."""
+    from firmware_py.autopilot import Autopilot
+    from firmware_py.commander import MissionLeg
+    from firmware_py.navigation.trajectory import paper_figure8
+    from sitl.inprocess import InProcessSim
+    from sitl.sensors import SensorSuite, preset
+
+    plant = Plant()
+    sensors = SensorSuite(preset("mocap"), plant.nominal_airframe, seed=1)
+    autopilot = Autopilot(plant.nominal_airframe)
+    sim = InProcessSim(plant, sensors, autopilot)
+    while not (autopilot.estimate is not None and autopilot.estimate.converged):
+        sim.step()
+    autopilot.commander.arm()
+    autopilot.commander.takeoff(1.4)
+    sim.run(10.0)
+    figure8 = paper_figure8(centre_altitude_m=1.5, ramp_s=2.0)
+    autopilot.commander.set_mission([MissionLeg(0, "figure-8", lambda start: figure8)])
+    autopilot.commander.start_mission()
+    t_sensors = t_autopilot = t_plant = 0.0
+    for _ in range(frames):
+        t0 = time.perf_counter()
+        frame = sensors.sample(plant.truth)
+        t1 = time.perf_counter()
+        command = autopilot.step(frame)
+        t2 = time.perf_counter()
+        plant.step(command, 0.004)
+        t3 = time.perf_counter()
+        t_sensors += t1 - t0
+        t_autopilot += t2 - t1
+        t_plant += t3 - t2
+    total = t_sensors + t_autopilot + t_plant
+    return [
+        ("sensor suite, one 250 Hz frame (mocap preset)", t_sensors / frames * 1e6, "us/frame"),
+        ("autopilot step: estimator + commander + LQR + allocation", t_autopilot / frames * 1e6, "us/frame"),
+        ("plant, one 250 Hz frame (4 RK4 steps + truth)", t_plant / frames * 1e6, "us/frame"),
+        ("in-process closed loop, figure-8 in flight", frames * 0.004 / total, "x real time"),
+    ]
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--no-lockstep", action="store_true", help="skip the two-process lockstep table")
     args = parser.parse_args(argv)
-    rows = [bench_plant_step(args.repeats), bench_batch(args.repeats)]
+    rows = [bench_plant_step(args.repeats), bench_batch(args.repeats), *bench_closed_loop()]
     print(f"| {'benchmark':70s} | {'value':>12s} | unit |")
     print(f"|{'-' * 72}|{'-' * 14}|------|")
     for name, value, unit in rows:
         print(f"| {name:70s} | {value:12.4g} | {unit} |")
+    if not args.no_lockstep:
+        sys.path.insert(0, str(Path(__file__).resolve().parent))
+        import lockstep
+
+        print()
+        lockstep.main(["--sim", "20", "--long", "0"])
     return 0
 
 

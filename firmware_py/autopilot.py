@@ -68,6 +68,8 @@ class Autopilot:
         self.command = _STOP
         self.estimate: EstimatorState | None = None
         self.reference = None
+        af = self.airframe
+        self._thrust_per_omega2 = af.thrust_coeff_n_s2 * af.rotor_efficiency / (af.total_mass_kg * af.gravity_m_s2)
         self._next_control_us: int | None = None
         self._last_control_us: int | None = None
         self.frames = 0
@@ -97,7 +99,9 @@ class Autopilot:
         dt_s = period_us * 1e-6 if self._last_control_us is None else (t_us - self._last_control_us) * 1e-6
         self._last_control_us = t_us
         self.control_steps += 1
-        point, enabled = self.commander.update(t_us * 1e-6, est)
+        om1, om2 = self.command.rotor_speed_rad_s
+        thrust_ratio = (om1 * om1 + om2 * om2) * self._thrust_per_omega2 if self.command.armed else 0.0
+        point, enabled = self.commander.update(t_us * 1e-6, est, thrust_ratio)
         self.reference = point
         if not enabled:
             for c in self._controllers.values():

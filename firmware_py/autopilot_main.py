@@ -337,6 +337,7 @@ def add_software_options(parser: argparse.ArgumentParser) -> None:
                         help="TEST ONLY 'standin': a deterministic mocap hover controller instead of firmware_py")
     parser.add_argument("--gcs-port", type=int, help="ground-station UDP port (default 14550; for the GCS links)")
     parser.add_argument("--api-port", type=int, help="offboard API UDP port (default 14540 + N; for the GCS links)")
+    parser.add_argument("--no-gcs", action="store_true", help="run without the ground-station links")
 
 
 def build_services(args: argparse.Namespace, software: FlightSoftware) -> list[LinkService]:
@@ -351,7 +352,39 @@ def build_services(args: argparse.Namespace, software: FlightSoftware) -> list[L
     if args.script:
         services.append(SCRIPTS[args.script](altitude_m=args.script_alt, hover_s=args.script_hover,
                                              give_up_s=args.script_give_up))
+    if args.autopilot == "real" and not args.no_gcs:
+        from firmware_py.mavlink import GcsService, LinkConfig
+        from firmware_py.mavlink.service import API_LOCAL_PORT, API_PORT, GCS_LOCAL_PORT, GCS_PORT
+
+        i = getattr(args, "instance", 0) or 0
+        gcs_port = args.gcs_port if args.gcs_port is not None else GCS_PORT
+        api_port = args.api_port if args.api_port is not None else API_PORT + i
+        links = [LinkConfig("gcs", ("127.0.0.1", GCS_LOCAL_PORT + i), ("127.0.0.1", gcs_port)),
+                 LinkConfig("api", ("127.0.0.1", API_LOCAL_PORT + i), ("127.0.0.1", api_port))]
+        service = GcsService(software.autopilot, links, instance=i)
+        services.append(service)
+        services.append(TruthForwarder(service, software))
     return services
+
+
+class TruthForwarder:
+    """Forwards the vehicle's ground truth (HIL_STATE_QUATERNION) to the ground-station links.
+
+    SITL only, for logs and metrics (as a simulator's ground-truth topic): the ground
+    station records it next to the estimate. Sent once per new truth sample.
+    """
+
+    def __init__(self, service, software: FlightSoftware) -> None:
+        self.service = service
+        self.software = software
+        self._last_us = -1
+
+    def __call__(self, software: FlightSoftware, frame: SensorFrame, command: ActuatorCommand) -> None:
+        message = software.truth_message
+        if message is None or message.time_usec == self._last_us:
+            return
+        self._last_us = message.time_usec
+        self.service.broadcast(message)
 
 
 def build_software(args: argparse.Namespace, airframe: Airframe, home) -> FlightSoftware:

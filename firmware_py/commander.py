@@ -39,8 +39,14 @@ class Mode(enum.Enum):
 
 _ZERO3 = (0.0, 0.0, 0.0)
 
-#: A landing reference ends this far below the resting height, to keep the feet pressed down.
-LAND_PRESS_M = 0.1
+#: A landing reference descends this far below the expected resting height before it stops:
+#: the descent goes on until the land detector fires, whatever the altitude estimate says.
+LAND_OVERRUN_M = 2.0
+
+#: Land detector: commanded thrust below this fraction of the weight, with no vertical motion.
+LAND_THRUST_RATIO = 0.6
+LAND_SPEED_M_S = 0.15
+LAND_CONFIRM_S = 0.5
 
 #: Failsafe action parameter values.
 ACTION_NONE, ACTION_HOLD, ACTION_RETURN, ACTION_LAND = 0, 1, 2, 3
@@ -224,9 +230,9 @@ class Commander:
         return Result(True)
 
     def _ground_down_m(self, here: TrajectoryPoint) -> float:
-        """Where a landing reference ends: a little below the frame centre's resting height."""
+        """Where a landing reference ends: well below the expected resting height."""
         rest_d = self.home_ned_m[2] if self.home_ned_m else here.position[2]
-        return max(rest_d, here.position[2]) + LAND_PRESS_M
+        return max(rest_d, here.position[2]) + LAND_OVERRUN_M
 
     def return_to_launch(self) -> Result:
         """Climb to RTL_RETURN_ALT, fly above home, land."""
@@ -380,8 +386,13 @@ class Commander:
             self._failsafe("geofence", int(self.params["GF_ACTION"]), f"geofence ceiling {ceiling:g} m breached")
 
     # ------------------------------------------------------------------ the clocked step
-    def update(self, time_s: float, est: EstimatorState) -> tuple[TrajectoryPoint, bool]:
-        """Advance the mode logic to ``time_s`` and return (reference point, rotors enabled)."""
+    def update(self, time_s: float, est: EstimatorState,
+               thrust_ratio: float | None = None) -> tuple[TrajectoryPoint, bool]:
+        """Advance the mode logic to ``time_s`` and return (reference point, rotors enabled).
+
+        ``thrust_ratio`` is the last commanded collective thrust over the weight; the land
+        detector needs it (without it, it falls back to the altitude estimate).
+        """
         self._time_s = time_s
         self._est = est
         if self.mode is Mode.DISARMED:
@@ -406,7 +417,7 @@ class Commander:
             self._reference_done()
         if self.mode is Mode.IDLE:
             return self.point, True
-        self._detect_landing(time_s, est)
+        self._detect_landing(time_s, est, thrust_ratio)
         return self.point, self.mode is not Mode.DISARMED
 
     def _reference_done(self) -> None:
@@ -430,22 +441,33 @@ class Commander:
         elif mode is Mode.RETURN:
             self.land()
 
-    def _detect_landing(self, time_s: float, est: EstimatorState) -> None:
+    def _detect_landing(self, time_s: float, est: EstimatorState, thrust_ratio: float | None) -> None:
+        """Landed: descending, no vertical motion, and the thrust no longer carries the weight.
+
+        As PX4's land detector, it relies on the thrust: on the ground the descending
+        reference makes the controller cut thrust, which it cannot do in the air without
+        falling. Only without a thrust figure does it trust the altitude estimate.
+        """
         descending = self.mode is Mode.LAND or (self.mode is Mode.MISSION and isinstance(self.reference, Land))
         if not descending:
             self._landed_since_s = None
             return
-        home_d = self.home_ned_m[2] if self.home_ned_m else 0.0
-        near_ground = est.position_ned_m[2] > home_d - 0.05
-        still = abs(est.velocity_ned_m_s[2]) < 0.1
-        if near_ground and still:
+        still = abs(est.velocity_ned_m_s[2]) < LAND_SPEED_M_S
+        if thrust_ratio is not None:
+            grounded = thrust_ratio < LAND_THRUST_RATIO
+        else:
+            home_d = self.home_ned_m[2] if self.home_ned_m else 0.0
+            grounded = est.position_ned_m[2] > home_d - 0.05
+        if grounded and still:
             if self._landed_since_s is None:
                 self._landed_since_s = time_s
-                if not self.landed:
-                    self._announce("info", "landing detected")
+            if time_s - self._landed_since_s < LAND_CONFIRM_S:
+                return
+            if not self.landed:
+                self._announce("info", "landing detected")
                 self.landed = True
             delay = float(self.params["COM_DISARM_LAND"])
-            if delay > 0.0 and time_s - self._landed_since_s >= delay:
+            if delay > 0.0 and time_s - self._landed_since_s >= LAND_CONFIRM_S + delay:
                 self.mode = Mode.DISARMED
                 self._announce("info", "disarmed (landed)")
         else:

@@ -66,6 +66,8 @@ class FlightSoftware:
         self.services: list[LinkService] = list(services)
         #: Latest ground truth from the vehicle (HIL_STATE_QUATERNION), for logs only.
         self.truth: HilTruth | None = None
+        #: The HIL_STATE_QUATERNION it came in (forwarded to the ground station in SITL).
+        self.truth_message = None
         #: Set by :meth:`request_finish`: the reason the run ends, else None.
         self.finish_reason: str | None = None
         self.finish_ok = True
@@ -278,6 +280,7 @@ class AutopilotLink:
         software = self.software
         if truth is not None:
             software.truth = truth_from_message(truth, self.home)
+            software.truth_message = truth
         if self.frames == 0:
             log.info("vehicle streaming: first frame at t = %.3f s", t * 1e-6)
         command = software.control(frame)

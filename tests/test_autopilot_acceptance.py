@@ -113,3 +113,23 @@ def test_bad_references_are_refused_before_flight():
     assert ap.commander.mode is Mode.HOLD
     stats = horizontal_error_stats(flight, 2.0)
     assert stats["max_dev_m"] < 0.02
+
+
+@pytest.mark.parametrize("sensors", ["mocap", "gps"])
+def test_land_detection_disarms_only_on_the_ground(sensors):
+    flight = make_flight(sensors=sensors)
+    take_off_to_centre(flight)
+    ap = flight.autopilot
+    assert ap.commander.land()
+    heights = []
+
+    def disarmed(sample):
+        heights.append(sample.truth.position_ned_m[2])
+        return ap.commander.mode is Mode.DISARMED
+
+    flight.run_until(disarmed, 40.0)
+    truth = flight.sim.plant.truth
+    assert truth.on_ground  # never disarmed in the air, whatever the altitude estimate says
+    flight.run_until(lambda s: False if flight.time_s < truth.time_s + 2.0 else True, 3.0)
+    assert flight.sim.plant.truth.on_ground
+    assert abs(flight.sim.plant.truth.velocity_ned_m_s[2]) < 0.01

@@ -45,7 +45,9 @@ from typing import Mapping
 
 from firmware_py.estimation.kalman import Cov3, Cov4
 from firmware_py.estimation.params import PARAMS
-from firmware_py.estimation.quaternion import quat_conjugate, quat_from_euler, quat_multiply, quat_to_rotvec
+from firmware_py.estimation.quaternion import (
+    quat_conjugate, quat_from_euler, quat_multiply, quat_rotate, quat_to_rotvec,
+)
 from firmware_py.estimation.state import EstimatorState
 from sitl.geodesy import Home, geodetic_to_ned
 from sitl.messages import GpsFix, PoseFix, SensorFrame, TruthState
@@ -464,7 +466,7 @@ class Estimator:
         if not self._aligned:
             self._align(acc, frame.mag_frd_gauss if frame.mag_updated else None, t_us)
         q = self._q
-        fn, fe, fd = _rotate(q, acc)
+        fn, fe, fd = quat_rotate(q, acc)
         self._f_ned = (fn, fe, fd)
         self._acc_prev = (fn, fe, fd + self._g)
         if frame.baro_updated:
@@ -484,7 +486,7 @@ class Estimator:
         pitch = math.atan2(ax, math.hypot(ay, az))
         yaw = 0.0
         if _ok3(mag, _MAG_LIMIT):
-            mn, me, _ = _rotate(quat_from_euler(roll, pitch, 0.0), mag)
+            mn, me, _ = quat_rotate(quat_from_euler(roll, pitch, 0.0), mag)
             if mn * mn + me * me > 1e-6:
                 yaw = self._decl - math.atan2(me, mn)
         self._q = quat_from_euler(roll, pitch, yaw)
@@ -1082,7 +1084,7 @@ class Estimator:
         # a GNSS error is time-correlated: averaging fixes cannot take the error below their own accuracy
         self._std = std if std > self._gnss_floor else self._gnss_floor
         w, x, y, z = self._q
-        self._abias = _rotate((w, -x, -y, -z), self._b)
+        self._abias = quat_rotate((w, -x, -y, -z), self._b)
         if self._converged or not (self._healthy and self._aligned and self._h_init and self._v_init):
             return
         p = self.params
@@ -1113,15 +1115,6 @@ def _ok3(v: object, limit: float) -> bool:
     except (TypeError, ValueError):
         return False
 
-
-def _rotate(q: tuple, v: tuple) -> tuple[float, float, float]:
-    w, x, y, z = q
-    vx, vy, vz = v
-    return (
-        (1 - 2 * (y * y + z * z)) * vx + 2 * (x * y - w * z) * vy + 2 * (x * z + w * y) * vz,
-        2 * (x * y + w * z) * vx + (1 - 2 * (x * x + z * z)) * vy + 2 * (y * z - w * x) * vz,
-        2 * (x * z - w * y) * vx + 2 * (y * z + w * x) * vy + (1 - 2 * (x * x + y * y)) * vz,
-    )
 
 
 def _left_correct(c_new: tuple, c_old: tuple, q: tuple) -> tuple[float, float, float, float]:

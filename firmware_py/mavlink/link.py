@@ -106,7 +106,16 @@ class UdpLink:
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
             self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 18)
-            self.sock.bind(config.local)
+            try:
+                self.sock.bind(config.local)
+            except OSError as exc:
+                if config.local[1] == 0:
+                    raise
+                # The link sends first, so its clients answer whatever port it has: a busy
+                # fixed port (another instance, a stale process) costs only udpout clients.
+                log.warning("link %s: local port %d busy (%s); using a free port instead",
+                            config.name, config.local[1], exc.strerror or exc)
+                self.sock.bind((config.local[0], 0))
         except OSError:
             self.sock.close()
             raise

@@ -39,7 +39,7 @@ import math
 from dataclasses import dataclass
 from typing import Callable, Mapping, Sequence
 
-from firmware_py.commander import LAND_PRESS_M, MissionLeg
+from firmware_py.commander import LAND_OVERRUN_M, MissionLeg
 from firmware_py.navigation.feasibility import FeasibilityLimits, InfeasibleTrajectoryError, check_feasibility
 from firmware_py.navigation.trajectory import (
     Figure8,
@@ -363,7 +363,7 @@ def _legs_for(item: MissionItem, ctx: PlanContext, state: _State, home, nominal_
         def build_land(start: TrajectoryPoint) -> Reference:
             rest_d = _home_d(ctx, start)[2]
             return Land(start.position, float(p["MPC_LAND_SPEED"]), float(p["MPC_ACC_MAX"]),
-                        ground_down_m=max(rest_d, start.position[2]) + LAND_PRESS_M, yaw_rad=start.yaw)
+                        ground_down_m=max(rest_d, start.position[2]) + LAND_OVERRUN_M, yaw_rad=start.yaw)
 
         legs.append(MissionLeg(seq, "land", build_land))
         return legs
@@ -380,7 +380,7 @@ def _legs_for(item: MissionItem, ctx: PlanContext, state: _State, home, nominal_
         def build_land(start: TrajectoryPoint) -> Reference:
             rest_d = _home_d(ctx, start)[2]
             return Land(start.position, float(p["MPC_LAND_SPEED"]), float(p["MPC_ACC_MAX"]),
-                        ground_down_m=max(rest_d, start.position[2]) + LAND_PRESS_M, yaw_rad=start.yaw)
+                        ground_down_m=max(rest_d, start.position[2]) + LAND_OVERRUN_M, yaw_rad=start.yaw)
 
         return [MissionLeg(seq, "return", build_return), MissionLeg(seq, "land", build_land)]
 

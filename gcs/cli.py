@@ -1,0 +1,349 @@
+"""``mmc-gcs``: the ground station of the moving-mass bi-rotor SITL.
+
+Subcommands:
+
+``mmc-gcs paper [--out DIR]``
+    The paper's experiment in one command: starts its own SITL instances, flies the
+    paper's vertical figure-8 under the nominal plant and Table 1's four conditions with
+    this autopilot's controller (lqr) and the paper's (paper), and writes the comparison,
+    Figs. 5-9 and summary.json into DIR (default ./results/paper).
+
+``mmc-gcs fly [--connect URL] [--out DIR] [figure-8 options]``
+    Connects to a running SITL (start one with ``mmc-sitl``), uploads a figure-8 mission,
+    arms, takes off, flies it, lands, disarms, and writes the recording (.tlog, CSV), the
+    metrics, Figs. 5-7 and a report into DIR (default ./results/fly).
+
+Exit statuses: 0 success; 1 the flight or a run failed; 2 bad options (nothing was sent);
+3 no vehicle, or the vehicle was lost; 4 the output folder cannot be written.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import sys
+import time
+from pathlib import Path
+
+__all__ = ["EXIT_FLIGHT", "EXIT_OK", "EXIT_OUTPUT", "EXIT_USAGE", "EXIT_VEHICLE", "build_parser", "main"]
+
+EXIT_OK, EXIT_FLIGHT, EXIT_USAGE, EXIT_VEHICLE, EXIT_OUTPUT = 0, 1, 2, 3, 4
+
+log = logging.getLogger("mmc-gcs")
+
+_EPILOG = """\
+examples:
+  mmc-gcs paper                          the paper's experiment into ./results/paper (about 2 min)
+  mmc-gcs paper --conditions nominal,cond3 --controllers lqr --out /tmp/quick
+  mmc-sitl --speedup 0 &                 then, in the same shell:
+  mmc-gcs fly --out results/fly          the paper's figure-8 on that SITL
+  mmc-gcs fly --plane horizontal --item standard --a1 2 --a2 1 --omega 0.3
+  mmc-gcs fly --dry-run --omega 3        check a mission without flying it (this one is refused)
+
+exit statuses: 0 ok, 1 flight failed, 2 bad options, 3 no vehicle / vehicle lost, 4 output not writable
+"""
+
+
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
+    return value
+
+
+def _number(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"must be finite, got {text!r}")
+    return value
+
+
+def _centre(text: str) -> tuple[float, float, float]:
+    parts = text.split(",")
+    if len(parts) != 3:
+        raise argparse.ArgumentTypeError(f"expected NORTH,EAST,ALTITUDE in metres, got {text!r}")
+    return tuple(_number(p) for p in parts)
+
+
+def _param(text: str) -> tuple[str, float]:
+    name, sep, value = text.partition("=")
+    if not sep or not name:
+        raise argparse.ArgumentTypeError(f"expected NAME=VALUE, got {text!r}")
+    return name.strip(), _number(value)
+
+
+def _names(text: str) -> list[str]:
+    return [t.strip() for t in text.split(",") if t.strip()]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Command line of ``mmc-gcs``."""
+    parser = argparse.ArgumentParser(
+        prog="mmc-gcs", formatter_class=argparse.RawDescriptionHelpFormatter, epilog=_EPILOG,
+        description="Ground station of the moving-mass-controlled bi-rotor SITL: fly figure-8 missions, record "
+                    "them (.tlog, CSV), compute tracking metrics and plot them like the paper's figures.")
+    parser.add_argument("-v", "--verbose", action="count", default=0, help="more log messages (-vv: debug)")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+
+    paper = sub.add_parser(
+        "paper", formatter_class=argparse.RawDescriptionHelpFormatter,
+        help="reproduce the paper's experiment (starts its own SITLs)",
+        description="Reproduce the paper's experiment: start SITL instances (lockstep, as fast as possible), fly the "
+                    "paper's vertical figure-8 under the nominal plant and Table 1's conditions with this autopilot's "
+                    "controller (lqr) and the paper's (paper), and write the comparison table, Figs. 5-9, "
+                    "report.md and summary.json. The flight is shortened to one full-amplitude loop after a "
+                    "one-period ramp; the metrics are over that loop.")
+    paper.add_argument("--out", default="results/paper", help="output folder (default: ./results/paper)")
+    paper.add_argument("--conditions", type=_names, default=None,
+                       help="comma-separated subset of nominal,cond1,cond2,cond3,cond4 (default: all)")
+    paper.add_argument("--controllers", type=_names, default=None, help="comma-separated subset of lqr,paper "
+                                                                        "(default: both)")
+    paper.add_argument("--jobs", type=_positive_int, default=0, help="runs at a time (default: one per core)")
+    paper.add_argument("--omega", type=_number, default=0.4, help="figure-8 omega in rad/s (default 0.4, the paper's)")
+    paper.add_argument("--loops", type=_positive_int, default=1, help="full-amplitude loops (default 1)")
+    paper.add_argument("--ramp-periods", type=_number, default=1.0,
+                       help="amplitude ramp-in/out in periods (default 1; 0: the paper's abrupt start)")
+    paper.add_argument("--sensors", default="mocap", choices=("gps", "rtk", "mocap", "mocap_gps"),
+                       help="SITL sensor preset (default mocap: measured states, as in the paper)")
+    paper.add_argument("--seed", type=int, default=1, help="turbulence and sensor-noise seed (default 1)")
+    paper.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+    fly = sub.add_parser(
+        "fly", formatter_class=argparse.RawDescriptionHelpFormatter,
+        help="fly a figure-8 mission on a running SITL and record it",
+        description="Connect to a running SITL, upload a figure-8 mission (the paper's vertical figure-8 by "
+                    "default), arm, take off, fly it, land, disarm, and write flight.tlog, flight.csv, the metrics, "
+                    "Figs. 5-7, report.md and summary.json into --out. Start the SITL first, e.g. "
+                    "`mmc-sitl --speedup 0` (its API link sends to UDP 14540, where this command listens).",
+        epilog="the figure-8: p(t) = centre + A1 sin(w t) h + A2 sin(2 w t) v, h to the right of the heading, v up "
+               "(vertical) or forward (horizontal).\nThe mission is checked with the autopilot's own planner before "
+               "anything is sent.")
+    fly.add_argument("--connect", default="udpin:127.0.0.1:14540",
+                     help="udpin:HOST:PORT to listen on (default udpin:127.0.0.1:14540, the SITL's API link), or "
+                          "udpout:HOST:PORT to send to")
+    fly.add_argument("--out", default="results/fly", help="output folder (default: ./results/fly)")
+    fly.add_argument("--plane", default="vertical", choices=("vertical", "horizontal"),
+                     help="plane of the figure-8 (default vertical, the paper's)")
+    fly.add_argument("--item", default="mmc", choices=("mmc", "standard"),
+                     help="mission item: mmc = MAV_CMD_MMC_FIGURE8 (31010) with the paper's timing (default); "
+                          "standard = MAV_CMD_DO_FIGURE_EIGHT (horizontal only)")
+    fly.add_argument("--a1", type=_number, default=1.0, help="lateral amplitude A1 in m (default 1)")
+    fly.add_argument("--a2", type=_number, default=1.0, help="second amplitude A2 in m (default 1)")
+    fly.add_argument("--omega", type=_number, default=0.4, help="omega in rad/s (default 0.4)")
+    fly.add_argument("--loops", type=int, default=1, help="full-amplitude loops (default 1)")
+    fly.add_argument("--heading", type=_number, default=0.0, help="heading in degrees (default 0, north)")
+    fly.add_argument("--centre", type=_centre, default=(0.0, 0.0, 1.5), metavar="N,E,ALT",
+                     help="centre north, east and altitude above the ground, m (default 0,0,1.5)")
+    fly.add_argument("--ramp", type=_number, default=None,
+                     help="amplitude ramp-in/out in s (default one period; 0: abrupt; ignored by --item standard, "
+                          "which ramps over 3 periods)")
+    fly.add_argument("--end", default="land", choices=("land", "rtl"), help="after the figure-8 (default land)")
+    fly.add_argument("--controller", choices=("lqr", "paper"),
+                     help="set SYS_CTRL_MODE before the flight (default: leave the vehicle's setting)")
+    fly.add_argument("--param", type=_param, action="append", default=[], metavar="NAME=VALUE",
+                     help="set a parameter before the flight (repeatable), e.g. --param MPC_TKO_SPEED=1.0")
+    fly.add_argument("--condition", default="nominal", choices=("nominal", "cond1", "cond2", "cond3", "cond4"),
+                     help="the SITL's plant condition, for the report (default nominal)")
+    fly.add_argument("--connect-timeout", type=_number, default=10.0,
+                     help="wall-clock seconds to wait for the vehicle's heartbeat (default 10)")
+    fly.add_argument("--link-timeout", type=_number, default=5.0,
+                     help="wall-clock seconds without telemetry before the vehicle counts as lost (default 5)")
+    fly.add_argument("--dry-run", action="store_true", help="check and print the mission, do not connect")
+    fly.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return parser
+
+
+def _setup_logging(verbose: int) -> None:
+    level = logging.WARNING if verbose == 0 else logging.INFO if verbose == 1 else logging.DEBUG
+    logging.basicConfig(level=level, format="%(asctime)s %(name)s %(levelname)s: %(message)s", stream=sys.stderr)
+
+
+def _error(message: str, status: int) -> int:
+    print(f"mmc-gcs: error: {message}", file=sys.stderr)
+    return status
+
+
+# ---------------------------------------------------------------------------------- paper
+def _paper(args: argparse.Namespace) -> int:
+    from .missions import MissionOptionError
+    from .paper import PaperConfig, run_paper
+    from .report import CONDITION_NAMES, CONTROLLER_NAMES
+
+    config = PaperConfig(conditions=tuple(args.conditions or CONDITION_NAMES),
+                         controllers=tuple(args.controllers or CONTROLLER_NAMES), omega_rad_s=args.omega,
+                         loops=args.loops, ramp_periods=args.ramp_periods, sensors=args.sensors, seed=args.seed,
+                         jobs=args.jobs)
+    out = Path(args.out).resolve()
+    try:
+        config.validate()
+    except ValueError as exc:
+        return _error(str(exc), EXIT_USAGE)
+    print(f"mmc-gcs paper: {len(config.conditions) * len(config.controllers)} runs "
+          f"({', '.join(config.conditions)} x {', '.join(config.controllers)}) into {out}", file=sys.stderr)
+    try:
+        result = run_paper(out, config, progress=not args.no_progress,
+                           log_level=logging.WARNING if args.verbose == 0 else logging.INFO)
+    except MissionOptionError as exc:
+        return _error(f"the figure-8 is not flyable: {exc}", EXIT_USAGE)
+    except ValueError as exc:
+        return _error(str(exc), EXIT_USAGE)
+    except OSError as exc:
+        return _error(f"cannot write the results into {out}: {exc.strerror or exc}", EXIT_OUTPUT)
+    except KeyboardInterrupt:
+        return _error("interrupted", EXIT_FLIGHT)
+    runs = result["runs"]
+    if runs:
+        print(_summary_table(runs))
+    for key, note in result.get("notes", ()):
+        print(f"mmc-gcs: note: {key}: {note}", file=sys.stderr)
+    for key, status in result["failed"]:
+        print(f"mmc-gcs: run {key} failed: {status}", file=sys.stderr)
+    if result.get("summary"):
+        print(f"\nresults: {out}\n  summary:    {result['summary']}\n  report:     {result['report']}\n"
+              f"  comparison: {result['comparison_md']}\n  wall time:  {result['wall_s']:.1f} s")
+    else:
+        print(f"mmc-gcs: no run produced results; logs are in {out}", file=sys.stderr)
+    return EXIT_FLIGHT if result["failed"] or not runs else EXIT_OK
+
+
+def _summary_table(runs) -> str:
+    lines = [f"{'condition':<9} {'controller':<10} {'RMS [m]':>9} {'max [m]':>9} {'mass peak [m]':>14} "
+             f"{'sim [s]':>8} {'wall [s]':>8}  status"]
+    for r in sorted(runs, key=lambda r: (r.condition, r.controller)):
+        m = r.metrics
+        lines.append(f"{r.condition:<9} {r.controller:<10} {m.pos_rms_m:9.4f} {m.pos_max_m:9.4f} "
+                     f"{m.mass_peak_m:14.4f} {m.sim_s:8.1f} {r.wall_s:8.1f}  {r.status}")
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------------- fly
+def _fly(args: argparse.Namespace) -> int:
+    from .connection import Connection, GcsError, VehicleLost, VehicleNotFound, parse_endpoint
+    from .missions import MissionOptionError, check_mission, describe_items, figure8_items, figure8_spec
+    from .paper import _expected_s, analyse_run, controller_of, fly_mission
+    from .progress import ProgressBar
+    from .recorder import Recorder, RecorderError
+    from .report import write_summary
+
+    params = dict(args.param)
+    try:
+        endpoint = parse_endpoint(args.connect)
+        ramp = args.ramp
+        if ramp is None and args.item == "mmc":
+            ramp = 2.0 * math.pi / args.omega if args.omega > 0 else None
+        spec = figure8_spec(plane=args.plane, item=args.item, amplitude_lateral_m=args.a1,
+                            amplitude_second_m=args.a2, omega_rad_s=args.omega, loops=args.loops,
+                            heading_deg=args.heading, centre_north_m=args.centre[0], centre_east_m=args.centre[1],
+                            centre_altitude_m=args.centre[2], ramp_s=ramp, end=args.end)
+        items = figure8_items(spec)
+        check_mission(items, params=params)
+    except (MissionOptionError, ValueError) as exc:
+        return _error(f"{exc} (nothing was sent)", EXIT_USAGE)
+    if args.dry_run:
+        print(describe_items(items))
+        return EXIT_OK
+    out = Path(args.out).resolve()
+    started = time.monotonic()
+    try:
+        recorder = Recorder(out, rate_hz=50.0)
+    except RecorderError as exc:
+        return _error(f"{exc} (nothing was sent)", EXIT_OUTPUT)
+    status = EXIT_OK
+    outcome = None
+    controller = args.controller
+    expected = _expected_s(spec, params)
+    bar = ProgressBar(expected, "fly", enabled=not args.no_progress)
+    phase = {"name": "connecting"}
+    try:
+        try:
+            conn = Connection(endpoint, recorder=recorder, stall_timeout_s=args.link_timeout)
+        except GcsError as exc:
+            return _error(str(exc), EXIT_VEHICLE)
+        with conn:
+            t0 = {"t": None}
+
+            def tick(state) -> None:
+                if state.time_s is None:
+                    return
+                if t0["t"] is None:
+                    t0["t"] = state.time_s
+                elapsed = state.time_s - t0["t"]
+                bar.update(elapsed, f"t {state.time_s:6.1f} s  {phase['name']}", phase=phase["name"])
+
+            def on_phase(name: str) -> None:
+                phase["name"] = name
+                tick(conn.state)
+
+            conn.on_tick = tick
+            try:
+                conn.connect(args.connect_timeout)
+                if controller is None:
+                    controller = controller_of(conn.get_param("SYS_CTRL_MODE"))
+            except VehicleNotFound as exc:
+                bar.close()
+                return _error(str(exc), EXIT_VEHICLE)
+            except GcsError as exc:
+                bar.close()
+                return _error(str(exc), EXIT_VEHICLE)
+            except RecorderError as exc:
+                bar.close()
+                return _error(f"recording failed: {exc}; what was recorded is in {out}", EXIT_OUTPUT)
+            outcome = fly_mission(conn, spec, params=params, controller=args.controller, on_phase=on_phase)
+            bar.close(f"{outcome.status} at t = {outcome.sim_s:.1f} s")
+    finally:
+        try:
+            recorder.close()
+        except RecorderError as exc:
+            print(f"mmc-gcs: error: {exc}", file=sys.stderr)
+            status = EXIT_OUTPUT
+    wall = time.monotonic() - started
+    if outcome is None:
+        return status
+    if outcome.error is not None:
+        exc = outcome.error
+        code = EXIT_OUTPUT if isinstance(exc, (RecorderError, OSError)) else (
+            EXIT_VEHICLE if isinstance(exc, VehicleLost) else EXIT_FLIGHT)
+        _error(f"flight failed ({outcome.status}); the recording up to then is in {recorder.tlog_path} and "
+               f"{recorder.csv_path}", code)
+        return code
+    condition = args.condition
+    label = f"{condition} / {controller}"
+    try:
+        result = analyse_run(out, recorder.csv_path, outcome, condition=condition,
+                             controller=controller if controller in ("lqr", "paper") else "lqr",
+                             wall_s=wall, label=label)
+        if result is None:
+            return _error(f"no metrics could be computed; the recording is in {out}", EXIT_FLIGHT)
+        paths = write_summary(out, [result], title=f"Figure-8 flight ({label})")
+        metrics_path = out / "metrics.json"
+        metrics_path.write_text(json.dumps(result.metrics.to_dict(), indent=2) + "\n", encoding="utf-8")
+    except OSError as exc:
+        return _error(f"cannot write the results into {out}: {exc.strerror or exc}", EXIT_OUTPUT)
+    m = result.metrics
+    print(f"figure-8 flown ({label}): RMS error {m.pos_rms_m:.4f} m, max {m.pos_max_m:.4f} m, "
+          f"mass peak {m.mass_peak_m:.4f} m, {m.sim_s:.1f} s of vehicle time in {wall:.1f} s")
+    print(f"results: {out}\n  recording: {recorder.tlog_path}, {recorder.csv_path}\n  report:    {paths['report']}\n"
+          f"  summary:   {paths['summary']}")
+    return status
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run ``mmc-gcs``; returns the exit status."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    _setup_logging(args.verbose)
+    if args.command is None:
+        parser.print_help(sys.stderr)
+        return EXIT_USAGE
+    if args.command == "paper":
+        return _paper(args)
+    return _fly(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -56,6 +56,7 @@ def bench_closed_loop(frames: int = 2500) -> list[tuple[str, float, str]]:
     """Sensors, autopilot step and the whole in-process loop, flying the paper's figure-8."""
     from firmware_py.autopilot import Autopilot
     from firmware_py.commander import MissionLeg
+    from firmware_py.navigation.feasibility import check_feasibility
     from firmware_py.navigation.trajectory import paper_figure8
     from sitl.inprocess import InProcessSim
     from sitl.sensors import SensorSuite, preset
@@ -69,7 +70,8 @@ def bench_closed_loop(frames: int = 2500) -> list[tuple[str, float, str]]:
     autopilot.commander.arm()
     autopilot.commander.takeoff(1.4)
     sim.run(10.0)
-    figure8 = paper_figure8(centre_altitude_m=1.5, ramp_s=2.0)
+    figure8 = paper_figure8(centre_altitude_m=1.5)
+    check_feasibility(figure8, autopilot.airframe)
     autopilot.commander.set_mission([MissionLeg(0, "figure-8", lambda start: figure8)])
     autopilot.commander.start_mission()
     t_sensors = t_autopilot = t_plant = 0.0

@@ -338,6 +338,8 @@ def add_software_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--gcs-port", type=int, help="ground-station UDP port (default 14550; for the GCS links)")
     parser.add_argument("--api-port", type=int, help="offboard API UDP port (default 14540 + N; for the GCS links)")
     parser.add_argument("--no-gcs", action="store_true", help="run without the ground-station links")
+    parser.add_argument("--param-file", help="JSON file the parameters persist to across restarts "
+                                             "(default: none, every run starts from the declared defaults)")
 
 
 def build_services(args: argparse.Namespace, software: FlightSoftware) -> list[LinkService]:
@@ -400,7 +402,10 @@ def build_software(args: argparse.Namespace, airframe: Airframe, home) -> Flight
     else:
         from firmware_py.autopilot import Autopilot
 
-        autopilot = Autopilot(airframe=airframe, home=home, controller=args.controller)
+        from firmware_py.params import ParamStore
+
+        params = ParamStore(path=args.param_file) if getattr(args, "param_file", None) else None
+        autopilot = Autopilot(airframe=airframe, params=params, home=home, controller=args.controller)
     software = FlightSoftware(autopilot)
     software.services.extend(build_services(args, software))
     return software

@@ -1,7 +1,9 @@
 """The hardware-in-the-loop contract between the simulated vehicle and the autopilot.
 
-These immutable records are what crosses the vehicle/autopilot boundary, in-process as
-objects and between processes as MAVLink HIL messages (see docs/protocol.md). Frames:
+These records are what crosses the vehicle/autopilot boundary, in-process as objects and
+between processes as MAVLink HIL messages (see docs/protocol.md). Treat them as immutable:
+they are plain slotted dataclasses, not frozen ones, only because a frozen dataclass costs
+about 3 µs more to build and several are built per 4 ms frame. Frames:
 NED (north, east, down) for the world, FRD (forward, right, down) for the body, with the
 origin at the frame centre where the thrust acts. Quaternions are scalar-first
 ``(w, x, y, z)`` and rotate body vectors into NED.
@@ -17,7 +19,7 @@ from dataclasses import dataclass, field
 __all__ = ["ActuatorCommand", "GpsFix", "PoseFix", "SensorFrame", "TruthState"]
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class ActuatorCommand:
     """Set-points for the four actuators.
 
@@ -38,7 +40,7 @@ class ActuatorCommand:
     armed: bool = True
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class GpsFix:
     """One GNSS solution, as HIL_GPS carries it (SI units here)."""
 
@@ -53,7 +55,7 @@ class GpsFix:
     satellites_visible: int
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class PoseFix:
     """An external pose (motion capture or vision), as ATT_POS_MOCAP carries it."""
 
@@ -64,7 +66,7 @@ class PoseFix:
     attitude_std_rad: float
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class SensorFrame:
     """Everything the flight controller reads in one IMU period.
 
@@ -88,7 +90,7 @@ class SensorFrame:
     pose: PoseFix | None = None
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class TruthState:
     """Ground truth of the plant at one instant (for sensors, logs and metrics).
 

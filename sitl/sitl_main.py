@@ -88,6 +88,10 @@ def autopilot_argv(args: argparse.Namespace) -> list[str]:
         argv += ["--airframe", args.airframe]
     if args.controller:
         argv += ["--controller", args.controller]
+    if args.no_gcs:
+        argv += ["--no-gcs"]
+    if args.param_file:
+        argv += ["--param-file", args.param_file]
     if args.script:
         argv += ["--script", args.script, "--script-alt", repr(args.script_alt),
                  "--script-hover", repr(args.script_hover), "--script-give-up", repr(args.script_give_up)]

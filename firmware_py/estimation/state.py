@@ -7,7 +7,7 @@ from dataclasses import dataclass
 __all__ = ["EstimatorState"]
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class EstimatorState:
     """State estimate at one instant (NED world, FRD body, origin at the frame centre).
 

@@ -47,6 +47,8 @@ LAND_OVERRUN_M = 2.0
 LAND_THRUST_RATIO = 0.6
 LAND_SPEED_M_S = 0.15
 LAND_CONFIRM_S = 0.5
+#: ... or the descending reference has left the (motionless) vehicle this far behind.
+LAND_STALL_M = 0.5
 
 #: Failsafe action parameter values.
 ACTION_NONE, ACTION_HOLD, ACTION_RETURN, ACTION_LAND = 0, 1, 2, 3
@@ -454,7 +456,10 @@ class Commander:
             return
         still = abs(est.velocity_ned_m_s[2]) < LAND_SPEED_M_S
         if thrust_ratio is not None:
-            grounded = thrust_ratio < LAND_THRUST_RATIO
+            # A controller without integral action (the paper's baseline) keeps some thrust on
+            # the ground; it is grounded once it cannot follow the reference down any more.
+            stalled = self.point.position[2] - est.position_ned_m[2] > LAND_STALL_M
+            grounded = thrust_ratio < LAND_THRUST_RATIO or stalled
         else:
             home_d = self.home_ned_m[2] if self.home_ned_m else 0.0
             grounded = est.position_ned_m[2] > home_d - 0.05

@@ -149,6 +149,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help="set a parameter before the flight (repeatable), e.g. --param MPC_TKO_SPEED=1.0")
     fly.add_argument("--condition", default="nominal", choices=("nominal", "cond1", "cond2", "cond3", "cond4"),
                      help="the SITL's plant condition, for the report (default nominal)")
+    fly.add_argument("--home", default=None, metavar="LAT,LON,ALT",
+                     help="the SITL's --home (its NED origin), if not the default; for the ground truth")
     fly.add_argument("--connect-timeout", type=_number, default=10.0,
                      help="wall-clock seconds to wait for the vehicle's heartbeat (default 10)")
     fly.add_argument("--link-timeout", type=_number, default=5.0,
@@ -183,7 +185,8 @@ def _paper(args: argparse.Namespace) -> int:
         config.validate()
     except ValueError as exc:
         return _error(str(exc), EXIT_USAGE)
-    print(f"mmc-gcs paper: {len(config.conditions) * len(config.controllers)} runs "
+    count = len(config.conditions) * len(config.controllers)
+    print(f"mmc-gcs paper: {count} run{'s' if count != 1 else ''} "
           f"({', '.join(config.conditions)} x {', '.join(config.controllers)}) into {out}", file=sys.stderr)
     try:
         result = run_paper(out, config, progress=not args.no_progress,
@@ -223,15 +226,18 @@ def _summary_table(runs) -> str:
 
 # ---------------------------------------------------------------------------------- fly
 def _fly(args: argparse.Namespace) -> int:
-    from .connection import Connection, GcsError, VehicleLost, VehicleNotFound, parse_endpoint
+    from .connection import Connection, GcsError, VehicleLost, parse_endpoint
     from .missions import MissionOptionError, check_mission, describe_items, figure8_items, figure8_spec
-    from .paper import _expected_s, analyse_run, controller_of, fly_mission
+    from .paper import analyse_run, controller_of, expected_flight_s, fly_mission
     from .progress import ProgressBar
     from .recorder import Recorder, RecorderError
     from .report import write_summary
 
+    from sitl.link import parse_home
+
     params = dict(args.param)
     try:
+        home = parse_home(args.home) if args.home else None
         endpoint = parse_endpoint(args.connect)
         ramp = args.ramp
         if ramp is None and args.item == "mmc":
@@ -250,13 +256,13 @@ def _fly(args: argparse.Namespace) -> int:
     out = Path(args.out).resolve()
     started = time.monotonic()
     try:
-        recorder = Recorder(out, rate_hz=50.0)
+        recorder = Recorder(out, home=home, rate_hz=50.0)
     except RecorderError as exc:
         return _error(f"{exc} (nothing was sent)", EXIT_OUTPUT)
     status = EXIT_OK
     outcome = None
     controller = args.controller
-    expected = _expected_s(spec, params)
+    expected = expected_flight_s(spec, params)
     bar = ProgressBar(expected, "fly", enabled=not args.no_progress)
     phase = {"name": "connecting"}
     try:
@@ -284,9 +290,6 @@ def _fly(args: argparse.Namespace) -> int:
                 conn.connect(args.connect_timeout)
                 if controller is None:
                     controller = controller_of(conn.get_param("SYS_CTRL_MODE"))
-            except VehicleNotFound as exc:
-                bar.close()
-                return _error(str(exc), EXIT_VEHICLE)
             except GcsError as exc:
                 bar.close()
                 return _error(str(exc), EXIT_VEHICLE)
@@ -295,6 +298,8 @@ def _fly(args: argparse.Namespace) -> int:
                 return _error(f"recording failed: {exc}; what was recorded is in {out}", EXIT_OUTPUT)
             outcome = fly_mission(conn, spec, params=params, controller=args.controller, on_phase=on_phase)
             bar.close(f"{outcome.status} at t = {outcome.sim_s:.1f} s")
+            for note in outcome.notes:
+                print(f"mmc-gcs: note: {note}", file=sys.stderr)
     finally:
         try:
             recorder.close()

@@ -249,7 +249,8 @@ class Connection:
     endpoint : str or Endpoint
         Default ``udpin:127.0.0.1:14540`` (the autopilot's API link sends there first).
     recorder : gcs.recorder.Recorder, optional
-        Gets every received message and every message sent.
+        Gets every received message and every message sent. If it fails (disk full), the
+        next wait or request raises its error once; the session then goes on unrecorded.
     sock : socket.socket, optional
         An already bound UDP socket to use instead of opening ``endpoint`` (the session
         owns it from then on).
@@ -299,6 +300,7 @@ class Connection:
         self._last_rx_wall = time.monotonic()
         self._last_clock_wall = time.monotonic()
         self._error: BaseException | None = None
+        self._error_raised = False
         self._lost: str | None = None
         self._param_types: dict[str, int] = {}
         self._text_chunks: dict[int, list[str]] = {}
@@ -542,8 +544,9 @@ class Connection:
 
     # ------------------------------------------------------------------ waiting
     def _raise_pending(self, check_stall: bool = True, clock: bool = False) -> None:
-        """Under the lock: raise a recorder error or a lost vehicle."""
-        if self._error is not None:
+        """Under the lock: raise a recorder error (once: the session goes on unrecorded) or a lost vehicle."""
+        if self._error is not None and not self._error_raised:
+            self._error_raised = True
             raise self._error
         why = self.alive() if self.alive is not None else None
         t = self.state.time_s
@@ -554,11 +557,14 @@ class Connection:
             raise VehicleLost(f"{self._lost}{at}")
         if check_stall:
             now = time.monotonic()
-            silent = now - (self._last_clock_wall if clock else self._last_rx_wall)
+            silent_rx = now - self._last_rx_wall
+            silent = max(silent_rx, now - self._last_clock_wall) if clock else silent_rx
             if silent > self.stall_timeout_s:
-                what = "vehicle clock has not advanced" if clock else "no message from the vehicle"
-                raise VehicleLost(f"{what} for {silent:.1f} s of wall clock{at}: the SITL stopped, died or "
-                                  "stopped sending to this ground station")
+                if silent_rx >= silent - 0.5:
+                    raise VehicleLost(f"no message from the vehicle for {silent_rx:.1f} s of wall clock{at}: the "
+                                      "SITL stopped, died or stopped sending to this ground station")
+                raise VehicleLost(f"the vehicle clock has not advanced for {silent:.1f} s of wall clock{at} "
+                                  "although messages still arrive: the simulation is stalled")
 
     def check(self) -> None:
         """Raise at once if the link is lost or recording failed (see :meth:`wait_until`)."""
@@ -567,7 +573,7 @@ class Connection:
 
     def wait_until(self, predicate: Callable[[VehicleState], Any], timeout_s: float, what: str = "condition",
                    on_timeout: Callable[[VehicleState], str] | None = None,
-                   abort: Callable[[VehicleState], str | None] | None = None) -> Any:
+                   abort: Callable[[VehicleState], str | None] | None = None, abort_grace_s: float = 0.5) -> Any:
         """Wait until ``predicate(state)`` is truthy; return its value.
 
         Parameters
@@ -581,7 +587,10 @@ class Connection:
         on_timeout : callable, optional
             Extra detail for the timeout message, from the state.
         abort : callable, optional
-            Returns a reason to give up at once (e.g. the vehicle left the mission), else None.
+            Returns a reason to give up (e.g. the vehicle left the mission), else None; the
+            wait gives up once the reason has held for ``abort_grace_s`` of vehicle time (so
+            that messages reporting one event in a different order do not trip it).
+        abort_grace_s : float
 
         Raises
         ------
@@ -594,6 +603,7 @@ class Connection:
             the vehicle clock advancing.
         """
         next_tick = 0.0
+        abort_since: float | None = None
         with self._cond:
             start = self.state.time_s
             while True:
@@ -602,9 +612,13 @@ class Connection:
                     return value
                 if abort is not None:
                     reason = abort(self.state)
-                    if reason:
-                        t = self.state.time_s
-                        raise FlightAborted(f"{what}: {reason} (t = {t if t is not None else math.nan:.2f} s)")
+                    t = self.state.time_s if self.state.time_s is not None else 0.0
+                    if not reason:
+                        abort_since = None
+                    elif abort_since is None:
+                        abort_since = t
+                    elif t - abort_since >= abort_grace_s:
+                        raise FlightAborted(f"{what}: {reason} (t = {t:.2f} s)")
                 self._raise_pending(clock=True)
                 now_t = self.state.time_s
                 if start is None:

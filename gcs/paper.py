@@ -11,10 +11,11 @@ The same flight procedure serves ``mmc-gcs fly`` against a SITL the user started
 :func:`fly_mission` (upload, arm, fly, land, disarm) and :func:`analyse_run` (metrics,
 Figs. 5-7, the run's report).
 
-To keep the experiment short the figure-8 is one full-amplitude loop at the paper's
-omega = 0.4 rad/s after a one-period amplitude ramp (metrics are taken over the loop, as
-the issue asks: after the ramp-in), preceded by a brisk take-off and followed by a brisk
-landing (:data:`PAPER_PARAMS`).
+To keep the experiment short (ten runs in under two minutes on two cores) the figure-8 is
+one full-amplitude loop at the paper's omega = 0.4 rad/s after a one-period amplitude ramp,
+preceded by a brisk take-off (:data:`PAPER_PARAMS`); the metrics are taken over that loop
+(after the ramp-in, as the issue asks) and each run ends with it: the ramp-out and the
+landing, which are not measured, are not flown (:attr:`PaperConfig.stop_after_window`).
 """
 
 from __future__ import annotations
@@ -36,7 +37,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
-from .connection import Connection, GcsError, VehicleLost, WaitTimeout
+from .connection import Connection, FlightAborted, GcsError, VehicleLost, WaitTimeout
 from .metrics import MetricsError, compute_metrics
 from .missions import MAV_CMD_MMC_FIGURE8, Figure8Spec, check_mission, figure8_items, figure8_spec, figure8_timing
 from .progress import ProgressBar
@@ -50,6 +51,7 @@ __all__ = [
     "SitlProcess",
     "analyse_run",
     "controller_of",
+    "expected_flight_s",
     "fly_mission",
     "paper_spec",
     "run_paper",
@@ -68,9 +70,11 @@ PAPER_PARAMS: dict[str, float] = {
 #: SYS_CTRL_MODE value of each controller name.
 CONTROLLER_MODES = {"lqr": 0, "paper": 1}
 
-#: Telemetry rates (Hz of vehicle time) requested for the recording: the reference at the
-#: ground-truth rate, so that the table's sample-and-hold compares samples of the same instant.
-_RECORDING_RATES = {"POSITION_TARGET_LOCAL_NED": 50.0, "LOCAL_POSITION_NED": 50.0}
+#: Telemetry rates (Hz of vehicle time) requested for the flight: the reference and the estimate
+#: at the ground-truth rate, so that the table's sample-and-hold compares samples of the same
+#: instant (at the default 10 Hz the held reference alone adds ~2.5 cm RMS at the figure-8's
+#: speed); SYS_STATUS faster, so that the pre-arm check is seen passing at once.
+_RECORDING_RATES = {"POSITION_TARGET_LOCAL_NED": 50.0, "LOCAL_POSITION_NED": 50.0, "SYS_STATUS": 10.0}
 
 _LOOPBACK = "127.0.0.1"
 _DO_FIGURE_EIGHT = 35
@@ -132,11 +136,18 @@ class FlightOutcome:
     notes: list[str] = field(default_factory=list)
 
 
-def _expected_s(spec: Figure8Spec, params: Mapping[str, float]) -> float:
+def expected_flight_s(spec: Figure8Spec, params: Mapping[str, float], stop_after_window: bool = False) -> float:
+    """Rough vehicle time of a figure-8 flight (for progress and timeouts), s.
+
+    With ``stop_after_window``: until the end of the measured loop (no ramp-out, no landing).
+    """
     climb = spec.centre_altitude_m / float(params.get("MPC_TKO_SPEED", 0.5)) + 2.0
-    descent = spec.centre_altitude_m / float(params.get("MPC_LAND_SPEED", 0.3)) + 3.0
     transit = math.hypot(spec.centre_north_m, spec.centre_east_m) / float(params.get("MPC_XY_CRUISE", 1.0)) * 2.5
-    return 3.0 + climb + transit + figure8_timing(spec)[2] + descent
+    ramp, steady, total = figure8_timing(spec)
+    if stop_after_window:
+        return 2.0 + climb + transit + ramp + steady + 0.5
+    descent = spec.centre_altitude_m / float(params.get("MPC_LAND_SPEED", 0.3)) + 3.0
+    return 3.0 + climb + transit + total + descent
 
 
 def fly_mission(conn: Connection, spec: Figure8Spec, *, params: Mapping[str, float] | None = None,
@@ -197,16 +208,16 @@ def fly_mission(conn: Connection, spec: Figure8Spec, *, params: Mapping[str, flo
         for name, rate in _RECORDING_RATES.items():
             conn.set_message_rate(name, rate)
         conn.set_params(params)
-        enter("waiting for the estimator and home")
-        conn.wait_ready(ready_timeout_s)
         enter("uploading the mission")
         conn.upload_mission(items)
+        enter("waiting for the estimator and home")
+        conn.wait_ready(ready_timeout_s)
         enter("arming")
         conn.arm()
         conn.start_mission(0)
         enter("flying the mission")
         conn.wait_mode("mission", 5.0)
-        budget = _expected_s(spec, {**_DEFAULTS, **params}) + 30.0
+        budget = expected_flight_s(spec, {**_DEFAULTS, **params}) + 30.0
         t0 = conn.wait_mission_current(figure_seq, budget)
         if starts_with_item:
             outcome.manoeuvre = (t0, t0 + total)
@@ -217,7 +228,6 @@ def fly_mission(conn: Connection, spec: Figure8Spec, *, params: Mapping[str, flo
             conn.wait_until(lambda s: s.time_s is not None and s.time_s >= end, end - t0 + 30.0,
                             "end of the measured loop", abort=conn.left_mission)
             outcome.manoeuvre = (t0, end)
-            outcome.notes.append("stopped after the measured loop (the ramp-out and the landing were not flown)")
             enter("done")
             outcome.sim_s = conn.state.time_s
             return outcome
@@ -232,8 +242,8 @@ def fly_mission(conn: Connection, spec: Figure8Spec, *, params: Mapping[str, flo
     except (GcsError, RecorderError, OSError) as exc:
         outcome.status = f"{phase}: {exc}"
         outcome.error = exc
-        log.error("flight stopped while %s: %s", phase, exc)
-        if not isinstance(exc, VehicleLost):
+        log.info("flight stopped while %s: %s", phase, exc)
+        if not isinstance(exc, (VehicleLost, FlightAborted)):  # lost: nobody to tell; aborted: the vehicle acts
             _try_to_land(conn)
     outcome.sim_s = conn.state.time_s if conn.state.time_s is not None else math.nan
     return outcome
@@ -384,18 +394,25 @@ class SitlProcess:
     speedup, duration_s : float
     command : sequence of str, optional
         The launcher (default: this Python's ``-m sitl.sitl_main``).
+    api_port : int, optional
+        Send the API link to this port instead (for a ground station in another process,
+        which must bind it); then :meth:`connection` is not available.
     """
 
     def __init__(self, instance: int, options: Sequence[str] = (), *, log_path: str | Path, speedup: float = 0.0,
-                 duration_s: float = 600.0, command: Sequence[str] | None = None) -> None:
+                 duration_s: float = 600.0, command: Sequence[str] | None = None,
+                 api_port: int | None = None) -> None:
         self.instance = int(instance)
         self.system_id = 1 + self.instance
         self.log_path = Path(log_path)
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock: socket.socket | None = None
+        if api_port is None:
+            self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            self.sock.bind((_LOOPBACK, 0))
+            api_port = self.sock.getsockname()[1]
+        self.api_port = int(api_port)
         self.sink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.bind((_LOOPBACK, 0))
         self.sink.bind((_LOOPBACK, 0))
-        self.api_port = self.sock.getsockname()[1]
         launcher = list(command) if command is not None else [sys.executable, "-m", "sitl.sitl_main"]
         self.argv = launcher + ["-i", str(self.instance), "--speedup", repr(float(speedup)),
                                 "--duration", repr(float(duration_s)), "--api-port", str(self.api_port),
@@ -420,6 +437,8 @@ class SitlProcess:
 
     def connection(self, recorder=None, stall_timeout_s: float = 5.0) -> Connection:
         """A session on this SITL's API link (owns the socket from then on)."""
+        if self.sock is None:
+            raise GcsError("this SITL's API socket is not ours (given api_port, or already in use)")
         conn = Connection(f"udpin:{_LOOPBACK}:{self.api_port}", sock=self.sock, recorder=recorder,
                           target_system=self.system_id, stall_timeout_s=stall_timeout_s, alive=self.alive)
         self.sock = None
@@ -434,6 +453,16 @@ class SitlProcess:
                         self.group = int(line.rsplit("process group", 1)[1].split()[0])
                         break
         return self.group
+
+    def kill(self) -> None:
+        """SIGKILL the launcher and the vehicle and autopilot at once (fault injection)."""
+        group = self._children_group()
+        for pgid in (group, self.process.pid):
+            if pgid is not None:
+                with contextlib.suppress(ProcessLookupError, PermissionError):
+                    os.killpg(pgid, signal.SIGKILL)
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            self.process.wait(timeout=5.0)
 
     def stop(self, grace_s: float = 5.0) -> int | None:
         """Stop the SITL and its children; returns the launcher's exit status."""
@@ -464,6 +493,7 @@ class SitlProcess:
             if s is not None:
                 s.close()
         self.sock = None
+        self.sink = None
         self._log.close()
 
     def __enter__(self) -> "SitlProcess":
@@ -547,7 +577,7 @@ def _fly_case(case: _Case, out_dir: str, config: PaperConfig, spec: Figure8Spec)
     started = time.monotonic()
     run_dir = Path(out_dir) / case.key
     run_dir.mkdir(parents=True, exist_ok=True)
-    expected = _expected_s(spec, {**_DEFAULTS, **config.params})
+    expected = expected_flight_s(spec, {**_DEFAULTS, **config.params}, config.stop_after_window)
 
     def report(t: float | None, text: str) -> None:
         if queue is not None:
@@ -594,8 +624,12 @@ def _fly_case(case: _Case, out_dir: str, config: PaperConfig, spec: Figure8Spec)
         except (OSError, ValueError) as exc:
             log.error("%s: cannot analyse the recording: %s", case.key, exc)
     report(outcome.sim_s, "done")
+    notes = list(outcome.notes)
+    aborted = isinstance(outcome.error, FlightAborted)
+    if aborted:
+        notes.append(f"the flight ended early, a result rather than a failure of the run: {outcome.status}")
     return {"case": case, "result": result, "status": outcome.status, "wall_s": time.monotonic() - started,
-            "sim_s": outcome.sim_s, "notes": list(outcome.notes)}
+            "sim_s": outcome.sim_s, "notes": notes, "aborted": aborted}
 
 
 _progress_queue = None
@@ -627,7 +661,9 @@ def run_paper(out_dir: str | Path = "results/paper", config: PaperConfig | None 
     -------
     dict
         ``summary`` (path of summary.json), ``report``, ``comparison_md``, ``runs`` (list of
-        RunResult), ``failed`` and ``notes`` (lists of (run, text)), ``wall_s``.
+        RunResult), ``failed`` and ``notes`` (lists of (run, text)), ``wall_s``. A run whose
+        vehicle left the mission (a failsafe after losing control) is a result, not a
+        failure: it has metrics over what was flown, its reason in ``status`` and a note.
 
     Raises
     ------
@@ -686,12 +722,40 @@ def run_paper(out_dir: str | Path = "results/paper", config: PaperConfig | None 
             raise
     bar.close(f"{len(outputs)} runs in {time.monotonic() - started:.0f} s")
     runs = [o["result"] for o in outputs if o["result"] is not None]
-    failed = [(o["case"].key, o["status"]) for o in outputs if o["result"] is None or o["status"] != "ok"]
+    failed = [(o["case"].key, o["status"]) for o in outputs
+              if o["result"] is None or (o["status"] != "ok" and not o.get("aborted"))]
     notes = [(o["case"].key, note) for o in outputs for note in o.get("notes", ())]
     overlays = _overlays(out, runs, spec)
     paths = write_summary(out, runs, overlays=overlays) if runs else {}
     wall = time.monotonic() - started
+    if paths:
+        _append_method(Path(paths["report"]), config, spec, jobs, wall, failed, notes)
     return {**paths, "runs": runs, "failed": failed, "notes": notes, "wall_s": wall, "overlays": overlays}
+
+
+def _append_method(report: Path, config: PaperConfig, spec: Figure8Spec, jobs: int, wall_s: float,
+                   failed: Sequence[tuple[str, str]], notes: Sequence[tuple[str, str]]) -> None:
+    """Add how the runs were flown to report.md."""
+    ramp, steady, _ = figure8_timing(spec)
+    lines = [
+        "", "## How the runs were flown", "",
+        f"- Figure-8: vertical, east = {spec.amplitude_lateral_m:g} sin({spec.omega_rad_s:g} t), altitude = "
+        f"{spec.centre_altitude_m:g} + {spec.amplitude_second_m:g} sin({2 * spec.omega_rad_s:g} t) m, as one "
+        f"mission item (MAV_CMD_MMC_FIGURE8) after a take-off to its centre; amplitude ramp {ramp:.1f} s, then "
+        f"{spec.loops} loop(s) ({steady:.1f} s) over which the metrics are taken (ground truth, "
+        "HIL_STATE_QUATERNION, against the reference, POSITION_TARGET_LOCAL_NED, both at 50 Hz).",
+        "- " + ("Each run ends after the measured loop: the ramp-out and the landing are not flown." if
+               config.stop_after_window else "Each run flies the ramp-out and lands."),
+        f"- SITL: `mmc-sitl --speedup {config.speedup:g} --sensors {config.sensors} --seed {config.seed} "
+        "--condition <condition> --controller <controller>`, lockstep, one instance per run on its own ports, "
+        f"{jobs} at a time; {wall_s:.0f} s wall clock in all.",
+        "- Parameters set before each flight: " + ", ".join(f"`{k}` = {v:g}" for k, v in config.params.items())
+        + " (a brisk take-off and landing; the figure-8 has its own timing).",
+    ]
+    for key, text in list(notes) + [(k, f"failed: {t}") for k, t in failed]:
+        lines.append(f"- `{key}`: {text}")
+    with open(report, "a", encoding="utf-8") as f:
+        f.write("\n".join(lines) + "\n")
 
 
 def _overlays(out: Path, runs: Sequence[RunResult], spec: Figure8Spec) -> dict[str, Path]:

@@ -9,6 +9,7 @@ by ``log_step`` or the phase text changed, so logs stay short and readable::
 
 from __future__ import annotations
 
+import shutil
 import sys
 import time
 from typing import TextIO
@@ -75,8 +76,7 @@ class ProgressBar:
             if now - self._last_draw < 0.1 and text == self._last_text:
                 return
             line = self._line(value, text)
-            columns = 120
-            line = line[:columns - 1]
+            line = line[:shutil.get_terminal_size((120, 24)).columns - 1]
             pad = max(0, self._line_len - len(line))
             self.stream.write("\r" + line + " " * pad)
             self._line_len = len(line)

@@ -36,14 +36,15 @@ __all__ = ["ACTUATOR_OUTPUT_MAP", "COLUMNS", "Recorder", "RecorderError", "as_ta
 
 log = logging.getLogger(__name__)
 
-#: ACTUATOR_OUTPUT_STATUS.actuator index of each actuator column. This is an assumed
-#: mapping (rotor speeds in rad/s, mass positions in metres, SI values rather than
-#: normalised outputs); the ``active`` bitmask is not consulted. Change it here only.
+#: ACTUATOR_OUTPUT_STATUS.actuator index of each actuator column: the autopilot sends the
+#: commanded values in [0:4] and the measured ones (ESC telemetry, servo potentiometers) in
+#: [4:8] (docs/gcs.md); the table records the measured ones, as the paper's Figs. 7 and 9
+#: plot the masses' actual displacement. SI units. Change it here only.
 ACTUATOR_OUTPUT_MAP: dict[str, int] = {
-    "rotor1_rad_s": 0,
-    "rotor2_rad_s": 1,
-    "chi_m": 2,
-    "upsilon_m": 3,
+    "rotor1_rad_s": 4,
+    "rotor2_rad_s": 5,
+    "chi_m": 6,
+    "upsilon_m": 7,
 }
 
 #: Table columns, in CSV order.

@@ -115,9 +115,9 @@ def test_bad_references_are_refused_before_flight():
     assert stats["max_dev_m"] < 0.02
 
 
-@pytest.mark.parametrize("sensors", ["mocap", "gps"])
-def test_land_detection_disarms_only_on_the_ground(sensors):
-    flight = make_flight(sensors=sensors)
+@pytest.mark.parametrize("sensors, controller", [("mocap", "lqr"), ("gps", "lqr"), ("mocap", "paper")])
+def test_land_detection_disarms_only_on_the_ground(sensors, controller):
+    flight = make_flight(sensors=sensors, controller=controller)
     take_off_to_centre(flight)
     ap = flight.autopilot
     assert ap.commander.land()

@@ -1,0 +1,298 @@
+"""``mmc-gcs`` end to end, bad input and faults.
+
+Bad options are refused before anything is sent; an unreachable SITL, a SITL killed in
+flight, an unwritable output folder and a full disk (RLIMIT_FSIZE) end the command with a
+clear message and a non-zero status, with everything recorded up to then flushed and
+readable. The ground station runs as a subprocess (``python -m gcs.cli``, the code behind
+the ``mmc-gcs`` script) against real ``mmc-sitl`` processes; every process is stopped in
+``finally`` (by pid and process group), and every wait is bounded.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import resource
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from gcs import cli
+from gcs.metrics import compute_metrics
+from gcs.missions import MissionOptionError, check_mission, figure8_items, figure8_spec
+from gcs.paper import SitlProcess, free_instance
+from gcs.recorder import COLUMNS, load_table
+from gcs.report import validate_summary
+
+GCS = [sys.executable, "-m", "gcs.cli"]
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@contextlib.contextmanager
+def gcs_process(args, log_path: Path, preexec_fn=None, cwd=None):
+    """``mmc-gcs`` as a subprocess in its own process group; killed on exit if still running."""
+    with open(log_path, "wb") as log:
+        proc = subprocess.Popen(GCS + list(args), stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                process_group=0, preexec_fn=preexec_fn, cwd=cwd)
+        try:
+            yield proc
+        finally:
+            if proc.poll() is None:
+                with contextlib.suppress(ProcessLookupError):
+                    os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait(timeout=10)
+
+
+@contextlib.contextmanager
+def external_sitl(tmp_path, api_port: int, *options: str, duration_s: float = 120.0):
+    """A SITL whose API link sends to ``api_port`` (bound by the ground station under test)."""
+    sitl = SitlProcess(free_instance(), ["--sensors", "mocap", "--seed", "1", *options],
+                       log_path=tmp_path / "sitl.log", speedup=0.0, duration_s=duration_s, api_port=api_port)
+    try:
+        yield sitl
+    finally:
+        sitl.stop()
+
+
+def wait_for(predicate, timeout_s: float, what: str, proc=None):
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        value = predicate()
+        if value:
+            return value
+        if proc is not None and proc.poll() is not None:
+            raise AssertionError(f"{what}: the ground station exited early with status {proc.returncode}")
+        time.sleep(0.1)
+    raise AssertionError(f"{what}: not within {timeout_s} s")
+
+
+def flying(csv_path: Path, altitude_m: float = 1.0):
+    """True once the recording shows the vehicle armed above ``altitude_m``."""
+    if not csv_path.exists():
+        return False
+    try:
+        table = load_table(csv_path)
+    except ValueError:  # created, header not flushed yet
+        return False
+    if table["time_s"].size == 0:
+        return False
+    return bool(np.any((table["armed"] == 1) & (-table["truth_z_m"] > altitude_m)))
+
+
+def assert_recording_readable(out: Path, rows_at_least: int = 1) -> dict:
+    table = load_table(out / "flight.csv")
+    assert list(table) == list(COLUMNS)
+    assert table["time_s"].size >= rows_at_least
+    tool = Path(sys.executable).parent / "mavlogdump.py"
+    if tool.exists():
+        dump = subprocess.run([sys.executable, str(tool), "--types", "HEARTBEAT", str(out / "flight.tlog")],
+                              capture_output=True, text=True, env={**os.environ, "MAVLINK20": "1"}, timeout=60)
+        assert dump.returncode == 0, dump.stderr
+        if rows_at_least > 1:
+            assert "HEARTBEAT" in dump.stdout
+    return table
+
+
+# ---------------------------------------------------------------------------------- bad input
+@pytest.mark.parametrize("argv, expected", [
+    (["fly", "--omega", "3"], "not flyable"),
+    (["fly", "--omega", "0"], "omega"),
+    (["fly", "--a2", "1.4"], "dips"),
+    (["fly", "--item", "standard"], "horizontal"),
+    (["fly", "--plane", "horizontal", "--item", "standard", "--a1", "1", "--a2", "2"], "A2 <= A1"),
+    (["fly", "--loops", "0"], "loops"),
+    (["fly", "--ramp", "-1"], "ramp"),
+    (["fly", "--centre", "0,0,0.3"], "dips"),
+    (["fly", "--centre", "500,0,1.5"], "geofence"),
+    (["fly", "--connect", "udpin:127.0.0.1:notaport"], "bad endpoint"),
+])
+def test_infeasible_or_bad_mission_options_are_refused_before_sending(argv, expected, tmp_path, capsys):
+    vehicle = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    vehicle.bind(("127.0.0.1", 0))
+    vehicle.setblocking(False)
+    try:
+        if "--connect" not in argv:
+            argv = argv + ["--connect", f"udpout:127.0.0.1:{vehicle.getsockname()[1]}"]
+        status = cli.main(argv + ["--out", str(tmp_path / "out"), "--no-progress"])
+        err = capsys.readouterr().err
+        assert status == cli.EXIT_USAGE
+        assert expected in err and "error" in err
+        with pytest.raises(BlockingIOError):
+            vehicle.recv(100)  # nothing was sent
+        assert not (tmp_path / "out").exists()
+    finally:
+        vehicle.close()
+
+
+@pytest.mark.parametrize("argv, expected", [
+    (["fly", "--omegaa", "1"], "unrecognized arguments"),
+    (["fly", "--plane", "diagonal"], "invalid choice"),
+    (["fly", "--centre", "1,2"], "NORTH,EAST,ALTITUDE"),
+    (["fly", "--param", "MPC_TKO_SPEED"], "NAME=VALUE"),
+    (["fly", "--omega", "nan"], "finite"),
+    (["paper", "--jobs", "-1"], "must be >= 0"),
+])
+def test_unknown_options_are_usage_errors(argv, expected, capsys):
+    with pytest.raises(SystemExit) as info:
+        cli.main(argv)
+    assert info.value.code == cli.EXIT_USAGE
+    assert expected in capsys.readouterr().err
+
+
+def test_paper_refuses_unknown_conditions_and_controllers(tmp_path, capsys):
+    assert cli.main(["paper", "--conditions", "nominal,cond9", "--out", str(tmp_path)]) == cli.EXIT_USAGE
+    assert "cond9" in capsys.readouterr().err
+    assert cli.main(["paper", "--controllers", "pid", "--out", str(tmp_path)]) == cli.EXIT_USAGE
+    assert "pid" in capsys.readouterr().err
+    assert cli.main(["paper", "--omega", "3", "--out", str(tmp_path)]) == cli.EXIT_USAGE
+    assert "not flyable" in capsys.readouterr().err
+    assert not list(tmp_path.iterdir())
+
+
+def test_mission_option_errors_name_the_option():
+    with pytest.raises(MissionOptionError, match="unknown figure-8 option.*omegaa"):
+        figure8_spec(omegaa=1.0)
+    with pytest.raises(MissionOptionError, match="plane"):
+        figure8_spec(plane="diagonal")
+    with pytest.raises(MissionOptionError, match="thrust"):
+        check_mission(figure8_items(omega_rad_s=3.0))
+    check_mission(figure8_items())
+
+
+def test_dry_run_prints_the_mission(capsys):
+    assert cli.main(["fly", "--dry-run"]) == cli.EXIT_OK
+    out = capsys.readouterr().out
+    assert "MAV_CMD_NAV_TAKEOFF" in out and "MMC_FIGURE8" in out and "MAV_CMD_NAV_LAND" in out
+
+
+def test_help_explains_both_commands(capsys):
+    with pytest.raises(SystemExit):
+        cli.main(["--help"])
+    text = capsys.readouterr().out
+    assert "paper" in text and "fly" in text and "exit statuses" in text
+    with pytest.raises(SystemExit):
+        cli.main(["fly", "--help"])
+    assert "mmc-sitl" in capsys.readouterr().out
+
+
+# ---------------------------------------------------------------------------------- faults
+def test_unreachable_sitl(tmp_path, capsys):
+    out = tmp_path / "out"
+    started = time.monotonic()
+    status = cli.main(["fly", "--connect", f"udpin:127.0.0.1:{free_udp_port()}", "--connect-timeout", "1",
+                       "--out", str(out), "--no-progress"])
+    err = capsys.readouterr().err
+    assert status == cli.EXIT_VEHICLE
+    assert "no autopilot HEARTBEAT" in err and "mmc-sitl" in err
+    assert time.monotonic() - started < 10.0
+    assert_recording_readable(out, rows_at_least=0)
+
+
+def test_unwritable_output_folder(tmp_path, capsys):
+    blocker = tmp_path / "a-file"
+    blocker.write_text("not a folder")
+    status = cli.main(["fly", "--out", str(blocker / "out"), "--connect", f"udpin:127.0.0.1:{free_udp_port()}",
+                       "--connect-timeout", "1", "--no-progress"])
+    err = capsys.readouterr().err
+    assert status == cli.EXIT_OUTPUT
+    assert "cannot create output folder" in err and "nothing was sent" in err
+    status = cli.main(["paper", "--out", str(blocker / "paper"), "--no-progress"])
+    assert status == cli.EXIT_OUTPUT
+    assert "cannot write the results" in capsys.readouterr().err
+
+
+def test_sitl_killed_mid_flight(tmp_path):
+    out = tmp_path / "out"
+    port = free_udp_port()
+    with gcs_process(["fly", "--connect", f"udpin:127.0.0.1:{port}", "--out", str(out), "--link-timeout", "2",
+                      "--no-progress"], tmp_path / "gcs.log") as proc:
+        with external_sitl(tmp_path, port) as sitl:
+            wait_for(lambda: flying(out / "flight.csv"), 60.0, "take-off", proc)
+            sitl.kill()
+            killed_at = time.monotonic()
+            status = proc.wait(timeout=30)
+        log = (tmp_path / "gcs.log").read_text()
+    assert status == cli.EXIT_VEHICLE, log
+    assert time.monotonic() - killed_at < 15.0
+    assert "flight failed" in log and "no message from the vehicle" in log and str(out / "flight.csv") in log
+    table = assert_recording_readable(out, rows_at_least=100)
+    assert np.nanmax(-table["truth_z_m"]) > 1.0
+
+
+def _limit_file_size() -> None:
+    signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+    resource.setrlimit(resource.RLIMIT_FSIZE, (300_000, 300_000))
+
+
+def test_disk_full_mid_flight(tmp_path):
+    out = tmp_path / "out"
+    port = free_udp_port()
+    with gcs_process(["fly", "--connect", f"udpin:127.0.0.1:{port}", "--out", str(out), "--no-progress"],
+                     tmp_path / "gcs.log", preexec_fn=_limit_file_size) as proc:
+        with external_sitl(tmp_path, port):
+            status = wait_for(lambda: proc.poll(), 90.0, "the ground station to stop")
+        log = (tmp_path / "gcs.log").read_text()
+    assert status == cli.EXIT_OUTPUT, log
+    assert "File too large" in log and "cannot write" in log
+    table = assert_recording_readable(out, rows_at_least=100)
+    assert np.any(table["armed"] == 1), "the recording stopped before the flight"
+
+
+# ---------------------------------------------------------------------------------- end to end
+def test_fly_records_the_paper_figure8_and_lands_at_its_start(tmp_path):
+    out = tmp_path / "fly"
+    port = free_udp_port()
+    with gcs_process(["fly", "--connect", f"udpin:127.0.0.1:{port}", "--out", str(out), "--param",
+                      "MPC_TKO_SPEED=1.5", "--param", "MPC_LAND_SPEED=1.0"], tmp_path / "gcs.log") as proc:
+        with external_sitl(tmp_path, port):
+            status = wait_for(lambda: proc.poll() is not None, 120.0, "the flight") and proc.returncode
+        log = (tmp_path / "gcs.log").read_text()
+    assert status == cli.EXIT_OK, log
+    assert "RMS error" in log and f"results: {out}" in log
+    for name in ("flight.tlog", "flight.csv", "fig5_states.png", "fig6_trajectory.png", "fig7_mass.png",
+                 "report.md", "summary.json", "metrics.json", "comparison.md"):
+        assert (out / name).stat().st_size > 0, name
+    summary = json.loads((out / "summary.json").read_text())
+    validate_summary(summary)
+    metrics = json.loads((out / "metrics.json").read_text())
+    table = assert_recording_readable(out, rows_at_least=2000)
+    again = compute_metrics(table, t_start=metrics["t_start_s"], t_end=metrics["t_end_s"])
+    assert again.pos_rms_m == pytest.approx(metrics["pos_rms_m"])
+    assert again.pos_rms_m <= 0.02 and again.window_s > 15.0
+    pos = np.column_stack([table["truth_x_m"], table["truth_y_m"], table["truth_z_m"]])
+    pos = pos[np.all(np.isfinite(pos), axis=1)]
+    assert np.linalg.norm(pos[-1, :2] - pos[0, :2]) < 2.0
+    assert abs(pos[-1, 2] - pos[0, 2]) < 0.1
+    assert table["armed"][-1] == 0
+
+
+def test_paper_command_from_another_folder(tmp_path):
+    """``mmc-gcs paper`` without --out writes ./results/paper of the working directory."""
+    with gcs_process(["paper", "--conditions", "nominal", "--no-progress"], tmp_path / "gcs.log",
+                     cwd=tmp_path) as proc:
+        status = wait_for(lambda: proc.poll() is not None, 120.0, "the paper run") and proc.returncode
+    log = (tmp_path / "gcs.log").read_text()
+    out = tmp_path / "results" / "paper"
+    assert status == cli.EXIT_OK, log
+    assert f"results: {out}" in log
+    summary = json.loads((out / "summary.json").read_text())
+    validate_summary(summary)
+    runs = {(r["condition"], r["controller"]): r for r in summary["runs"]}
+    assert set(runs) == {("nominal", "lqr"), ("nominal", "paper")}
+    assert runs[("nominal", "lqr")]["rmse_m"] <= 0.02
+    assert runs[("nominal", "paper")]["rmse_m"] > runs[("nominal", "lqr")]["rmse_m"]
+    for name in ("comparison.md", "comparison.csv", "report.md", "lqr-fig8_trajectories.png",
+                 "nominal-fig9_mass.png", "nominal-lqr/fig5_states.png", "nominal-paper/flight.tlog"):
+        assert (out / name).stat().st_size > 0, name

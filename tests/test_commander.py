@@ -35,6 +35,17 @@ class Follower:
         return self.c.mode
 
 
+def airborne(params, altitude_m=1.0, climb_s=8.0):
+    """A commander and its follower, armed and holding ``altitude_m`` above home."""
+    c = Commander(params)
+    f = Follower(c)
+    f.run(0.1)
+    assert c.arm()
+    assert c.takeoff(altitude_m)
+    f.run(climb_s)
+    return c, f
+
+
 @pytest.fixture
 def params():
     return ParamStore()
@@ -105,12 +116,7 @@ def test_link_loss_action(params, action, mode):
 
 
 def test_return_to_launch_comes_home_and_lands(params):
-    c = Commander(params)
-    f = Follower(c)
-    f.run(0.1)
-    c.arm()
-    c.takeoff(1.0)
-    f.run(8.0)
+    c, f = airborne(params)
     c.set_mission([MissionLeg(0, "away", lambda s: WaypointPath([s.position, (4.0, 3.0, s.position[2])], 1.0, 0.5))])
     c.start_mission()
     f.run(15.0)
@@ -147,23 +153,13 @@ def test_geofence_and_battery_failsafes(params):
 
 
 def test_estimator_failure_lands(params):
-    c = Commander(params)
-    f = Follower(c)
-    f.run(0.1)
-    c.arm()
-    c.takeoff(1.0)
-    f.run(8.0)
+    c, f = airborne(params)
     f.run(0.1, healthy=False)
     assert c.mode is Mode.LAND
 
 
 def test_offboard_needs_setpoints_and_falls_back_to_hold(params):
-    c = Commander(params)
-    f = Follower(c)
-    f.run(0.1)
-    c.arm()
-    c.takeoff(1.0)
-    f.run(8.0)
+    c, f = airborne(params)
     assert not c.start_offboard()  # no set-point yet
     target = TrajectoryPoint((1.0, 0.0, -1.2))
     assert c.set_offboard_point(target)
@@ -181,12 +177,7 @@ def test_offboard_needs_setpoints_and_falls_back_to_hold(params):
 
 
 def test_mission_legs_run_in_order_and_refused_leg_holds(params):
-    c = Commander(params)
-    f = Follower(c)
-    f.run(0.1)
-    c.arm()
-    c.takeoff(1.0)
-    f.run(8.0)
+    c, f = airborne(params)
     legs = [MissionLeg(0, "a", lambda s: WaypointPath([s.position, (1.0, 0.0, s.position[2])], 1.0, 0.5)),
             MissionLeg(1, "b", lambda s: Hover(s.position, duration_s=1.0)),
             MissionLeg(2, "bad", lambda s: Hover((math.nan, 0.0, 0.0)))]

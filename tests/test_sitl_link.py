@@ -23,6 +23,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
+from proc_util import kill_groups
 from pymavlink.dialects.v20 import common as mavlink2
 
 from firmware_py.autopilot_main import add_software_options, build_software
@@ -87,16 +89,7 @@ class Processes:
             time.sleep(0.02)
 
     def kill_all(self) -> None:
-        for p in self.started:
-            if p.poll() is None:
-                try:
-                    os.killpg(p.pid, signal.SIGKILL)
-                except ProcessLookupError:
-                    pass
-            try:
-                p.wait(5)
-            except subprocess.TimeoutExpired:
-                pass
+        kill_groups(self.started)
 
 
 @pytest.fixture

@@ -18,6 +18,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from proc_util import kill_groups
+
 from sitl.link import EXIT_PEER_TIMEOUT, EXIT_USAGE
 from sitl.vehicle_main import read_trajectory
 
@@ -89,16 +91,7 @@ class Launcher:
         raise AssertionError(f"no banner from {name}: {self.text(name)} {self.text(name, 'err')}")
 
     def cleanup(self) -> None:
-        for p in self.procs:
-            if p.poll() is None:
-                try:
-                    os.killpg(p.pid, signal.SIGKILL)
-                except ProcessLookupError:
-                    pass
-            try:
-                p.wait(5)
-            except subprocess.TimeoutExpired:
-                pass
+        kill_groups(self.procs)
         for pid in self.child_pids:
             if _alive(pid) and _ours(pid):
                 os.kill(pid, signal.SIGKILL)

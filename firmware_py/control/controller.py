@@ -323,28 +323,10 @@ class Controller:
         # large error from asking more speed, tilt or rate than the slew-limited masses can
         # take back. Unsaturated, this is exactly u = -K x.
         # sat_x / sat_y: a saturation inside the channel (freezes its integral).
-        c01, c1, c5, c23, k3, k4 = self._nest_roll
-        v_c = -c01 * e_right
-        v_c = vel_lim if v_c > vel_lim else (-vel_lim if v_c < -vel_lim else v_c)
-        a_c = -c1 * (ev_right - v_c) - c5 * self._i_right
-        sat_x = a_c > tilt_lim or a_c < -tilt_lim
-        a_c = tilt_lim if a_c > tilt_lim else (-tilt_lim if a_c < -tilt_lim else a_c)
-        w_c = -c23 * (er_x - a_c)
-        w_c = rate_lim if w_c > rate_lim else (-rate_lim if w_c < -rate_lim else w_c)
-        fb_x = -k3 * (ew_x - w_c) - k4 * et_x
-        if fb_x > trq_lim or fb_x < -trq_lim:
-            fb_x, sat_x = (trq_lim if fb_x > 0.0 else -trq_lim), True
-        c01, c1, c5, c23, k3, k4 = self._nest_pitch
-        v_c = -c01 * e_fwd
-        v_c = vel_lim if v_c > vel_lim else (-vel_lim if v_c < -vel_lim else v_c)
-        a_c = -c1 * (ev_fwd - v_c) - c5 * self._i_fwd
-        sat_y = a_c > tilt_lim or a_c < -tilt_lim
-        a_c = tilt_lim if a_c > tilt_lim else (-tilt_lim if a_c < -tilt_lim else a_c)
-        w_c = -c23 * (er_y - a_c)
-        w_c = rate_lim if w_c > rate_lim else (-rate_lim if w_c < -rate_lim else w_c)
-        fb_y = -k3 * (ew_y - w_c) - k4 * et_y
-        if fb_y > trq_lim or fb_y < -trq_lim:
-            fb_y, sat_y = (trq_lim if fb_y > 0.0 else -trq_lim), True
+        fb_x, sat_x = _nested_tilt_channel(self._nest_roll, e_right, ev_right, self._i_right, er_x, ew_x, et_x,
+                                           vel_lim, tilt_lim, rate_lim, trq_lim)
+        fb_y, sat_y = _nested_tilt_channel(self._nest_pitch, e_fwd, ev_fwd, self._i_fwd, er_y, ew_y, et_y,
+                                           vel_lim, tilt_lim, rate_lim, trq_lim)
         tc = lpf_tau
         if tc > 0.0:
             if self._fb_xy is None or dt <= 0.0:
@@ -409,3 +391,24 @@ class Controller:
     def integrals(self) -> tuple[float, float, float, float]:
         """(forward, right, down, yaw) error integrals."""
         return self._i_fwd, self._i_right, self._i_down, self._i_yaw
+
+
+def _nested_tilt_channel(gains, e_pos, e_vel, integral, e_att, e_rate, e_torque,
+                         vel_lim, tilt_lim, rate_lim, trq_lim):
+    """One horizontal channel (roll or pitch) of the nested LQR law; returns (torque, saturated).
+
+    Velocity, tilt, rate and torque commands are clamped in turn; the channel counts as
+    saturated (its integral freezes) when the tilt or the torque clamp is active.
+    """
+    c01, c1, c5, c23, k3, k4 = gains
+    v_c = -c01 * e_pos
+    v_c = vel_lim if v_c > vel_lim else (-vel_lim if v_c < -vel_lim else v_c)
+    a_c = -c1 * (e_vel - v_c) - c5 * integral
+    saturated = a_c > tilt_lim or a_c < -tilt_lim
+    a_c = tilt_lim if a_c > tilt_lim else (-tilt_lim if a_c < -tilt_lim else a_c)
+    w_c = -c23 * (e_att - a_c)
+    w_c = rate_lim if w_c > rate_lim else (-rate_lim if w_c < -rate_lim else w_c)
+    torque = -k3 * (e_rate - w_c) - k4 * e_torque
+    if torque > trq_lim or torque < -trq_lim:
+        torque, saturated = (trq_lim if torque > 0.0 else -trq_lim), True
+    return torque, saturated

@@ -413,7 +413,8 @@ class SitlProcess:
         self.api_port = int(api_port)
         self.sink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sink.bind((_LOOPBACK, 0))
-        launcher = list(command) if command is not None else [sys.executable, "-m", "sitl.sitl_main"]
+        # -P: import the installed package, never a source tree that happens to be the working directory.
+        launcher = list(command) if command is not None else [sys.executable, "-P", "-m", "sitl.sitl_main"]
         self.argv = launcher + ["-i", str(self.instance), "--speedup", repr(float(speedup)),
                                 "--duration", repr(float(duration_s)), "--api-port", str(self.api_port),
                                 "--gcs-port", str(self.sink.getsockname()[1]), *options]

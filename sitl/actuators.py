@@ -11,12 +11,16 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple, Sequence
 
 from .airframe import Airframe
 from .dynamics import SCALAR_OPS
 from .messages import ActuatorCommand
 
-__all__ = ["ActuatorLimits", "first_order_response", "limits_from_airframe", "sanitize_command", "CommandError"]
+__all__ = [
+    "ActuatorLimits", "CommandError", "StepConstants", "first_order_response", "limits_from_airframe",
+    "sanitize_command", "stage_kinematics", "step_constants",
+]
 
 
 class CommandError(ValueError):
@@ -108,3 +112,83 @@ def first_order_response(x0, u, tau, slew, t, ops=SCALAR_OPS):
     rate = ops.where(ramping, sign * slew, sign * tail / tau)
     accel = ops.where(ramping, 0.0 * err, -sign * tail / (tau * tau))
     return x, rate, accel
+
+
+class StepConstants(NamedTuple):
+    """Actuator constants of one physics step of length ``h`` (the decays precomputed)."""
+
+    servo_tau_s: float
+    servo_slew_m_s: float
+    servo_knee_m: float  # tau * slew: errors up to this follow the linear law
+    rotor_tau_s: float
+    servo_decay_mid: float  # exp(-h / 2 tau_servo)
+    servo_decay_end: float  # exp(-h / tau_servo)
+    rotor_decay_mid: float
+    rotor_decay_end: float
+
+
+def step_constants(limits: ActuatorLimits, dt_s: float) -> StepConstants:
+    """The :class:`StepConstants` of a physics step of ``dt_s`` seconds."""
+    ts, tr = limits.servo_tau_s, limits.rotor_tau_s
+    return StepConstants(
+        servo_tau_s=ts,
+        servo_slew_m_s=limits.servo_slew_m_s,
+        servo_knee_m=ts * limits.servo_slew_m_s,
+        rotor_tau_s=tr,
+        servo_decay_mid=math.exp(-0.5 * dt_s / ts),
+        servo_decay_end=math.exp(-dt_s / ts),
+        rotor_decay_mid=math.exp(-0.5 * dt_s / tr),
+        rotor_decay_end=math.exp(-dt_s / tr),
+    )
+
+
+def stage_kinematics(sc: StepConstants, act: Sequence, cmd: Sequence, h, ops=SCALAR_OPS) -> tuple:
+    """Driven coordinates at the start, middle and end of one physics step.
+
+    Parameters
+    ----------
+    sc : StepConstants
+        For this step length ``h``.
+    act : sequence
+        Actuator state at the start: ``(chi, ups, omega1, omega2)`` (m, m, rad/s, rad/s).
+    cmd : sequence
+        Held (sanitised) command ``(omega1, omega2, chi, ups)``.
+    h : float
+        Step (s).
+
+    Returns
+    -------
+    tuple of three Kinematics
+        Each ``(chi, chi', chi'', ups, ups', ups'', omega1, omega1', omega2, omega2')``.
+    """
+    chi0, ups0, om10, om20 = act
+    om1c, om2c, chic, upsc = cmd
+    # Rotors: no slew limit, so pure exponentials with precomputed decays.
+    tr = sc.rotor_tau_s
+    e1, e2 = om1c - om10, om2c - om20
+    r1, r2 = e1 / tr, e2 / tr
+    dm, de = sc.rotor_decay_mid, sc.rotor_decay_end
+    rotors = ((om10, r1, om20, r2), (om1c - e1 * dm, r1 * dm, om2c - e2 * dm, r2 * dm),
+              (om1c - e1 * de, r1 * de, om2c - e2 * de, r2 * de))
+    ec, eu = chic - chi0, upsc - ups0
+    knee = sc.servo_knee_m
+
+    def linear():
+        # Both servos inside their slew limit: exponentials with precomputed decays.
+        ts = sc.servo_tau_s
+        vc, vu = ec / ts, eu / ts
+        sm, se = sc.servo_decay_mid, sc.servo_decay_end
+        return (chi0, vc, -vc / ts, ups0, vu, -vu / ts,
+                chic - ec * sm, vc * sm, -vc * sm / ts, upsc - eu * sm, vu * sm, -vu * sm / ts,
+                chic - ec * se, vc * se, -vc * se / ts, upsc - eu * se, vu * se, -vu * se / ts)
+
+    def slewing():
+        out = ()
+        for t in (0.0, 0.5 * h, h):
+            out += first_order_response(chi0, chic, sc.servo_tau_s, sc.servo_slew_m_s, t, ops)
+            out += first_order_response(ups0, upsc, sc.servo_tau_s, sc.servo_slew_m_s, t, ops)
+        return out
+
+    inside = (ec >= -knee) & (ec <= knee) & (eu >= -knee) & (eu <= knee)
+    s = ops.cond(ops.all(inside), linear, slewing)
+    return tuple((*s[6 * i:6 * i + 6], *rotors[i]) for i in range(3))

@@ -51,15 +51,23 @@ def _relu(x):
     return x if x > 0.0 else 0.0
 
 
+def _cond(condition, if_true, if_false):
+    return if_true() if condition else if_false()
+
+
 SCALAR_OPS = SimpleNamespace(
-    sqrt=math.sqrt, exp=math.exp, relu=_relu, minimum=min, any=bool,
-    where=lambda cond, a, b: a if cond else b,
+    sqrt=math.sqrt, exp=math.exp, relu=_relu, minimum=min, maximum=max, any=bool, all=bool,
+    where=lambda cond, a, b: a if cond else b, cond=_cond,
 )
-"""Operations for one vehicle on Python floats."""
+"""Operations for one vehicle on Python floats.
+
+``cond(c, f, g)`` is ``f()`` if ``c`` else ``g()``: only the branch taken is evaluated
+(a C ``if`` once compiled, see :mod:`sitl.codegen`); ``where`` evaluates both sides.
+"""
 
 ARRAY_OPS = SimpleNamespace(
-    sqrt=np.sqrt, exp=np.exp, relu=lambda x: np.maximum(x, 0.0), minimum=np.minimum, any=np.any,
-    where=np.where,
+    sqrt=np.sqrt, exp=np.exp, relu=lambda x: np.maximum(x, 0.0), minimum=np.minimum, maximum=np.maximum,
+    any=np.any, all=np.all, where=np.where, cond=_cond,
 )
 """The same operations, element-wise on numpy arrays (a batch of vehicles)."""
 
@@ -303,11 +311,11 @@ def derivatives(p: DynamicsParams, y: Sequence, mt: MassTerms, wind: Sequence, o
     te = r10 * tx + r11 * ty + r12 * tz
     td = r20 * tx + r21 * ty + r22 * tz
     # Ground contact at the four feet, only when a foot can reach the ground.
-    if ops.any(pd + p.contact_reach_m > 0.0):
-        gn, ge, gd, gtn, gte, gtd = _ground(p, pd, vn, ve, vd, (r00, r01, r02, r10, r11, r12, r20, r21, r22),
-                                            wx, wy, wz, cx, cy, cz, cdx, cdy, ops)
-        fn, fe, fdn = fn + gn, fe + ge, fdn + gd
-        tn, te, td = tn + gtn, te + gte, td + gtd
+    fn, fe, fdn, tn, te, td = ops.cond(
+        ops.any(pd + p.contact_reach_m > 0.0),
+        lambda: _with_ground(p, pd, vn, ve, vd, (r00, r01, r02, r10, r11, r12, r20, r21, r22),
+                             wx, wy, wz, cx, cy, cz, cdx, cdy, ops, (fn, fe, fdn, tn, te, td)),
+        lambda: (fn, fe, fdn, tn, te, td))
     inv_m = 1.0 / p.total_mass_kg
     dy = [
         vn, ve, vd,
@@ -328,6 +336,12 @@ def derivatives(p: DynamicsParams, y: Sequence, mt: MassTerms, wind: Sequence, o
     bty = r01 * tn + r11 * te + r21 * td
     btz = r02 * tn + r12 * te + r22 * td
     return dy, (wx, wy, wz), (nfx, nfy, nfz), (btx, bty, btz), (hbx + hrx, hby + hry, hbz + hrz)
+
+
+def _with_ground(p, pd, vn, ve, vd, r, wx, wy, wz, cx, cy, cz, cdx, cdy, ops, wrench):
+    """``wrench`` (force and torque about the CoG, NED) plus that of the ground on the feet."""
+    fn, fe, fd, gtn, gte, gtd = _ground(p, pd, vn, ve, vd, r, wx, wy, wz, cx, cy, cz, cdx, cdy, ops)
+    return (wrench[0] + fn, wrench[1] + fe, wrench[2] + fd, wrench[3] + gtn, wrench[4] + gte, wrench[5] + gtd)
 
 
 def _ground(p, pd, vn, ve, vd, r, wx, wy, wz, cx, cy, cz, cdx, cdy, ops):

@@ -30,6 +30,10 @@ class Gust:
             raise ValueError(f"gust needs finite start, positive duration and a 3-vector, got {self!r}")
 
 
+MAX_WIND_M_S = 100.0
+"""Largest steady wind component or turbulence sigma accepted (m/s)."""
+
+
 @dataclass(frozen=True)
 class WindConfig:
     """Wind: steady NED vector, turbulence intensities and length scale, and gusts.
@@ -60,6 +64,9 @@ class WindConfig:
                 raise ValueError(f"wind {name} must be three finite numbers, got {vec!r}")
         if any(s < 0 for s in self.turbulence_sigma_m_s):
             raise ValueError("wind turbulence sigma must be >= 0")
+        if max(map(abs, (*self.steady_ned_m_s, *self.turbulence_sigma_m_s))) > MAX_WIND_M_S:
+            raise ValueError(f"wind components and turbulence sigmas are limited to {MAX_WIND_M_S:g} m/s "
+                             "(a hurricane is 33 m/s)")
         if not (self.turbulence_length_m > 0 and self.update_rate_hz > 0):
             raise ValueError("wind turbulence length and update rate must be positive")
 

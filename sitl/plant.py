@@ -14,18 +14,24 @@ from __future__ import annotations
 
 import logging
 import math
+from array import array
 from typing import Iterable, Sequence
 
 import numpy as np
 
 from . import dynamics as dyn
-from .actuators import ActuatorLimits, CommandError, first_order_response, limits_from_airframe, sanitize_command
+from . import kernel
+from .actuators import (
+    ActuatorLimits, CommandError, limits_from_airframe, sanitize_command, step_constants,
+)
 from .airframe import Airframe, reference_airframe
 from .conditions import apply_conditions, parse_conditions
 from .environment import Wind, WindConfig
 from .messages import ActuatorCommand, TruthState
 
 __all__ = ["BatchPlant", "Plant", "PlantError", "euler_from_quaternion"]
+
+_CMD_AT = kernel.N_CONSTS - 5  # the held command's place in a consts row
 
 log = logging.getLogger(__name__)
 
@@ -87,13 +93,7 @@ class Plant:
         self.dt_s = 1.0 / physics_rate_hz
         self.rejected_commands = 0
         self._wind = Wind(self.wind_config, seed)
-        lim = self.limits
-        self._servo_decay_mid = math.exp(-0.5 * self.dt_s / lim.servo_tau_s)
-        self._servo_decay_end = math.exp(-self.dt_s / lim.servo_tau_s)
-        self._rotor_decay_mid = math.exp(-0.5 * self.dt_s / lim.rotor_tau_s)
-        self._rotor_decay_end = math.exp(-self.dt_s / lim.rotor_tau_s)
-        self._rotor_tau, self._servo_tau = lim.rotor_tau_s, lim.servo_tau_s
-        self._servo_knee = lim.servo_tau_s * lim.servo_slew_m_s
+        self._step_consts = step_constants(self.limits, self.dt_s)
         self.reset(position_ned_m, yaw_rad, on_ground)
 
     # ------------------------------------------------------------------ set-up
@@ -116,13 +116,14 @@ class Plant:
         self.time_s = 0.0
         qw, qx, qy, qz = _quaternion_from_yaw(yaw_rad)
         r = dyn.rotation_matrix(qw, qx, qy, qz)
-        # State holds the CoG: frame centre + R c.
-        self._y = [n + r[2] * cz, e + r[5] * cz, d + r[8] * cz, 0.0, 0.0, 0.0, qw, qx, qy, qz, 0.0, 0.0, 0.0]
-        self._act = [0.0, 0.0, rotor, rotor]  # chi, upsilon, omega1, omega2
+        # State holds the CoG: frame centre + R c; then the actuators (chi, ups, omega1, omega2) and
+        # the driven coordinates at the current instant (see sitl.kernel).
+        y = [n + r[2] * cz, e + r[5] * cz, d + r[8] * cz, 0.0, 0.0, 0.0, qw, qx, qy, qz, 0.0, 0.0, 0.0]
+        self._state = array("d", [*y, 0.0, 0.0, rotor, rotor, *(0.0,) * 6, rotor, 0.0, rotor, 0.0])
         self._cmd = (rotor, rotor, 0.0, 0.0)
-        self._kin_end = (0.0,) * 6 + (rotor, 0.0, rotor, 0.0)
-        self._mt_end = dyn.mass_terms(p, self._kin_end)
-        self._wind_now = self._wind.at(0.0)
+        self._consts = array("d", kernel.pack_consts(p, self._step_consts, self._cmd, self.dt_s))
+        self._winds = array("d", self._wind.at(0.0))
+        self._wind_row = 0
         self._truth = None
         return self.truth
 
@@ -149,65 +150,30 @@ class Plant:
             except CommandError as exc:
                 self.rejected_commands += 1
                 log.warning("plant rejected actuator command (%s); holding the previous one", exc)
+            else:
+                self._consts[_CMD_AT:_CMD_AT + 4] = array("d", self._cmd)
+        winds = []
+        t, h, at = self.time_s, self.dt_s, self._wind.at
         for _ in range(steps):
-            self._substep()
+            winds.extend(at(t))
+            t += h
+        self._winds = array("d", winds)
+        done = kernel.run(self._consts, self._state, self._winds, steps)
         self._truth = None
-        return self.truth
-
-    def _substep(self) -> None:
-        h = self.dt_s
-        kin0, kinm, kin1 = self._stage_kinematics()
-        wind = self._wind.at(self.time_s)
-        self._wind_now = wind
-        pm = self.params
-        mt0 = self._mt_end if kin0 == self._kin_end else dyn.mass_terms(pm, kin0)
-        mt1 = dyn.mass_terms(pm, kin1)
-        y = dyn.rk4_step_terms(pm, self._y, h, mt0, dyn.mass_terms(pm, kinm), mt1, wind)
-        if not all(map(math.isfinite, y)):
+        if done < steps:
+            for _ in range(done):
+                self.time_s += h
+            self._wind_row = max(done - 1, 0)
             raise PlantError(f"plant state diverged at t = {self.time_s:.3f} s")
-        self._y = y
-        self._kin_end = kin1
-        self._mt_end = mt1
-        self._act = [kin1[0], kin1[3], kin1[6], kin1[8]]
-        self.time_s += h
-
-    def _stage_kinematics(self):
-        """Driven coordinates at the start, middle and end of the next physics step."""
-        chi0, ups0, om10, om20 = self._act
-        om1c, om2c, chic, upsc = self._cmd
-        # Rotors: pure exponentials, decay factors precomputed for this step.
-        tr = self._rotor_tau
-        e1, e2 = om1c - om10, om2c - om20
-        r1, r2 = e1 / tr, e2 / tr
-        dm, de = self._rotor_decay_mid, self._rotor_decay_end
-        ec, eu = chic - chi0, upsc - ups0
-        knee = self._servo_knee
-        if -knee <= ec <= knee and -knee <= eu <= knee:
-            # Both servos inside their slew limit: exponentials with precomputed decays.
-            ts = self._servo_tau
-            vc, vu = ec / ts, eu / ts
-            sm, se = self._servo_decay_mid, self._servo_decay_end
-            return (
-                (chi0, vc, -vc / ts, ups0, vu, -vu / ts, om10, r1, om20, r2),
-                (chic - ec * sm, vc * sm, -vc * sm / ts, upsc - eu * sm, vu * sm, -vu * sm / ts,
-                 om1c - e1 * dm, r1 * dm, om2c - e2 * dm, r2 * dm),
-                (chic - ec * se, vc * se, -vc * se / ts, upsc - eu * se, vu * se, -vu * se / ts,
-                 om1c - e1 * de, r1 * de, om2c - e2 * de, r2 * de),
-            )
-        lim, h = self.limits, self.dt_s
-        out = []
-        for t, rotor in ((0.0, (om10, r1, om20, r2)), (0.5 * h, (om1c - e1 * dm, r1 * dm, om2c - e2 * dm, r2 * dm)),
-                         (h, (om1c - e1 * de, r1 * de, om2c - e2 * de, r2 * de))):
-            c = first_order_response(chi0, chic, lim.servo_tau_s, lim.servo_slew_m_s, t)
-            u = first_order_response(ups0, upsc, lim.servo_tau_s, lim.servo_slew_m_s, t)
-            out.append((*c, *u, *rotor))
-        return tuple(out)
+        self.time_s = t
+        self._wind_row = steps - 1
+        return self.truth
 
     # ------------------------------------------------------------------ outputs
     @property
     def state_vector(self) -> tuple[float, ...]:
         """The integrated state: CoG position, velocity, quaternion, angular momentum (NED)."""
-        return tuple(self._y)
+        return tuple(self._state[:13])
 
     @property
     def truth(self) -> TruthState:
@@ -217,58 +183,27 @@ class Plant:
         return self._truth
 
     def _make_truth(self) -> TruthState:
-        p, y = self.params, self._y
-        # The kinematics at the current instant; at t = 0 the last end-of-step values.
-        kin = self._kin_end
-        mt = dyn.mass_terms(p, kin)
-        wind = self._wind_now
-        _, omega, force_b, torque_b, h_b = dyn.derivatives(p, y, mt, wind, want_forces=True)
-        alpha = dyn.angular_acceleration(p, kin, mt, omega, torque_b, h_b)
-        cx, cy, cz, cdx, cdy = mt[:5]
-        wx, wy, wz = omega
-        qw, qx, qy, qz = y[6:10]
-        r = dyn.rotation_matrix(qw, qx, qy, qz)
-        # Frame-centre position and velocity: CoG - R c, v_c - R (omega x c + c').
-        ocx = wy * cz - wz * cy + cdx
-        ocy = wz * cx - wx * cz + cdy
-        ocz = wx * cy - wy * cx
-        pos = (y[0] - (r[0] * cx + r[1] * cy + r[2] * cz), y[1] - (r[3] * cx + r[4] * cy + r[5] * cz),
-               y[2] - (r[6] * cx + r[7] * cy + r[8] * cz))
-        vel = (y[3] - (r[0] * ocx + r[1] * ocy + r[2] * ocz), y[4] - (r[3] * ocx + r[4] * ocy + r[5] * ocz),
-               y[5] - (r[6] * ocx + r[7] * ocy + r[8] * ocz))
-        # Specific force at the IMU: F/M + alpha x rho + omega x (omega x rho) - 2 omega x c' - c''.
-        m_over = 2.0 * p.moving_mass_kg / p.total_mass_kg
-        rho = (p.imu_x - cx, p.imu_y - cy, p.imu_z - cz)
-        ax, ay, az = alpha
-        wr = (wy * rho[2] - wz * rho[1], wz * rho[0] - wx * rho[2], wx * rho[1] - wy * rho[0])
-        inv_m = 1.0 / p.total_mass_kg
-        sf = (
-            force_b[0] * inv_m + (ay * rho[2] - az * rho[1]) + (wy * wr[2] - wz * wr[1])
-            - 2.0 * (-wz * cdy) - m_over * kin[2],
-            force_b[1] * inv_m + (az * rho[0] - ax * rho[2]) + (wz * wr[0] - wx * wr[2])
-            - 2.0 * (wz * cdx) - m_over * kin[5],
-            force_b[2] * inv_m + (ax * rho[1] - ay * rho[0]) + (wx * wr[1] - wy * wr[0])
-            - 2.0 * (wx * cdy - wy * cdx),
-        )
-        feet_depth = max(pos[2] + r[6] * sx * p.half_side_m + r[7] * sy * p.half_side_m + r[8] * p.gear_height_m
-                         for sx in (1.0, -1.0) for sy in (1.0, -1.0))
+        s = self._state
+        out = kernel.truth(self._consts, s, self._winds, self._wind_row)
+        j = 3 * self._wind_row
+        qw, qx, qy, qz = s[6], s[7], s[8], s[9]
         return TruthState(
             time_s=self.time_s,
-            position_ned_m=pos,
-            velocity_ned_m_s=vel,
+            position_ned_m=out[0:3],
+            velocity_ned_m_s=out[3:6],
             quaternion_wxyz=(qw, qx, qy, qz),
             euler_rad=euler_from_quaternion(qw, qx, qy, qz),
-            angular_velocity_frd_rad_s=omega,
-            angular_acceleration_frd_rad_s2=alpha,
-            specific_force_imu_frd_m_s2=sf,
-            cog_position_ned_m=(y[0], y[1], y[2]),
-            cog_velocity_ned_m_s=(y[3], y[4], y[5]),
-            mass_position_m=(kin[0], kin[3]),
-            mass_velocity_m_s=(kin[1], kin[4]),
-            rotor_speed_rad_s=(kin[6], kin[8]),
-            thrust_n=mt[14],
-            wind_ned_m_s=wind,
-            on_ground=feet_depth > -1e-3,
+            angular_velocity_frd_rad_s=out[6:9],
+            angular_acceleration_frd_rad_s2=out[9:12],
+            specific_force_imu_frd_m_s2=out[12:15],
+            cog_position_ned_m=(s[0], s[1], s[2]),
+            cog_velocity_ned_m_s=(s[3], s[4], s[5]),
+            mass_position_m=(s[17], s[20]),
+            mass_velocity_m_s=(s[18], s[21]),
+            rotor_speed_rad_s=(s[23], s[25]),
+            thrust_n=out[15],
+            wind_ned_m_s=tuple(self._winds[j:j + 3]),
+            on_ground=out[16] > -1e-3,
         )
 
     # ------------------------------------------------------------------ diagnostics
@@ -282,7 +217,7 @@ class Plant:
             the CoG, inertial frame), ``kinetic_energy_j``, ``potential_energy_j`` (height
             above the NED origin) and ``energy_j``.
         """
-        return system_diagnostics(self.params, self._y, self._kin_end)
+        return system_diagnostics(self.params, self._state[:13], self._state[kernel.N_STATE:])
 
 
 def system_diagnostics(p: dyn.DynamicsParams, y: Sequence[float], kin: Sequence[float]) -> dict:
@@ -329,7 +264,7 @@ def system_diagnostics(p: dyn.DynamicsParams, y: Sequence[float], kin: Sequence[
 
 
 class BatchPlant:
-    """Many vehicles stepped together with the same equations on numpy arrays.
+    """Many vehicles stepped together with the same equations.
 
     Parameters
     ----------
@@ -341,70 +276,78 @@ class BatchPlant:
 
     Notes
     -----
-    No wind, sensors or rate-limited servos in the batch: mass commands within a step are
-    followed with the first-order law, with the slew limit applied through the same
-    closed form as :class:`Plant` (:func:`sitl.actuators.first_order_response`).
+    No wind or sensors in the batch. With the compiled kernel (:mod:`sitl.kernel`) each
+    vehicle follows exactly the trajectory a :class:`Plant` would; interpreted, the same
+    equations run vectorised on numpy arrays (equal to rounding).
     """
 
     def __init__(self, airframes: Sequence[Airframe], physics_rate_hz: float = 1000.0, altitude_m: float = 1.5):
         if not airframes:
             raise PlantError("BatchPlant needs at least one airframe")
         self.n = len(airframes)
-        plist = [dyn.params_from_airframe(a) for a in airframes]
-        fields = dyn.DynamicsParams.__dataclass_fields__
-        self.params = dyn.DynamicsParams(**{k: np.array([getattr(q, k) for q in plist]) for k in fields})
+        self.dt_s = 1.0 / physics_rate_hz
         self.limits = [limits_from_airframe(a) for a in airframes]
         self._lo = np.array([l.rotor_min_rad_s for l in self.limits])
         self._hi = np.array([l.rotor_max_rad_s for l in self.limits])
         self._travel = np.array([l.travel_m for l in self.limits])
-        self._ts = np.array([l.servo_tau_s for l in self.limits])
-        self._slew = np.array([l.servo_slew_m_s for l in self.limits])
-        self._tr = np.array([l.rotor_tau_s for l in self.limits])
-        self.dt_s = 1.0 / physics_rate_hz
-        hover = np.array([a.hover_rotor_speed_rad_s for a in airframes])
-        z = np.zeros(self.n)
-        cz = dyn.mass_terms(self.params, (z,) * 10, dyn.ARRAY_OPS)[2]
-        self.y = [z.copy(), z.copy(), -altitude_m + cz, z.copy(), z.copy(), z.copy(),
-                  z + 1.0, z.copy(), z.copy(), z.copy(), z.copy(), z.copy(), z.copy()]
-        self.act = [z.copy(), z.copy(), hover.copy(), hover.copy()]
+        rows, states = [], []
+        for airframe, lim in zip(airframes, self.limits):
+            p = dyn.params_from_airframe(airframe)
+            hover = airframe.hover_rotor_speed_rad_s
+            cz = dyn.mass_terms(p, (0.0,) * 10)[2]
+            rows.append(kernel.pack_consts(p, step_constants(lim, self.dt_s), (hover, hover, 0.0, 0.0), self.dt_s))
+            states.append([0.0, 0.0, -altitude_m + cz, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
+                           0.0, 0.0, hover, hover, *(0.0,) * 6, hover, 0.0, hover, 0.0])
+        self._consts = np.array(rows)
+        self._state = np.array(states)
+        self._calm = np.zeros(3)
         self.time_s = 0.0
 
     def step(self, rotor_speed_rad_s: np.ndarray, mass_position_m: np.ndarray, duration_s: float) -> None:
         """Hold commands ``(n, 2)`` arrays for ``duration_s`` and advance every vehicle.
 
-        Non-finite commands are replaced by the previous actuator state for that vehicle.
+        Non-finite commands are replaced by the previous actuator state for that vehicle;
+        the others are clamped to the actuator ranges.
         """
         om = np.asarray(rotor_speed_rad_s, dtype=float).reshape(self.n, 2)
         ms = np.asarray(mass_position_m, dtype=float).reshape(self.n, 2)
-        prev = np.stack(self.act, axis=1)
-        cmd = np.concatenate([ms, om], axis=1)
-        cmd = np.where(np.isfinite(cmd), cmd, prev)
-        chic = np.clip(cmd[:, 0], -self._travel, self._travel)
-        upsc = np.clip(cmd[:, 1], -self._travel, self._travel)
-        om1c = np.clip(cmd[:, 2], self._lo, self._hi)
-        om2c = np.clip(cmd[:, 3], self._lo, self._hi)
-        ops = dyn.ARRAY_OPS
+        act = self._state[:, 13:17]  # chi, ups, omega1, omega2
+        cmd = np.concatenate([om, ms], axis=1)
+        cmd = np.where(np.isfinite(cmd), cmd, act[:, [2, 3, 0, 1]])
+        at = _CMD_AT
+        self._consts[:, at] = np.clip(cmd[:, 0], self._lo, self._hi)
+        self._consts[:, at + 1] = np.clip(cmd[:, 1], self._lo, self._hi)
+        self._consts[:, at + 2] = np.clip(cmd[:, 2], -self._travel, self._travel)
+        self._consts[:, at + 3] = np.clip(cmd[:, 3], -self._travel, self._travel)
+        steps = max(1, round(duration_s / self.dt_s))
+        if kernel.NATIVE is not None:
+            done = kernel.NATIVE.run(self._consts, self._state, self._calm, steps)
+        else:
+            done = self._run_vectorised(steps)
+        for _ in range(done):
+            self.time_s += self.dt_s
+        if done < steps:
+            raise PlantError(f"a vehicle's state diverged at t = {self.time_s:.3f} s")
+
+    def _run_vectorised(self, steps: int) -> int:
+        p, sc, cmd, _ = kernel.unpack_consts(self._consts.T)
         h = self.dt_s
-        for _ in range(max(1, round(duration_s / h))):
-            chi0, ups0, om10, om20 = self.act
-            stages = []
-            for t in (0.0, 0.5 * h, h):
-                c = first_order_response(chi0, chic, self._ts, self._slew, t, ops)
-                u = first_order_response(ups0, upsc, self._ts, self._slew, t, ops)
-                o1 = first_order_response(om10, om1c, self._tr, 1e12, t, ops)
-                o2 = first_order_response(om20, om2c, self._tr, 1e12, t, ops)
-                stages.append((c[0], c[1], c[2], u[0], u[1], u[2], o1[0], o1[1], o2[0], o2[1]))
-            self.y = dyn.rk4_step(self.params, self.y, h, stages[0], stages[1], stages[2], (0.0, 0.0, 0.0), ops)
-            end = stages[2]
-            self.act = [end[0], end[3], end[6], end[8]]
-            self.time_s += h
+        s = self._state.T
+        y, act = list(s[:13]), tuple(s[13:17])
+        for i in range(steps):
+            y, act, kin = kernel.substep(p, sc, cmd, h, y, act, (0.0, 0.0, 0.0), dyn.ARRAY_OPS)
+            row = np.array([*y, *act, *kin])
+            if not np.all(np.isfinite(row)):
+                return i
+            self._state[:] = row.T
+        return steps
 
     @property
     def cog_position_ned_m(self) -> np.ndarray:
         """CoG positions, shape (n, 3)."""
-        return np.stack(self.y[0:3], axis=1)
+        return self._state[:, 0:3].copy()
 
     @property
     def quaternion_wxyz(self) -> np.ndarray:
         """Attitudes, shape (n, 4)."""
-        return np.stack(self.y[6:10], axis=1)
+        return self._state[:, 6:10].copy()

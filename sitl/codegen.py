@@ -1,0 +1,308 @@
+"""Compile the plant's scalar Python equations into C, by tracing them.
+
+The equations of motion are written once, in Python (:mod:`sitl.dynamics`,
+:mod:`sitl.actuators`, :mod:`sitl.kernel`), with scalar arithmetic and a few operations
+taken from an ``ops`` namespace. Running them on :class:`Value` objects with
+:data:`TRACE_OPS` records every arithmetic operation, in the order Python performs it;
+:func:`emit_c` writes that record as straight-line C. The C therefore performs the same
+IEEE operations in the same order as the interpreted code and gives bit-identical
+results (compiled without contraction into fused multiply-adds), while running about a
+hundred times faster. ``python -m sitl.codegen`` regenerates ``sitl/_native.c``; a test
+checks that the committed file is what the current equations generate.
+
+Branches that would need a Python ``if`` on a traced value are written with
+``ops.where`` (both sides evaluated, one selected) or ``ops.cond`` (only the chosen
+branch evaluated: a C ``if``/``else`` block).
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from types import SimpleNamespace
+from typing import Callable, Sequence
+
+__all__ = ["TRACE_OPS", "Trace", "Value", "emit_c", "trace"]
+
+_BINARY = {"+": "add", "-": "sub", "*": "mul", "/": "div"}
+_COMPARE = {"<": "lt", "<=": "le", ">": "gt", ">=": "ge"}
+
+
+class TraceError(TypeError):
+    """A traced function did something the C translation cannot express."""
+
+
+class Value:
+    """A traced double (or, for comparisons, boolean) value."""
+
+    __slots__ = ("trace", "name", "is_bool")
+
+    def __init__(self, trace: "Trace", name: str, is_bool: bool = False) -> None:
+        self.trace = trace
+        self.name = name
+        self.is_bool = is_bool
+
+    # Arithmetic, in Python's evaluation order.
+    def __add__(self, other):
+        return self.trace.binary("+", self, other)
+
+    def __radd__(self, other):
+        return self.trace.binary("+", other, self)
+
+    def __sub__(self, other):
+        return self.trace.binary("-", self, other)
+
+    def __rsub__(self, other):
+        return self.trace.binary("-", other, self)
+
+    def __mul__(self, other):
+        return self.trace.binary("*", self, other)
+
+    def __rmul__(self, other):
+        return self.trace.binary("*", other, self)
+
+    def __truediv__(self, other):
+        return self.trace.binary("/", self, other)
+
+    def __rtruediv__(self, other):
+        return self.trace.binary("/", other, self)
+
+    def __neg__(self):
+        return self.trace.node(f"-{self.name}", False)
+
+    def __pos__(self):
+        return self
+
+    def __abs__(self):
+        return self.trace.node(f"fabs({self.name})", False)
+
+    def __lt__(self, other):
+        return self.trace.compare("<", self, other)
+
+    def __le__(self, other):
+        return self.trace.compare("<=", self, other)
+
+    def __gt__(self, other):
+        return self.trace.compare(">", self, other)
+
+    def __ge__(self, other):
+        return self.trace.compare(">=", self, other)
+
+    def __and__(self, other):
+        return self.trace.logical("&&", self, other)
+
+    __rand__ = __and__
+
+    def __or__(self, other):
+        return self.trace.logical("||", self, other)
+
+    __ror__ = __or__
+
+    def __bool__(self):
+        raise TraceError("a traced value decides a Python branch: write it with ops.where or ops.cond")
+
+    def __pow__(self, other):
+        raise TraceError("** is not traced (its rounding differs between Python and C): multiply")
+
+    __rpow__ = __pow__
+
+    def __float__(self):
+        raise TraceError("a traced value was converted to a Python float")
+
+
+def _literal(x) -> str:
+    if isinstance(x, bool):
+        return "1" if x else "0"
+    x = float(x)
+    if not math.isfinite(x):
+        raise TraceError(f"non-finite constant {x!r} in traced code")
+    text = repr(x)
+    return text if ("." in text or "e" in text) else text + ".0"
+
+
+class Trace:
+    """The record of one traced function: C statements in scopes, with common subexpressions shared."""
+
+    def __init__(self) -> None:
+        self._scopes: list[tuple[list[str], dict[str, Value]]] = [([], {})]
+        self._count = 0
+
+    # ------------------------------------------------------------------ recording
+    def _operand(self, x) -> str:
+        if isinstance(x, Value):
+            if x.trace is not self:
+                raise TraceError("values from two traces mixed")
+            return x.name
+        if isinstance(x, (int, float)):
+            return _literal(x)
+        raise TraceError(f"unsupported operand {type(x).__name__} in traced code")
+
+    def node(self, expression: str, is_bool: bool) -> Value:
+        """The value of a C expression over earlier values (shared if already computed in scope)."""
+        for _, table in reversed(self._scopes):
+            if expression in table:
+                return table[expression]
+        name = f"t{self._count}"
+        self._count += 1
+        ctype = "int" if is_bool else "double"
+        lines, table = self._scopes[-1]
+        lines.append(f"const {ctype} {name} = {expression};")
+        value = Value(self, name, is_bool)
+        table[expression] = value
+        return value
+
+    def binary(self, op: str, a, b) -> Value:
+        for x in (a, b):
+            if isinstance(x, Value) and x.is_bool:
+                raise TraceError(f"arithmetic {op} on a boolean")
+        return self.node(f"{self._operand(a)} {op} {self._operand(b)}", False)
+
+    def compare(self, op: str, a, b) -> Value:
+        return self.node(f"{self._operand(a)} {op} {self._operand(b)}", True)
+
+    def logical(self, op: str, a, b) -> Value:
+        for x in (a, b):
+            if not (isinstance(x, bool) or (isinstance(x, Value) and x.is_bool)):
+                raise TraceError(f"{op} needs booleans")
+        return self.node(f"{self._operand(a)} {op} {self._operand(b)}", True)
+
+    def call(self, function: str, *args) -> Value:
+        return self.node(f"{function}({', '.join(self._operand(a) for a in args)})", False)
+
+    def select(self, condition, if_true, if_false) -> Value:
+        if isinstance(condition, bool):
+            return if_true if condition else if_false
+        if not (isinstance(condition, Value) and condition.is_bool):
+            raise TraceError("ops.where needs a boolean condition")
+        return self.node(f"{condition.name} ? {self._operand(if_true)} : {self._operand(if_false)}", False)
+
+    def branch(self, condition, if_true: Callable[[], Sequence], if_false: Callable[[], Sequence]) -> tuple:
+        """Trace both branches into a C if/else; returns the merged outputs."""
+        if isinstance(condition, bool):
+            return tuple(if_true() if condition else if_false())
+        if not (isinstance(condition, Value) and condition.is_bool):
+            raise TraceError("ops.cond needs a boolean condition")
+        bodies = []
+        results = []
+        for f in (if_true, if_false):
+            self._scopes.append(([], {}))
+            out = tuple(f())
+            lines, _ = self._scopes.pop()
+            bodies.append(lines)
+            results.append(out)
+        if len(results[0]) != len(results[1]):
+            raise TraceError("ops.cond branches return different numbers of values")
+        names = [f"t{self._count + i}" for i in range(len(results[0]))]
+        self._count += len(names)
+        lines, _ = self._scopes[-1]
+        lines.append(f"double {', '.join(names)};")
+        for keyword, body, out in (("if", bodies[0], results[0]), ("else", bodies[1], results[1])):
+            lines.append(f"if ({condition.name}) {{" if keyword == "if" else "} else {")
+            lines.extend("    " + line for line in body)
+            lines.extend(f"    {n} = {self._operand(v)};" for n, v in zip(names, out))
+        lines.append("}")
+        return tuple(Value(self, n) for n in names)
+
+    # ------------------------------------------------------------------ output
+    def statements(self) -> list[str]:
+        if len(self._scopes) != 1:
+            raise TraceError("trace ended inside a branch")
+        return list(self._scopes[0][0])
+
+
+def _any(x):
+    return x
+
+
+TRACE_OPS = SimpleNamespace(
+    sqrt=lambda x: x.trace.call("sqrt", x) if isinstance(x, Value) else math.sqrt(x),
+    exp=lambda x: x.trace.call("exp", x) if isinstance(x, Value) else math.exp(x),
+    relu=lambda x: x.trace.select(x > 0.0, x, 0.0) if isinstance(x, Value) else (x if x > 0.0 else 0.0),
+    # Python's min(a, b) keeps a unless b < a; max(a, b) keeps a unless b > a.
+    minimum=lambda a, b: _trace_of(a, b).select(b < a, b, a),
+    maximum=lambda a, b: _trace_of(a, b).select(b > a, b, a),
+    any=_any,
+    all=_any,
+    where=lambda c, a, b: _trace_of(c, a, b).select(c, a, b),
+    cond=lambda c, f, g: _trace_of(c).branch(c, f, g),
+)
+"""Operations that record into the trace of their (traced) arguments."""
+
+
+def _trace_of(*xs) -> Trace:
+    for x in xs:
+        if isinstance(x, Value):
+            return x.trace
+    raise TraceError("an ops function was called on constants only")
+
+
+def trace(function: Callable, n_inputs: int) -> tuple[list[str], int]:
+    """Trace ``function(inputs, ops)`` on ``n_inputs`` doubles ``in[i]``.
+
+    Returns
+    -------
+    statements, n_outputs : list of str, int
+        C statements assigning ``out[0 .. n_outputs - 1]``.
+    """
+    t = Trace()
+    inputs = [Value(t, f"in[{i}]") for i in range(n_inputs)]
+    outputs = list(function(inputs, TRACE_OPS))
+    lines = t.statements()
+    for i, v in enumerate(outputs):
+        if isinstance(v, Value) and v.is_bool:
+            raise TraceError(f"output {i} is a boolean")
+        lines.append(f"out[{i}] = {t._operand(v)};")
+    return lines, len(outputs)
+
+
+def emit_c(functions: dict[str, tuple[Callable, int]], header: str, template: str) -> str:
+    """C source: one ``static void NAME(const double *in, double *out)`` per traced function.
+
+    Parameters
+    ----------
+    functions : dict
+        ``name -> (function, n_inputs)``; ``function(inputs, ops)`` returns the outputs.
+    header : str
+        Comment text for the top of the file.
+    template : str
+        C text that follows the functions (the Python bindings). ``NAME_IN`` and
+        ``NAME_OUT`` are defined as the functions' sizes.
+    """
+    parts = ["/* " + "\n * ".join(header.strip().splitlines()) + " */",
+             "#define PY_SSIZE_T_CLEAN", "#include <Python.h>", "#include <math.h>", "#include <string.h>", ""]
+    for name, (function, n_inputs) in functions.items():
+        lines, n_outputs = trace(function, n_inputs)
+        parts.append(f"#define {name.upper()}_IN {n_inputs}")
+        parts.append(f"#define {name.upper()}_OUT {n_outputs}")
+        parts.append(f"static void {name}(const double *restrict in, double *restrict out)")
+        parts.append("{")
+        parts.extend("    " + line for line in lines)
+        parts.append("}")
+        parts.append("")
+    parts.append(template)
+    return "\n".join(parts).rstrip() + "\n"
+
+
+def _main(argv=None) -> int:
+    import argparse
+
+    from . import kernel
+
+    parser = argparse.ArgumentParser(description="Regenerate sitl/_native.c from the plant's Python equations.")
+    parser.add_argument("--check", action="store_true", help="exit 1 if the committed file is out of date")
+    args = parser.parse_args(argv)
+    path = Path(__file__).with_name("_native.c")
+    text = kernel.generate_c()
+    if args.check:
+        current = path.read_text() if path.exists() else ""
+        if current != text:
+            print(f"{path} is out of date: run python -m sitl.codegen")
+            return 1
+        return 0
+    path.write_text(text)
+    print(f"wrote {path} ({len(text.splitlines())} lines)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(_main())

@@ -1,0 +1,391 @@
+"""One physics step and the ground-truth outputs of the vehicle, interpreted or compiled.
+
+:func:`substep` (actuator responses over the step, then one RK4 step of
+:mod:`sitl.dynamics`) and :func:`truth_outputs` are the plant's whole numerical work.
+They are plain scalar Python; :mod:`sitl.codegen` traces them into ``sitl/_native.c``,
+which the package build compiles into the extension ``sitl._native``. The compiled
+functions perform the same floating-point operations in the same order, so both paths
+give bit-identical trajectories (a test checks it); without a C compiler at install
+time, or with ``MMC_NATIVE=0`` in the environment, the interpreted path runs.
+
+Both paths work on flat buffers of doubles (``array.array('d')`` or numpy), one row per
+vehicle:
+
+* ``consts``: :class:`~sitl.dynamics.DynamicsParams`, :class:`~sitl.actuators.StepConstants`,
+  the held command ``(omega1, omega2, chi, ups)`` and the step ``h``;
+* ``state``: the 13 integrated states, the actuator state ``(chi, ups, omega1, omega2)``,
+  and the driven coordinates (:data:`~sitl.dynamics.Kinematics`) at the end of the step;
+* ``varying``: the air velocity (NED) of each step (one row per step, or one row for all).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import math
+import os
+from array import array
+from pathlib import Path
+
+from . import dynamics as dyn
+from .actuators import StepConstants, stage_kinematics
+
+__all__ = [
+    "N_CONSTS", "N_STATE", "N_STATE_ROW", "N_TRUTH", "N_VARYING", "NATIVE", "generate_c", "pack_consts",
+    "run", "substep", "truth", "truth_outputs", "unpack_consts",
+]
+
+log = logging.getLogger(__name__)
+
+_N_PARAMS = len(dyn.DynamicsParams.__dataclass_fields__)
+_N_STEP = len(StepConstants._fields)
+_CMD = _N_PARAMS + _N_STEP  # offset of the command in consts
+N_CONSTS = _CMD + 5
+N_STATE = 13 + 4  # integrated state, actuator state
+N_KIN = 10
+N_STATE_ROW = N_STATE + N_KIN
+N_VARYING = 3
+N_TRUTH = 17
+
+
+def pack_consts(params: dyn.DynamicsParams, step: StepConstants, command, h: float) -> list[float]:
+    """One ``consts`` row."""
+    return [*(getattr(params, f) for f in dyn.DynamicsParams.__dataclass_fields__), *step, *command, h]
+
+
+def substep(p, sc, cmd, h, y, act, wind, ops=dyn.SCALAR_OPS):
+    """Advance one physics step with the command held.
+
+    Parameters
+    ----------
+    p : DynamicsParams
+    sc : StepConstants
+        For the step ``h``.
+    cmd : sequence
+        ``(omega1, omega2, chi, ups)``, sanitised.
+    h : float
+        Step (s).
+    y : sequence
+        State (see :func:`sitl.dynamics.derivatives`).
+    act : sequence
+        ``(chi, ups, omega1, omega2)`` at the start of the step.
+    wind : sequence
+        Air velocity over the step (NED, m/s).
+
+    Returns
+    -------
+    y, act, kin : list, tuple, tuple
+        State, actuator state and driven coordinates at the end of the step.
+    """
+    kin0, kinm, kin1 = stage_kinematics(sc, act, cmd, h, ops)
+    y1 = dyn.rk4_step(p, y, h, kin0, kinm, kin1, wind, ops)
+    return y1, (kin1[0], kin1[3], kin1[6], kin1[8]), kin1
+
+
+def truth_outputs(p, y, kin, wind, ops=dyn.SCALAR_OPS) -> tuple:
+    """Frame-centre motion, body rates and accelerations, IMU specific force, thrust, lowest foot.
+
+    Returns
+    -------
+    tuple
+        17 values: frame-centre position and velocity (NED), angular velocity and
+        acceleration (FRD), specific force at the IMU (FRD), total thrust (N) and the
+        depth of the lowest foot below the ground (m, negative above it).
+    """
+    mt = dyn.mass_terms(p, kin, ops)
+    _, omega, force_b, torque_b, h_b = dyn.derivatives(p, y, mt, wind, ops, want_forces=True)
+    alpha = dyn.angular_acceleration(p, kin, mt, omega, torque_b, h_b)
+    cx, cy, cz, cdx, cdy = mt[:5]
+    wx, wy, wz = omega
+    r = dyn.rotation_matrix(y[6], y[7], y[8], y[9])
+    # Frame-centre position and velocity: CoG - R c, v_c - R (omega x c + c').
+    ocx = wy * cz - wz * cy + cdx
+    ocy = wz * cx - wx * cz + cdy
+    ocz = wx * cy - wy * cx
+    pos = (y[0] - (r[0] * cx + r[1] * cy + r[2] * cz), y[1] - (r[3] * cx + r[4] * cy + r[5] * cz),
+           y[2] - (r[6] * cx + r[7] * cy + r[8] * cz))
+    vel = (y[3] - (r[0] * ocx + r[1] * ocy + r[2] * ocz), y[4] - (r[3] * ocx + r[4] * ocy + r[5] * ocz),
+           y[5] - (r[6] * ocx + r[7] * ocy + r[8] * ocz))
+    # Specific force at the IMU: F/M + alpha x rho + omega x (omega x rho) - 2 omega x c' - c''.
+    m_over = 2.0 * p.moving_mass_kg / p.total_mass_kg
+    rho = (p.imu_x - cx, p.imu_y - cy, p.imu_z - cz)
+    ax, ay, az = alpha
+    wr = (wy * rho[2] - wz * rho[1], wz * rho[0] - wx * rho[2], wx * rho[1] - wy * rho[0])
+    inv_m = 1.0 / p.total_mass_kg
+    sf = (
+        force_b[0] * inv_m + (ay * rho[2] - az * rho[1]) + (wy * wr[2] - wz * wr[1])
+        - 2.0 * (-wz * cdy) - m_over * kin[2],
+        force_b[1] * inv_m + (az * rho[0] - ax * rho[2]) + (wz * wr[0] - wx * wr[2])
+        - 2.0 * (wz * cdx) - m_over * kin[5],
+        force_b[2] * inv_m + (ax * rho[1] - ay * rho[0]) + (wx * wr[1] - wy * wr[0])
+        - 2.0 * (wx * cdy - wy * cdx),
+    )
+    depth = None
+    for sx in (1.0, -1.0):
+        for sy in (1.0, -1.0):
+            d = pos[2] + r[6] * sx * p.half_side_m + r[7] * sy * p.half_side_m + r[8] * p.gear_height_m
+            depth = d if depth is None else ops.maximum(depth, d)
+    return (*pos, *vel, *omega, *alpha, *sf, mt[14], depth)
+
+
+# ---------------------------------------------------------------------- flat-buffer forms
+def unpack_consts(row):
+    """``(params, step_constants, command, h)`` of a consts row (or of the columns of a batch, transposed)."""
+    p = dyn.DynamicsParams(*row[:_N_PARAMS])
+    sc = StepConstants(*row[_N_PARAMS:_CMD])
+    return p, sc, tuple(row[_CMD:_CMD + 4]), row[_CMD + 4]
+
+
+def _substep_flat(v, ops):
+    p, sc, cmd, h = unpack_consts(v[:N_CONSTS])
+    s, w = N_CONSTS, N_CONSTS + N_STATE
+    y, act, kin = substep(p, sc, cmd, h, v[s:s + 13], v[s + 13:w], v[w:w + N_VARYING], ops)
+    return (*y, *act, *kin)
+
+
+def _truth_flat(v, ops):
+    p = dyn.DynamicsParams(*v[:_N_PARAMS])
+    s = N_CONSTS
+    return truth_outputs(p, v[s:s + 13], v[s + N_STATE:s + N_STATE_ROW], v[s + N_STATE_ROW:], ops)
+
+
+def run_python(consts, state, varying, count: int) -> int:
+    """Interpreted :func:`run`."""
+    vehicles = len(consts) // N_CONSTS
+    if len(consts) != vehicles * N_CONSTS or len(state) != vehicles * N_STATE_ROW:
+        raise ValueError("consts and state do not describe the same number of vehicles")
+    broadcast = len(varying) == N_VARYING
+    if not broadcast and len(varying) != count * N_VARYING:
+        raise ValueError(f"varying has {len(varying)} values, need {N_VARYING} or {count * N_VARYING}")
+    done_min = count
+    isfinite = math.isfinite
+    for v in range(vehicles):
+        p, sc, cmd, h = unpack_consts(consts[v * N_CONSTS:(v + 1) * N_CONSTS])
+        base = v * N_STATE_ROW
+        y, act = list(state[base:base + 13]), tuple(state[base + 13:base + N_STATE])
+        for i in range(count):
+            j = 0 if broadcast else i * N_VARYING
+            y1, act1, kin1 = substep(p, sc, cmd, h, y, act, varying[j:j + N_VARYING])
+            row = (*y1, *act1, *kin1)
+            if not all(map(isfinite, row)):
+                done_min = min(done_min, i)
+                break
+            state[base:base + N_STATE_ROW] = array("d", row)
+            y, act = y1, act1
+    return done_min
+
+
+def truth_python(consts, state, varying, row: int) -> tuple:
+    """Interpreted :func:`truth`."""
+    j = row * N_VARYING
+    return _truth_flat([*consts[:N_CONSTS], *state[:N_STATE_ROW], *varying[j:j + N_VARYING]], dyn.SCALAR_OPS)
+
+
+# ---------------------------------------------------------------------- code generation
+_TEMPLATE = r"""
+#define NC {nc}
+#define NS {ns}
+#define NROW {nrow}
+#define NV {nv}
+
+static const char EQUATIONS_DIGEST[] = "{digest}";
+
+static int get_doubles(PyObject *obj, Py_buffer *view, int writable, const char *what)
+{{
+    int flags = PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0);
+    if (PyObject_GetBuffer(obj, view, flags) < 0)
+        return -1;
+    if (view->itemsize != 8 || (view->format != NULL && strcmp(view->format, "d") != 0)) {{
+        PyBuffer_Release(view);
+        PyErr_Format(PyExc_TypeError, "%s must be a contiguous buffer of doubles", what);
+        return -1;
+    }}
+    return 0;
+}}
+
+static int all_finite(const double *x, int n)
+{{
+    for (int i = 0; i < n; i++)
+        if (!isfinite(x[i]))
+            return 0;
+    return 1;
+}}
+
+PyDoc_STRVAR(run_doc,
+"run(consts, state, varying, count) -> int\n\n"
+"Advance every vehicle (one consts and one state row each) by count physics steps.\n"
+"Returns count, or the first step at which some vehicle's state stopped being finite\n"
+"(that vehicle keeps its last finite state).");
+
+static PyObject *py_run(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{{
+    if (nargs != 4) {{
+        PyErr_SetString(PyExc_TypeError, "run(consts, state, varying, count)");
+        return NULL;
+    }}
+    long count = PyLong_AsLong(args[3]);
+    if (count == -1 && PyErr_Occurred())
+        return NULL;
+    Py_buffer cb, sb, vb;
+    if (get_doubles(args[0], &cb, 0, "consts") < 0)
+        return NULL;
+    if (get_doubles(args[1], &sb, 1, "state") < 0) {{
+        PyBuffer_Release(&cb);
+        return NULL;
+    }}
+    if (get_doubles(args[2], &vb, 0, "varying") < 0) {{
+        PyBuffer_Release(&cb);
+        PyBuffer_Release(&sb);
+        return NULL;
+    }}
+    Py_ssize_t vehicles = cb.len / (8 * NC);
+    Py_ssize_t nvar = vb.len / 8;
+    long done = count;
+    if (count < 0 || cb.len != vehicles * 8 * NC || sb.len != vehicles * 8 * NROW
+            || (nvar != NV && nvar != count * NV)) {{
+        PyErr_SetString(PyExc_ValueError, "run: buffer sizes do not match (consts, state, varying, count)");
+        done = -1;
+    }} else {{
+        const double *consts = cb.buf, *varying = vb.buf;
+        double *state = sb.buf;
+        Py_ssize_t stride = nvar == NV ? 0 : NV;
+        double in[SUBSTEP_IN], out[SUBSTEP_OUT];
+        Py_BEGIN_ALLOW_THREADS
+        for (Py_ssize_t v = 0; v < vehicles; v++) {{
+            double *row = state + v * NROW;
+            memcpy(in, consts + v * NC, NC * sizeof(double));
+            memcpy(in + NC, row, NS * sizeof(double));
+            for (long i = 0; i < count; i++) {{
+                memcpy(in + NC + NS, varying + i * stride, NV * sizeof(double));
+                substep(in, out);
+                if (!all_finite(out, SUBSTEP_OUT)) {{
+                    if (i < done)
+                        done = i;
+                    break;
+                }}
+                memcpy(in + NC, out, NS * sizeof(double));
+                memcpy(row, out, SUBSTEP_OUT * sizeof(double));
+            }}
+        }}
+        Py_END_ALLOW_THREADS
+    }}
+    PyBuffer_Release(&cb);
+    PyBuffer_Release(&sb);
+    PyBuffer_Release(&vb);
+    return done < 0 ? NULL : PyLong_FromLong(done);
+}}
+
+PyDoc_STRVAR(truth_doc,
+"truth(consts, state, varying, row) -> tuple\n\n"
+"Ground-truth outputs of the first vehicle, with the air velocity of varying row `row`.");
+
+static PyObject *py_truth(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{{
+    if (nargs != 4) {{
+        PyErr_SetString(PyExc_TypeError, "truth(consts, state, varying, row)");
+        return NULL;
+    }}
+    long row = PyLong_AsLong(args[3]);
+    if (row == -1 && PyErr_Occurred())
+        return NULL;
+    Py_buffer cb, sb, vb;
+    if (get_doubles(args[0], &cb, 0, "consts") < 0)
+        return NULL;
+    if (get_doubles(args[1], &sb, 0, "state") < 0) {{
+        PyBuffer_Release(&cb);
+        return NULL;
+    }}
+    if (get_doubles(args[2], &vb, 0, "varying") < 0) {{
+        PyBuffer_Release(&cb);
+        PyBuffer_Release(&sb);
+        return NULL;
+    }}
+    PyObject *result = NULL;
+    if (cb.len < 8 * NC || sb.len < 8 * NROW || row < 0 || vb.len < 8 * NV * (row + 1)) {{
+        PyErr_SetString(PyExc_ValueError, "truth: buffer sizes do not match (consts, state, varying, row)");
+    }} else {{
+        double in[TRUTH_IN], out[TRUTH_OUT];
+        memcpy(in, cb.buf, NC * sizeof(double));
+        memcpy(in + NC, sb.buf, NROW * sizeof(double));
+        memcpy(in + NC + NROW, (const double *)vb.buf + row * NV, NV * sizeof(double));
+        truth(in, out);
+        result = PyTuple_New(TRUTH_OUT);
+        for (int i = 0; result != NULL && i < TRUTH_OUT; i++) {{
+            PyObject *x = PyFloat_FromDouble(out[i]);
+            if (x == NULL) {{
+                Py_CLEAR(result);
+                break;
+            }}
+            PyTuple_SET_ITEM(result, i, x);
+        }}
+    }}
+    PyBuffer_Release(&cb);
+    PyBuffer_Release(&sb);
+    PyBuffer_Release(&vb);
+    return result;
+}}
+
+static PyMethodDef methods[] = {{
+    {{"run", (PyCFunction)(void (*)(void))py_run, METH_FASTCALL, run_doc}},
+    {{"truth", (PyCFunction)(void (*)(void))py_truth, METH_FASTCALL, truth_doc}},
+    {{NULL, NULL, 0, NULL}},
+}};
+
+static struct PyModuleDef module = {{
+    PyModuleDef_HEAD_INIT, "sitl._native", "Compiled sitl.kernel (generated by sitl.codegen).", -1, methods,
+}};
+
+PyMODINIT_FUNC PyInit__native(void)
+{{
+    PyObject *m = PyModule_Create(&module);
+    if (m != NULL && PyModule_AddStringConstant(m, "equations_digest", EQUATIONS_DIGEST) < 0)
+        Py_CLEAR(m);
+    return m;
+}}
+"""
+
+_HEADER = """Generated by `python -m sitl.codegen` from sitl/kernel.py, sitl/dynamics.py and
+sitl/actuators.py: do not edit. Compile without floating-point contraction
+(-ffp-contract=off) so that the results are bit-identical to the interpreted equations."""
+
+
+def generate_c() -> str:
+    """The C source of ``sitl._native`` for the current equations."""
+    from .codegen import emit_c
+
+    functions = {"substep": (_substep_flat, N_CONSTS + N_STATE + N_VARYING),
+                 "truth": (_truth_flat, N_CONSTS + N_STATE_ROW + N_VARYING)}
+    body = emit_c(functions, _HEADER, "")
+    digest = hashlib.sha256(body.encode()).hexdigest()[:32]
+    template = _TEMPLATE.format(nc=N_CONSTS, ns=N_STATE, nrow=N_STATE_ROW, nv=N_VARYING, digest=digest)
+    return body + template.lstrip("\n")
+
+
+def _load_native():
+    if os.environ.get("MMC_NATIVE", "1") == "0":
+        log.info("MMC_NATIVE=0: the plant runs interpreted")
+        return None
+    try:
+        from . import _native
+    except ImportError:
+        log.info("sitl._native is not built (no C compiler at install?): the plant runs interpreted")
+        return None
+    source = Path(__file__).with_name("_native.c")
+    if source.exists() and f'EQUATIONS_DIGEST[] = "{_native.equations_digest}"' not in source.read_text():
+        log.warning("sitl._native was built from older equations than sitl/_native.c: reinstall the "
+                    "package to rebuild it; the plant runs interpreted meanwhile")
+        return None
+    return _native
+
+
+NATIVE = _load_native()
+"""The compiled kernel, or None (then :func:`run` and :func:`truth` are interpreted)."""
+
+run = NATIVE.run if NATIVE is not None else run_python
+"""``run(consts, state, varying, count) -> int``: advance every vehicle ``count`` steps.
+
+Returns ``count``, or the first step at which a vehicle's state stopped being finite
+(that vehicle keeps its last finite state)."""
+
+truth = NATIVE.truth if NATIVE is not None else truth_python
+"""``truth(consts, state, varying, row) -> tuple``: :func:`truth_outputs` of the first vehicle."""

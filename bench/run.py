@@ -28,8 +28,29 @@ def _median_time(fn, repeats: int) -> float:
     return statistics.median(samples)
 
 
-def bench_plant_step(repeats: int) -> tuple[str, float, str]:
+def _interpreted():
+    """Context: the plant's interpreted path (as with MMC_NATIVE=0), for comparison."""
+    import contextlib
+
+    from sitl import kernel
+
+    @contextlib.contextmanager
+    def swap():
+        saved = kernel.run, kernel.truth, kernel.NATIVE
+        kernel.run, kernel.truth, kernel.NATIVE = kernel.run_python, kernel.truth_python, None
+        try:
+            yield
+        finally:
+            kernel.run, kernel.truth, kernel.NATIVE = saved
+
+    return swap()
+
+
+def bench_plant_step(repeats: int, with_sensors: bool = False, label: str = "") -> tuple[str, float, str]:
+    from sitl.sensors import SensorSuite, preset
+
     plant = Plant(on_ground=False, position_ned_m=(0.0, 0.0, -10.0))
+    sensors = SensorSuite(preset("mocap"), plant.nominal_airframe, seed=1)
     om = plant.airframe.hover_rotor_speed_rad_s
     commands = [ActuatorCommand((om + 2.0 * np.sin(k / 7), om), (0.001 * np.cos(k / 5), 0.0)) for k in range(250)]
     commands = [ActuatorCommand(tuple(map(float, c.rotor_speed_rad_s)), tuple(map(float, c.mass_position_m)))
@@ -37,19 +58,22 @@ def bench_plant_step(repeats: int) -> tuple[str, float, str]:
 
     def run():
         for c in commands:
-            plant.step(c, 0.004)
+            truth = plant.step(c, 0.004)
+            if with_sensors:
+                sensors.sample(truth)
 
     t = _median_time(run, repeats)
-    return "plant RK4 step, one vehicle, 1 kHz (incl. truth output at 250 Hz)", t / 1000 * 1e6, "us/step"
+    what = "plant + mocap sensors" if with_sensors else "plant"
+    return f"{what} per RK4 step, one vehicle, 1 kHz, truth at 250 Hz{label}", t / 1000 * 1e6, "us/step"
 
 
-def bench_batch(repeats: int, n: int = 1000) -> tuple[str, float, str]:
+def bench_batch(repeats: int, n: int = 1000, label: str = "") -> tuple[str, float, str]:
     af = reference_airframe()
     batch = BatchPlant([af] * n)
     om = np.full((n, 2), af.hover_rotor_speed_rad_s)
     ms = np.zeros((n, 2))
     t = _median_time(lambda: batch.step(om, ms, 0.01), repeats)
-    return f"batch of {n} vehicles, RK4 at 1 kHz", n * 10 / t, "vehicle-steps/s"
+    return f"batch of {n} vehicles, RK4 at 1 kHz{label}", n * 10 / t, "vehicle-steps/s"
 
 
 def bench_closed_loop(frames: int = 2500) -> list[tuple[str, float, str]]:
@@ -100,11 +124,19 @@ def main(argv=None) -> int:
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--no-lockstep", action="store_true", help="skip the two-process lockstep table")
     args = parser.parse_args(argv)
-    rows = [bench_plant_step(args.repeats), bench_batch(args.repeats), *bench_closed_loop()]
-    print(f"| {'benchmark':70s} | {'value':>12s} | unit |")
-    print(f"|{'-' * 72}|{'-' * 14}|------|")
+    from sitl import kernel
+
+    rows = [bench_plant_step(args.repeats), bench_plant_step(args.repeats, with_sensors=True),
+            bench_batch(args.repeats)]
+    if kernel.NATIVE is not None:
+        with _interpreted():
+            rows += [bench_plant_step(args.repeats, label=" (interpreted)"),
+                     bench_batch(args.repeats, label=" (interpreted, numpy)")]
+    rows += bench_closed_loop()
+    print(f"| {'benchmark':76s} | {'value':>12s} | unit |")
+    print(f"|{'-' * 78}|{'-' * 14}|------|")
     for name, value, unit in rows:
-        print(f"| {name:70s} | {value:12.4g} | {unit} |")
+        print(f"| {name:76s} | {value:12.4g} | {unit} |")
     if not args.no_lockstep:
         sys.path.insert(0, str(Path(__file__).resolve().parent))
         import lockstep

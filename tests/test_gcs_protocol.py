@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import math
 import struct
+import time
 
 import pytest
 
@@ -592,10 +593,13 @@ def test_mission_protocol_errors(vehicle):
     a.send(M.MAVLink_mission_count_message(1, 1, 1, 0))
     assert vehicle.wait_message(a, "MISSION_ACK", since=since).type == M.MAV_MISSION_DENIED
     assert upload(vehicle, g, items).type == 0
-    # The client stops answering: re-requested every second, then cancelled.
+    # The client stops answering: re-requested every second (of wall clock, here one that runs at
+    # vehicle speed, whatever the simulation's real-time factor), then cancelled.
+    offset = time.monotonic() - vehicle.time_s
+    vehicle.wall = lambda: vehicle.time_s + offset
     since = len(g.received)
     g.send(M.MAVLink_mission_count_message(1, 1, len(items), 0))
-    vehicle.wait_message(g, "MISSION_ACK", timeout_s=30.0, since=since)  # wall clock, at sim speed
+    vehicle.wait_message(g, "MISSION_ACK", timeout_s=30.0, since=since)
     assert len(g.of_type("MISSION_REQUEST_INT", since)) == 5
     assert g.of_type("MISSION_ACK", since)[-1].type == M.MAV_MISSION_OPERATION_CANCELLED
     # Duplicates are ignored, the last item repeated after the ACK gets the ACK again.

@@ -203,6 +203,23 @@ static int get_doubles(PyObject *obj, Py_buffer *view, int writable, const char 
     return 0;
 }}
 
+/* consts, state (writable if asked) and varying from args[0..2]; all released on failure. */
+static int get_buffers(PyObject *const *args, Py_buffer *cb, Py_buffer *sb, Py_buffer *vb, int state_writable)
+{{
+    if (get_doubles(args[0], cb, 0, "consts") < 0)
+        return -1;
+    if (get_doubles(args[1], sb, state_writable, "state") < 0) {{
+        PyBuffer_Release(cb);
+        return -1;
+    }}
+    if (get_doubles(args[2], vb, 0, "varying") < 0) {{
+        PyBuffer_Release(cb);
+        PyBuffer_Release(sb);
+        return -1;
+    }}
+    return 0;
+}}
+
 static int all_finite(const double *x, int n)
 {{
     for (int i = 0; i < n; i++)
@@ -227,17 +244,8 @@ static PyObject *py_run(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
     if (count == -1 && PyErr_Occurred())
         return NULL;
     Py_buffer cb, sb, vb;
-    if (get_doubles(args[0], &cb, 0, "consts") < 0)
+    if (get_buffers(args, &cb, &sb, &vb, 1) < 0)
         return NULL;
-    if (get_doubles(args[1], &sb, 1, "state") < 0) {{
-        PyBuffer_Release(&cb);
-        return NULL;
-    }}
-    if (get_doubles(args[2], &vb, 0, "varying") < 0) {{
-        PyBuffer_Release(&cb);
-        PyBuffer_Release(&sb);
-        return NULL;
-    }}
     Py_ssize_t vehicles = cb.len / (8 * NC);
     Py_ssize_t nvar = vb.len / 8;
     long done = count;
@@ -289,17 +297,8 @@ static PyObject *py_truth(PyObject *self, PyObject *const *args, Py_ssize_t narg
     if (row == -1 && PyErr_Occurred())
         return NULL;
     Py_buffer cb, sb, vb;
-    if (get_doubles(args[0], &cb, 0, "consts") < 0)
+    if (get_buffers(args, &cb, &sb, &vb, 0) < 0)
         return NULL;
-    if (get_doubles(args[1], &sb, 0, "state") < 0) {{
-        PyBuffer_Release(&cb);
-        return NULL;
-    }}
-    if (get_doubles(args[2], &vb, 0, "varying") < 0) {{
-        PyBuffer_Release(&cb);
-        PyBuffer_Release(&sb);
-        return NULL;
-    }}
     PyObject *result = NULL;
     if (cb.len < 8 * NC || sb.len < 8 * NROW || row < 0 || vb.len < 8 * NV * (row + 1)) {{
         PyErr_SetString(PyExc_ValueError, "truth: buffer sizes do not match (consts, state, varying, row)");

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from sitl import dynamics as dyn
+from sitl import kernel
 from sitl.airframe import reference_airframe
 from sitl.messages import ActuatorCommand
 from sitl.planar import PlanarModel, controllability_rank, observability_rank
@@ -306,6 +307,8 @@ def test_batch_plant_uses_the_same_equations():
         masses = np.array([[0.01 * math.sin(k / 10), -0.02], [0.0, 0.0]])
         batch.step(rotors, masses, 0.004)
         single.step(ActuatorCommand(tuple(rotors[0]), tuple(masses[0])), 0.004)
-    assert np.allclose(batch.cog_position_ned_m[0], single.state_vector[0:3], atol=1e-12)
-    assert np.allclose(batch.quaternion_wxyz[0], single.state_vector[6:10], atol=1e-12)
+    # Compiled, every vehicle of the batch follows exactly the trajectory of a Plant.
+    tol = 0.0 if kernel.NATIVE is not None else 1e-12
+    assert np.allclose(batch.cog_position_ned_m[0], single.state_vector[0:3], rtol=0.0, atol=tol)
+    assert np.allclose(batch.quaternion_wxyz[0], single.state_vector[6:10], rtol=0.0, atol=tol)
     assert np.allclose(batch.cog_position_ned_m[1], [0.0, 0.0, -2.0], atol=1e-12)

@@ -70,20 +70,6 @@ def test_compiled_and_interpreted_plant_are_bit_identical(monkeypatch):
         assert a == b  # every field, exactly
 
 
-@native
-def test_batch_vehicles_follow_the_single_plant_exactly():
-    batch = BatchPlant([AF, AF], altitude_m=2.0)
-    single = Plant(on_ground=False, position_ned_m=(0.0, 0.0, -2.0))
-    om = AF.hover_rotor_speed_rad_s
-    for k in range(200):
-        rotors = np.array([[om + 3.0, om - 2.0], [om, om]])
-        masses = np.array([[0.1 * math.sin(k / 10), -0.02], [0.0, 0.0]])
-        batch.step(rotors, masses, 0.004)
-        single.step(ActuatorCommand(tuple(rotors[0].tolist()), tuple(masses[0].tolist())), 0.004)
-    assert batch.cog_position_ned_m[0].tolist() == list(single.state_vector[0:3])
-    assert batch.quaternion_wxyz[0].tolist() == list(single.state_vector[6:10])
-
-
 def test_interpreted_batch_agrees_with_the_compiled_one(monkeypatch):
     def fly(batch):
         om = AF.hover_rotor_speed_rad_s

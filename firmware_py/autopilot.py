@@ -26,6 +26,7 @@ __all__ = ["Autopilot"]
 log = logging.getLogger(__name__)
 
 _STOP = ActuatorCommand((0.0, 0.0), (0.0, 0.0), armed=False)
+_INF, _NINF = math.inf, -math.inf
 
 
 class Autopilot:
@@ -74,11 +75,21 @@ class Autopilot:
         self._last_control_us: int | None = None
         self.frames = 0
         self.control_steps = 0
+        self._on_param("SYS_CTRL_RATE", self.params["SYS_CTRL_RATE"])
+        self._on_param("SYS_CTRL_MODE", self.params["SYS_CTRL_MODE"])
+        self.params.subscribe(self._on_param)
+
+    def _on_param(self, name: str, value: float) -> None:
+        """Keep the control period and the active controller in step with their parameters."""
+        if name == "SYS_CTRL_RATE":
+            self._period_us = int(round(1e6 / int(value)))
+        elif name == "SYS_CTRL_MODE":
+            self._controller = self._controllers[int(value)]
 
     @property
     def controller(self):
         """The active position/attitude controller."""
-        return self._controllers[int(self.params["SYS_CTRL_MODE"])]
+        return self._controller
 
     def step(self, frame: SensorFrame) -> ActuatorCommand:
         """Consume one IMU frame; return the actuator command to hold until the next frame."""
@@ -88,29 +99,35 @@ class Autopilot:
             est = self._from_truth(self.truth_source())
         self.estimate = est
         t_us = frame.time_us
-        period_us = int(round(1e6 / int(self.params["SYS_CTRL_RATE"])))
-        if self._next_control_us is None:
-            self._next_control_us = t_us
-        if t_us < self._next_control_us:
+        period_us = self._period_us
+        next_us = self._next_control_us
+        if next_us is None:
+            next_us = t_us
+        elif t_us < next_us:
             return self.command
-        self._next_control_us += period_us
-        if self._next_control_us <= t_us:  # frames came late or the rate changed: re-phase
-            self._next_control_us = t_us + period_us
-        dt_s = period_us * 1e-6 if self._last_control_us is None else (t_us - self._last_control_us) * 1e-6
+        next_us += period_us
+        if next_us <= t_us:  # frames came late or the rate changed: re-phase
+            next_us = t_us + period_us
+        self._next_control_us = next_us
+        last_us = self._last_control_us
+        dt_s = period_us * 1e-6 if last_us is None else (t_us - last_us) * 1e-6
         self._last_control_us = t_us
         self.control_steps += 1
-        om1, om2 = self.command.rotor_speed_rad_s
-        thrust_ratio = (om1 * om1 + om2 * om2) * self._thrust_per_omega2 if self.command.armed else 0.0
+        previous = self.command
+        om1, om2 = previous.rotor_speed_rad_s
+        thrust_ratio = (om1 * om1 + om2 * om2) * self._thrust_per_omega2 if previous.armed else 0.0
         point, enabled = self.commander.update(t_us * 1e-6, est, thrust_ratio)
         self.reference = point
         if not enabled:
             for c in self._controllers.values():
                 c.reset()
             self.command = _STOP
-            return self.command
-        command = self.controller.update(est, point, dt_s)
-        if not all(math.isfinite(v) for v in (*command.rotor_speed_rad_s, *command.mass_position_m)):
+            return _STOP
+        command = self._controller.update(est, point, dt_s)
+        o1, o2 = command.rotor_speed_rad_s
+        chi, ups = command.mass_position_m
+        if not (_NINF < o1 < _INF and _NINF < o2 < _INF and _NINF < chi < _INF and _NINF < ups < _INF):
             log.error("controller produced a non-finite command; holding the previous one")
-            return self.command
+            return previous
         self.command = command
         return command

@@ -37,6 +37,10 @@ class Mode(enum.Enum):
     RETURN = "return"
 
 
+#: Aliases of the modes the clocked step tests: looking a member up on an Enum class costs
+#: about 0.25 us on Python 3.11, a module global a few ns.
+_DISARMED, _IDLE, _OFFBOARD, _MISSION, _LAND = Mode.DISARMED, Mode.IDLE, Mode.OFFBOARD, Mode.MISSION, Mode.LAND
+
 _ZERO3 = (0.0, 0.0, 0.0)
 
 #: A landing reference descends this far below the expected resting height before it stops:
@@ -93,7 +97,9 @@ class Commander:
     Parameters
     ----------
     params : mapping
-        Parameter values (a :class:`~firmware_py.params.ParamStore`), read on every update.
+        Parameter values (a :class:`~firmware_py.params.ParamStore`), read when used; the
+        geofence limits, checked on every update, are cached and follow the store's changes
+        through its ``subscribe``.
     """
 
     params: object
@@ -118,6 +124,15 @@ class Commander:
         self._offboard_path_start_s = 0.0
         self._offboard_target: tuple | None = None
         self._failsafes: set[str] = set()
+        self._on_param("GF_MAX_HOR_DIST", self.params["GF_MAX_HOR_DIST"])
+        subscribe = getattr(self.params, "subscribe", None)
+        if callable(subscribe):
+            subscribe(self._on_param)
+
+    def _on_param(self, name: str, value: float) -> None:
+        """Refresh the cached geofence limits (radius, ceiling; m) when either changes."""
+        if name in ("GF_MAX_HOR_DIST", "GF_MAX_VER_DIST"):
+            self._geofence_m = (float(self.params["GF_MAX_HOR_DIST"]), float(self.params["GF_MAX_VER_DIST"]))
 
     # ------------------------------------------------------------------ helpers
     def _announce(self, severity: str, text: str) -> None:
@@ -143,12 +158,12 @@ class Commander:
     @property
     def armed(self) -> bool:
         """True unless disarmed."""
-        return self.mode is not Mode.DISARMED
+        return self.mode is not _DISARMED
 
     @property
     def flying(self) -> bool:
         """True when airborne or taking off."""
-        return self.armed and not self.landed
+        return self.mode is not _DISARMED and not self.landed
 
     # ------------------------------------------------------------------ requests
     def arm(self, force: bool = False) -> Result:
@@ -376,12 +391,14 @@ class Commander:
             self._failsafe("battery-low", int(self.params["COM_LOW_BAT_ACT"]), f"battery low ({remaining:.0%})")
 
     def _check_geofence(self, est: EstimatorState) -> None:
-        if self.home_ned_m is None or not self.flying:
+        home = self.home_ned_m
+        if home is None or self.landed or self.mode is _DISARMED:
             return
-        dn = est.position_ned_m[0] - self.home_ned_m[0]
-        de = est.position_ned_m[1] - self.home_ned_m[1]
-        up = self.home_ned_m[2] - est.position_ned_m[2]
-        radius, ceiling = float(self.params["GF_MAX_HOR_DIST"]), float(self.params["GF_MAX_VER_DIST"])
+        pn, pe, pd = est.position_ned_m
+        dn = pn - home[0]
+        de = pe - home[1]
+        up = home[2] - pd
+        radius, ceiling = self._geofence_m
         if radius > 0.0 and math.hypot(dn, de) > radius:
             self._failsafe("geofence", int(self.params["GF_ACTION"]), f"geofence radius {radius:g} m breached")
         elif ceiling > 0.0 and up > ceiling:
@@ -397,14 +414,14 @@ class Commander:
         """
         self._time_s = time_s
         self._est = est
-        if self.mode is Mode.DISARMED:
+        if self.mode is _DISARMED:
             self.landed = True
             self.point = TrajectoryPoint(est.position_ned_m, yaw=est.euler_rad[2])
             return self.point, False
         if not est.healthy:
             self._failsafe("estimator", int(self.params["COM_EST_ACT"]), "estimator unhealthy")
         self._check_geofence(est)
-        if self.mode is Mode.OFFBOARD:
+        if self.mode is _OFFBOARD:
             if time_s - self._offboard_time_s > float(self.params["COM_OF_LOSS_T"]):
                 self._announce("warning", "offboard set-points stopped: holding")
                 self.hold()
@@ -413,14 +430,19 @@ class Commander:
                     self._offboard_point = self._offboard_path.sample(time_s - self._offboard_path_start_s)
                 self.point = self._offboard_point
                 return self.point, True
+        reference = self.reference
         t_ref = time_s - self.reference_start_s
-        self.point = self.reference.sample(t_ref)
-        if t_ref >= self.reference.duration_s:
+        self.point = point = reference.sample(t_ref)
+        if t_ref >= reference.duration_s:
             self._reference_done()
-        if self.mode is Mode.IDLE:
-            return self.point, True
-        self._detect_landing(time_s, est, thrust_ratio)
-        return self.point, self.mode is not Mode.DISARMED
+        mode = self.mode
+        if mode is _IDLE:
+            return point, True
+        if mode is _LAND or (mode is _MISSION and isinstance(self.reference, Land)):
+            self._detect_landing(time_s, est, thrust_ratio)
+            return self.point, self.mode is not _DISARMED
+        self._landed_since_s = None
+        return point, True
 
     def _reference_done(self) -> None:
         mode = self.mode
@@ -444,16 +466,13 @@ class Commander:
             self.land()
 
     def _detect_landing(self, time_s: float, est: EstimatorState, thrust_ratio: float | None) -> None:
-        """Landed: descending, no vertical motion, and the thrust no longer carries the weight.
+        """Landed: no vertical motion, and the thrust no longer carries the weight.
 
-        As PX4's land detector, it relies on the thrust: on the ground the descending
-        reference makes the controller cut thrust, which it cannot do in the air without
-        falling. Only without a thrust figure does it trust the altitude estimate.
+        Called while descending (landing, or a mission's landing leg). As PX4's land
+        detector, it relies on the thrust: on the ground the descending reference makes the
+        controller cut thrust, which it cannot do in the air without falling. Only without a
+        thrust figure does it trust the altitude estimate.
         """
-        descending = self.mode is Mode.LAND or (self.mode is Mode.MISSION and isinstance(self.reference, Land))
-        if not descending:
-            self._landed_since_s = None
-            return
         still = abs(est.velocity_ned_m_s[2]) < LAND_SPEED_M_S
         if thrust_ratio is not None:
             # A controller without integral action (the paper's baseline) keeps some thrust on
@@ -473,7 +492,7 @@ class Commander:
                 self.landed = True
             delay = float(self.params["COM_DISARM_LAND"])
             if delay > 0.0 and time_s - self._landed_since_s >= LAND_CONFIRM_S + delay:
-                self.mode = Mode.DISARMED
+                self.mode = _DISARMED
                 self._announce("info", "disarmed (landed)")
         else:
             self._landed_since_s = None

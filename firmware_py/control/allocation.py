@@ -35,6 +35,8 @@ SAT_PITCH = 8  #: chi was clipped to the travel
 LOW_THRUST = 16  #: the thrust estimate was below the floor used for the mass conversion
 INVALID_INPUT = 32  #: a non-finite input; the safe output was returned
 
+_sqrt = math.sqrt
+
 _FLAG_NAMES = ((SAT_THRUST, "SAT_THRUST"), (SAT_YAW, "SAT_YAW"), (SAT_ROLL, "SAT_ROLL"),
                (SAT_PITCH, "SAT_PITCH"), (LOW_THRUST, "LOW_THRUST"), (INVALID_INPUT, "INVALID_INPUT"))
 
@@ -67,15 +69,19 @@ class Allocator:
         self.thrust_max = 2.0 * self.b * self.om_max ** 2
         self.thrust_floor = max(float(thrust_floor_frac) * airframe.total_mass_kg * airframe.gravity_m_s2, 1e-6)
         self.hover_speed = min(max(airframe.hover_rotor_speed_rad_s, self.om_min), self.om_max)
+        # The constants of one allocation, unpacked once per call.
+        self._rotor_consts = (self.thrust_min, self.thrust_max, self.b, self.d, self.om_min, self.om_max,
+                              self.om_min * self.om_min, self.om_max * self.om_max)
+        self._mass_consts = (self.thrust_floor, 2.0 * self.mu, self.travel)
         self.reset()
 
     def reset(self) -> None:
         """Forget the last valid collective (the safe output then uses hover speed)."""
-        self._safe_speed = self.hover_speed
+        self._safe_sum_sq: float | None = None
 
     def safe_output(self) -> tuple[float, float, float, float, int]:
         """Masses centred, both rotors at the last valid collective speed."""
-        s = self._safe_speed
+        s = self.hover_speed if self._safe_sum_sq is None else math.sqrt(0.5 * self._safe_sum_sq)
         return s, s, 0.0, 0.0, INVALID_INPUT
 
     def thrust_from_speeds(self, om1: float, om2: float) -> float:
@@ -90,15 +96,18 @@ class Allocator:
         tuple
             ``(omega1, omega2, flags)``.
         """
+        thrust_min, thrust_max, b, d, lo, hi, lo2, hi2 = self._rotor_consts
         flags = 0
-        if thrust > self.thrust_max:
-            thrust, flags = self.thrust_max, SAT_THRUST
-        elif thrust < self.thrust_min:
-            thrust, flags = self.thrust_min, SAT_THRUST
-        s = thrust / self.b
-        lo2, hi2 = self.om_min * self.om_min, self.om_max * self.om_max
-        diff = tau_z / self.d if self.d > 0.0 else 0.0
-        head = min(s - 2.0 * lo2, 2.0 * hi2 - s)
+        if thrust > thrust_max:
+            thrust, flags = thrust_max, SAT_THRUST
+        elif thrust < thrust_min:
+            thrust, flags = thrust_min, SAT_THRUST
+        s = thrust / b
+        diff = tau_z / d if d > 0.0 else 0.0
+        head = s - 2.0 * lo2
+        up = 2.0 * hi2 - s
+        if up < head:
+            head = up
         if head < 0.0:
             head = 0.0
         if diff > head:
@@ -107,12 +116,11 @@ class Allocator:
             diff, flags = -head, flags | SAT_YAW
         o1 = 0.5 * (s - diff)
         o2 = 0.5 * (s + diff)
-        om1 = math.sqrt(o1) if o1 > 0.0 else 0.0
-        om2 = math.sqrt(o2) if o2 > 0.0 else 0.0
-        lo, hi = self.om_min, self.om_max
+        om1 = _sqrt(o1) if o1 > 0.0 else 0.0
+        om2 = _sqrt(o2) if o2 > 0.0 else 0.0
         om1 = lo if om1 < lo else (hi if om1 > hi else om1)
         om2 = lo if om2 < lo else (hi if om2 > hi else om2)
-        self._safe_speed = math.sqrt(0.5 * s)
+        self._safe_sum_sq = s
         return om1, om2, flags
 
     def allocate(self, thrust: float, tau_x: float, tau_y: float, tau_z: float,
@@ -138,13 +146,13 @@ class Allocator:
         if check - check != 0.0:  # NaN or inf somewhere
             return self.safe_output()
         om1, om2, flags = self.rotors(thrust, tau_z)
+        floor, two_mu, travel = self._mass_consts
         t_alloc = thrust_est
-        if t_alloc < self.thrust_floor:
-            t_alloc, flags = self.thrust_floor, flags | LOW_THRUST
-        k = 1.0 / (2.0 * self.mu * t_alloc)
+        if t_alloc < floor:
+            t_alloc, flags = floor, flags | LOW_THRUST
+        k = 1.0 / (two_mu * t_alloc)
         ups = tau_x * k
         chi = -tau_y * k
-        travel = self.travel
         if ups > travel:
             ups, flags = travel, flags | SAT_ROLL
         elif ups < -travel:

@@ -119,15 +119,15 @@ class Controller:
             k_roll, k_pitch, k_thr, k_yaw = k_roll + (0.0,), k_pitch + (0.0,), k_thr + (0.0,), k_yaw + (0.0,)
         k_roll, k_pitch = tuple(float(k) for k in k_roll), tuple(float(k) for k in k_pitch)
         nest_roll, nest_pitch = self._nested(k_roll, "roll"), self._nested(k_pitch, "pitch")  # may refuse
+        vel_lim, tilt_lim, rate_lim = float(p["CTL_VEL_MAX"]), float(p["CTL_TILT_MAX"]), float(p["CTL_RATE_MAX"])
+        trq_lim = float(p["CTL_TRQ_FB_MAX"]) * 2.0 * airframe.mass_ratio * airframe.total_mass_kg \
+            * airframe.gravity_m_s2 * airframe.mass_travel_m
         self._k_roll, self._k_pitch = k_roll, k_pitch
         self._k_thr = tuple(float(k) for k in k_thr)
         self._k_yaw = tuple(float(k) for k in k_yaw)
-        self._nest_roll, self._nest_pitch = nest_roll, nest_pitch
-        self._vel_lim = float(p["CTL_VEL_MAX"])
-        self._tilt_lim = float(p["CTL_TILT_MAX"])
-        self._rate_lim = float(p["CTL_RATE_MAX"])
-        self._trq_lim = float(p["CTL_TRQ_FB_MAX"]) * 2.0 * airframe.mass_ratio * airframe.total_mass_kg \
-            * airframe.gravity_m_s2 * airframe.mass_travel_m
+        # Each tilt channel's nested coefficients followed by the four saturation limits.
+        limits = (vel_lim, tilt_lim, rate_lim, trq_lim)
+        self._nest_roll, self._nest_pitch = nest_roll + limits, nest_pitch + limits
         self._report = report
         self._mass = airframe.total_mass_kg
         self._g = airframe.gravity_m_s2
@@ -144,6 +144,7 @@ class Controller:
         self._drag_ff = self._ff and bool(int(p["CTL_DRAG_FF"]))
         m = airframe.total_mass_kg
         self._drag_m = (airframe.drag_x_n_s2_m2 / m, airframe.drag_y_n_s2_m2 / m, airframe.drag_z_n_s2_m2 / m)
+        self._drag_m2 = tuple(2.0 * d for d in self._drag_m)  # the factor of the drag's derivatives
         self._lag = bool(int(p["CTL_LAG_COMP"]))
         self._int_on = integral
         self._int_lim_xy = float(p["CTL_INT_LIM_XY"])
@@ -157,8 +158,7 @@ class Controller:
         # Bundles unpacked once per step (fewer attribute look-ups in the hot path).
         self._phys = (self._mass, self._g, self._mu, self._jxx, self._jyy, self._jzz, self._b, self._d,
                       self._tau_servo, self._tau_rotor)
-        self._lims = (self._err_xy, self._err_z, self._err_v, self._vel_lim, self._tilt_lim, self._rate_lim,
-                      self._trq_lim, self._lpf_tau)
+        self._lims = (self._err_xy, self._err_z, self._err_v, self._lpf_tau)
 
     @staticmethod
     def _nested(k: tuple, name: str) -> tuple:
@@ -205,9 +205,8 @@ class Controller:
         wx, wy, wz = est.angular_velocity_frd_rad_s
         chi_m, ups_m = est.mass_position_m
         om1, om2 = est.rotor_speed_rad_s
-        (rpx, rpy, rpz), (rvx, rvy, rvz), (rax, ray, raz) = ref.position, ref.velocity, ref.acceleration
-        (rjx, rjy, rjz), (rsx, rsy, rsz) = ref.jerk, ref.snap
-        ryaw, ryaw_rate, ryaw_acc = ref.yaw, ref.yaw_rate, ref.yaw_accel
+        (rpx, rpy, rpz), (rvx, rvy, rvz), (rax, ray, raz), (rjx, rjy, rjz), (rsx, rsy, rsz), \
+            ryaw, ryaw_rate, ryaw_acc = ref
         check = (px + py + pz + vx + vy + vz + qw + qx + qy + qz + wx + wy + wz + chi_m + ups_m + om1 + om2
                  + rpx + rpy + rpz + rvx + rvy + rvz + rax + ray + raz + rjx + rjy + rjz + rsx + rsy + rsz
                  + ryaw + ryaw_rate + ryaw_acc)
@@ -215,7 +214,7 @@ class Controller:
             return self._invalid()
         dt = dt_s if 0.0 < dt_s < 1.0 else 0.0
         mass, g, mu, jxx, jyy, jzz, b_rot, d_rot, tau_servo, tau_rotor = self._phys
-        err_xy, err_z, err_v, vel_lim, tilt_lim, rate_lim, trq_lim, lpf_tau = self._lims
+        err_xy, err_z, err_v, lpf_tau = self._lims
 
         # 1. Feed-forward (flatness), with the nominal quadratic body drag (still air): the
         # thrust must also cancel F_d = -D v|v|, i.e. fly a = a_ref + D v|v| / M (and its
@@ -223,15 +222,16 @@ class Controller:
         if self._drag_ff:
             cy, sy = _cos(ryaw), _sin(ryaw)
             dxm, dym, dzm = self._drag_m
+            dxm2, dym2, dzm2 = self._drag_m2
             vf, vr = cy * rvx + sy * rvy, cy * rvy - sy * rvx
             af_, ar_ = cy * rax + sy * ray, cy * ray - sy * rax
             jf_, jr_ = cy * rjx + sy * rjy, cy * rjy - sy * rjx
             avf, avr, avz = abs(vf), abs(vr), abs(rvz)
             df0, dr0, dz0 = dxm * vf * avf, dym * vr * avr, dzm * rvz * avz
-            df1, dr1, dz1 = 2.0 * dxm * avf * af_, 2.0 * dym * avr * ar_, 2.0 * dzm * avz * raz
-            df2 = 2.0 * dxm * ((af_ * af_ if vf >= 0.0 else -af_ * af_) + avf * jf_)
-            dr2 = 2.0 * dym * ((ar_ * ar_ if vr >= 0.0 else -ar_ * ar_) + avr * jr_)
-            dz2 = 2.0 * dzm * ((raz * raz if rvz >= 0.0 else -raz * raz) + avz * rjz)
+            df1, dr1, dz1 = dxm2 * avf * af_, dym2 * avr * ar_, dzm2 * avz * raz
+            df2 = dxm2 * ((af_ * af_ if vf >= 0.0 else -af_ * af_) + avf * jf_)
+            dr2 = dym2 * ((ar_ * ar_ if vr >= 0.0 else -ar_ * ar_) + avr * jr_)
+            dz2 = dzm2 * ((raz * raz if rvz >= 0.0 else -raz * raz) + avz * rjz)
             fax, fay, faz = rax + cy * df0 - sy * dr0, ray + sy * df0 + cy * dr0, raz + dz0
             fjx, fjy, fjz = rjx + cy * df1 - sy * dr1, rjy + sy * df1 + cy * dr1, rjz + dz1
             fsx, fsy, fsz = rsx + cy * df2 - sy * dr2, rsy + sy * df2 + cy * dr2, rsz + dz2
@@ -277,7 +277,8 @@ class Controller:
         ex, ey, ez = px - rpx, py - rpy, pz - rpz
         e_fwd = ch * ex + sh * ey
         e_right = ch * ey - sh * ex
-        self.status.position_error_m = (e_fwd, e_right, ez)
+        st = self.status
+        st.position_error_m = (e_fwd, e_right, ez)
         eh = _hypot(e_fwd, e_right)
         if eh > err_xy:
             s = err_xy / eh
@@ -323,27 +324,24 @@ class Controller:
         # large error from asking more speed, tilt or rate than the slew-limited masses can
         # take back. Unsaturated, this is exactly u = -K x.
         # sat_x / sat_y: a saturation inside the channel (freezes its integral).
-        fb_x, sat_x = _nested_tilt_channel(self._nest_roll, e_right, ev_right, self._i_right, er_x, ew_x, et_x,
-                                           vel_lim, tilt_lim, rate_lim, trq_lim)
-        fb_y, sat_y = _nested_tilt_channel(self._nest_pitch, e_fwd, ev_fwd, self._i_fwd, er_y, ew_y, et_y,
-                                           vel_lim, tilt_lim, rate_lim, trq_lim)
-        tc = lpf_tau
-        if tc > 0.0:
-            if self._fb_xy is None or dt <= 0.0:
-                self._fb_xy = (fb_x, fb_y)
-            else:
-                a = dt / (tc + dt)
-                fx, fy = self._fb_xy
+        i_fwd, i_right, i_down, i_yaw = self._i_fwd, self._i_right, self._i_down, self._i_yaw
+        fb_x, sat_x = _nested_tilt_channel(self._nest_roll, e_right, ev_right, i_right, er_x, ew_x, et_x)
+        fb_y, sat_y = _nested_tilt_channel(self._nest_pitch, e_fwd, ev_fwd, i_fwd, er_y, ew_y, et_y)
+        if lpf_tau > 0.0:
+            prev_fb = self._fb_xy
+            if prev_fb is not None and dt > 0.0:
+                a = dt / (lpf_tau + dt)
+                fx, fy = prev_fb
                 fb_x, fb_y = fx + a * (fb_x - fx), fy + a * (fb_y - fy)
-                self._fb_xy = (fb_x, fb_y)
+            self._fb_xy = (fb_x, fb_y)
         tx_cmd += fb_x
         ty_cmd += fb_y
-        k = self._k_thr
+        kt0, kt1, kt2, kt3 = self._k_thr
         # The vertical integral mostly cancels a thrust-scale error (mass, efficiency, tilt), so it
         # scales with the specific thrust the reference needs (n / g = 1 at hover).
-        thr_cmd -= k[0] * ez + k[1] * evz + k[2] * et_t + k[3] * self._i_down * (n / g)
-        k = self._k_yaw
-        tz_cmd -= k[0] * er_z + k[1] * ew_z + k[2] * et_z + k[3] * self._i_yaw
+        thr_cmd -= kt0 * ez + kt1 * evz + kt2 * et_t + kt3 * i_down * (n / g)
+        ky0, ky1, ky2, ky3 = self._k_yaw
+        tz_cmd -= ky0 * er_z + ky1 * ew_z + ky2 * et_z + ky3 * i_yaw
 
         # 4. Allocation (collective kept where the masses keep their authority and yaw its headroom).
         thr_sat = 0
@@ -354,7 +352,6 @@ class Controller:
             thr_cmd, thr_sat = hi, SAT_THRUST
         o1, o2, chi, ups, flags = self._alloc.allocate(thr_cmd, tx_cmd, ty_cmd, tz_cmd, thr_est)
         flags |= thr_sat
-        st = self.status
         st.flags = flags
         st.thrust_cmd_n = thr_cmd
         st.torque_cmd_n_m = (tx_cmd, ty_cmd, tz_cmd)
@@ -363,18 +360,18 @@ class Controller:
         if self._int_on and dt > 0.0:
             lim = self._int_lim_xy
             if not (sat_x or flags & SAT_ROLL):
-                i = self._i_right + e_right * dt
+                i = i_right + e_right * dt
                 self._i_right = lim if i > lim else (-lim if i < -lim else i)
             if not (sat_y or flags & SAT_PITCH):
-                i = self._i_fwd + e_fwd * dt
+                i = i_fwd + e_fwd * dt
                 self._i_fwd = lim if i > lim else (-lim if i < -lim else i)
             if not flags & SAT_THRUST:
                 lim = self._int_lim_z
-                i = self._i_down + ez * dt
+                i = i_down + ez * dt
                 self._i_down = lim if i > lim else (-lim if i < -lim else i)
             if not flags & SAT_YAW:
                 lim = self._int_lim_yaw
-                i = self._i_yaw + er_z * dt
+                i = i_yaw + er_z * dt
                 self._i_yaw = lim if i > lim else (-lim if i < -lim else i)
         return ActuatorCommand((o1, o2), (chi, ups))
 
@@ -393,14 +390,15 @@ class Controller:
         return self._i_fwd, self._i_right, self._i_down, self._i_yaw
 
 
-def _nested_tilt_channel(gains, e_pos, e_vel, integral, e_att, e_rate, e_torque,
-                         vel_lim, tilt_lim, rate_lim, trq_lim):
+def _nested_tilt_channel(gains, e_pos, e_vel, integral, e_att, e_rate, e_torque):
     """One horizontal channel (roll or pitch) of the nested LQR law; returns (torque, saturated).
 
-    Velocity, tilt, rate and torque commands are clamped in turn; the channel counts as
-    saturated (its integral freezes) when the tilt or the torque clamp is active.
+    ``gains`` holds the channel's nested coefficients (:meth:`Controller._nested`) followed by
+    the velocity, tilt, rate and torque limits. Those four commands are clamped in turn; the
+    channel counts as saturated (its integral freezes) when the tilt or the torque clamp is
+    active.
     """
-    c01, c1, c5, c23, k3, k4 = gains
+    c01, c1, c5, c23, k3, k4, vel_lim, tilt_lim, rate_lim, trq_lim = gains
     v_c = -c01 * e_pos
     v_c = vel_lim if v_c > vel_lim else (-vel_lim if v_c < -vel_lim else v_c)
     a_c = -c1 * (e_vel - v_c) - c5 * integral

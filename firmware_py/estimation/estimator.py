@@ -62,6 +62,8 @@ _MAG_LIMIT = 10.0  # gauss
 _POS_LIMIT = 1.0e6  # m
 _VEL_LIMIT = 300.0  # m/s
 _ALT_MIN_M, _ALT_MAX_M = -2000.0, 50000.0
+# Negated limits as constants (a range check then costs no negation per sample).
+_ACC_MIN, _GYRO_MIN, _MAG_MIN, _POS_MIN = -_ACC_LIMIT, -_GYRO_LIMIT, -_MAG_LIMIT, -_POS_LIMIT
 _HISTORY = 512  # attitude history entries (2 s at 250 Hz)
 _GAP_US = 50_000  # an IMU interval longer than this is counted as a gap
 _POSE_MODE_US = 500_000  # attitude is pose-aided while a pose attitude was fused this recently
@@ -74,6 +76,7 @@ _INIT_VEL_SD = 2.0
 _INIT_BIAS_SD = 0.3
 _INIT_OFFSET_SD = 0.5
 _TWO_PI = 2.0 * math.pi
+_atan2, _asin = math.atan2, math.asin
 _MODE_NAMES = ("gravity", "velocity", "pose")
 
 _COUNTERS = (
@@ -167,6 +170,7 @@ class Estimator:
         self._gps_v_var = p["EKF_GPS_V_NOISE"] ** 2
         self._baro_var = p["EKF_BARO_NOISE"] ** 2
         self._ev_avg = p["EKF_EV_AVG"]
+        self._ev_p_min = p["EKF_EV_P_MIN"]
         self._baro_avg = p["EKF_BARO_AVG"]
         self._conv_att2 = math.radians(p["EKF_CONV_ATT"]) ** 2
         for cov in (self._ph, self._pv):
@@ -298,9 +302,8 @@ class Estimator:
             ax, ay, az = frame.accel_frd_m_s2
             gx, gy, gz = frame.gyro_frd_rad_s
             ok = (
-                -_ACC_LIMIT < ax < _ACC_LIMIT and -_ACC_LIMIT < ay < _ACC_LIMIT and -_ACC_LIMIT < az < _ACC_LIMIT
-                and -_GYRO_LIMIT < gx < _GYRO_LIMIT and -_GYRO_LIMIT < gy < _GYRO_LIMIT
-                and -_GYRO_LIMIT < gz < _GYRO_LIMIT
+                _ACC_MIN < ax < _ACC_LIMIT and _ACC_MIN < ay < _ACC_LIMIT and _ACC_MIN < az < _ACC_LIMIT
+                and _GYRO_MIN < gx < _GYRO_LIMIT and _GYRO_MIN < gy < _GYRO_LIMIT and _GYRO_MIN < gz < _GYRO_LIMIT
                 and isinstance(t_us, int) and (last is None or t_us > last)
             )
         except (TypeError, ValueError, AttributeError):
@@ -399,12 +402,13 @@ class Estimator:
         lp = self._last_pose_att_us
         la = self._last_aid_us
         if lp is not None and t_us - lp <= _POSE_MODE_US:
-            self._mode = 2
+            mode = 2
         elif la is not None and t_us - la <= self._tout_us:
-            self._mode = 1
+            mode = 1
         else:
-            self._mode = 0
-        if frame.mag_updated and self._mode != 2 and t_us - self._last_mag_try_us >= _MAG_MIN_INTERVAL_US:
+            mode = 0
+        self._mode = mode
+        if frame.mag_updated and mode != 2 and t_us - self._last_mag_try_us >= _MAG_MIN_INTERVAL_US:
             self._last_mag_try_us = t_us
             self._mag(frame.mag_frd_gauss, t_us)
         if frame.baro_updated:
@@ -417,7 +421,7 @@ class Estimator:
         meas = self._meas
         if (meas and meas[0][0] <= t_us - self._delay_us) or len(inputs) > _MAX_PENDING:
             self._run_delayed(t_us)
-        if self._mode == 0:
+        if mode == 0:
             self._gravity_tilt(dt)
 
         try:
@@ -546,7 +550,7 @@ class Estimator:
         """Magnetometer heading correction (the horizontal field only, so the tilt is untouched)."""
         try:
             mx, my, mz = mag
-            ok = -_MAG_LIMIT < mx < _MAG_LIMIT and -_MAG_LIMIT < my < _MAG_LIMIT and -_MAG_LIMIT < mz < _MAG_LIMIT
+            ok = _MAG_MIN < mx < _MAG_LIMIT and _MAG_MIN < my < _MAG_LIMIT and _MAG_MIN < mz < _MAG_LIMIT
         except (TypeError, ValueError):
             ok = False
         if not ok:
@@ -644,9 +648,11 @@ class Estimator:
             if c1 is not c0:
                 q1 = _left_correct(c0, c1, q1)
             s = (t_us - t0) / (t1 - t0)
-            if q0[0] * q1[0] + q0[1] * q1[1] + q0[2] * q1[2] + q0[3] * q1[3] < 0.0:
-                q1 = (-q1[0], -q1[1], -q1[2], -q1[3])
-            q0 = _normalized(tuple(a + s * (b - a) for a, b in zip(q0, q1)))
+            aw, ax, ay, az = q0
+            bw, bx, by, bz = q1
+            if aw * bw + ax * bx + ay * by + az * bz < 0.0:
+                bw, bx, by, bz = -bw, -bx, -by, -bz
+            q0 = _normalized((aw + s * (bw - aw), ax + s * (bx - ax), ay + s * (by - ay), az + s * (bz - az)))
         corr = self._corr
         return q0 if c0 is corr else _left_correct(corr, c0, q0)
 
@@ -659,7 +665,7 @@ class Estimator:
             n2 = w * w + x * x + y * y + z * z
             sd = pose.position_std_m
             ok = (
-                -_POS_LIMIT < pn < _POS_LIMIT and -_POS_LIMIT < pe < _POS_LIMIT and -_POS_LIMIT < pd < _POS_LIMIT
+                _POS_MIN < pn < _POS_LIMIT and _POS_MIN < pe < _POS_LIMIT and _POS_MIN < pd < _POS_LIMIT
                 and 0.25 < n2 < 4.0 and -2.0 < w < 2.0 and -2.0 < x < 2.0 and -2.0 < y < 2.0 and -2.0 < z < 2.0
             )
             stamp = pose.time_us
@@ -676,7 +682,9 @@ class Estimator:
         self._pose_attitude((w * n, x * n, y * n, z * n), t_m, t_us)
         if not (isinstance(sd, (int, float)) and 0.0 <= sd < 1e3):
             sd = 0.0
-        sd = max(sd, self.params["EKF_EV_P_MIN"])
+        floor = self._ev_p_min
+        if floor > sd:
+            sd = floor
         acc = self._pose_acc
         if acc is not None and t_m - acc[0] > _AVG_SPAN_US:
             self._flush_pose()
@@ -768,7 +776,7 @@ class Estimator:
             )
             if ok:
                 n, e, d = geodetic_to_ned(self.home, fix.lat_deg, fix.lon_deg, fix.alt_m)
-                ok = -_POS_LIMIT < n < _POS_LIMIT and -_POS_LIMIT < e < _POS_LIMIT
+                ok = _POS_MIN < n < _POS_LIMIT and _POS_MIN < e < _POS_LIMIT
                 eph = fix.eph_m if 0.0 <= fix.eph_m < 1e4 else 1e4
                 epv = fix.epv_m if 0.0 <= fix.epv_m < 1e4 else 1e4
                 stamp = fix.time_us
@@ -1068,15 +1076,15 @@ class Estimator:
             self._refresh(t_us)
         s = 2.0 * (qw * qy - qz * qx)
         euler = (
-            math.atan2(2.0 * (qw * qx + qy * qz), 1.0 - 2.0 * (qx * qx + qy * qy)),
-            math.asin(1.0 if s > 1.0 else (-1.0 if s < -1.0 else s)),
-            math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz)),
+            _atan2(2.0 * (qw * qx + qy * qz), 1.0 - 2.0 * (qx * qx + qy * qy)),
+            _asin(1.0 if s > 1.0 else (-1.0 if s < -1.0 else s)),
+            _atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz)),
         )
-        self._state = EstimatorState(
+        self._state = state = EstimatorState(
             t_us, (pn, pe, pd), (vn, ve, vd), q, euler, self._rate, self._mass, self._rotor,
             self._bg, self._abias, self._std, self._converged and healthy, healthy,
         )
-        return self._state
+        return state
 
     def _refresh(self, t_us: int) -> None:
         """Slowly varying outputs: position SD, accel bias in FRD, convergence."""

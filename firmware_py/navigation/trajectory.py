@@ -11,6 +11,7 @@ vanish at both ends, so position is continuous up to snap wherever pieces join.
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import NamedTuple, Sequence
 
@@ -55,6 +56,12 @@ class TrajectoryPoint(NamedTuple):
     yaw: float = 0.0
     yaw_rate: float = 0.0
     yaw_accel: float = 0.0
+
+
+#: ``_point((position, velocity, acceleration, jerk, snap, yaw, yaw_rate, yaw_accel))`` builds a
+#: :class:`TrajectoryPoint` from all eight fields at C speed, without the Python-level
+#: ``__new__`` of a NamedTuple (about 0.3 us less; a reference is sampled every control step).
+_point = functools.partial(tuple.__new__, TrajectoryPoint)
 
 
 def smoothstep9(tau: float) -> tuple[float, float, float, float, float]:
@@ -422,57 +429,65 @@ class Figure8(Reference):
         self.h_axis = (-s, c, 0.0)
         self.v_axis = (0.0, 0.0, -1.0) if plane == "vertical" else (c, s, 0.0)
         self._rest = TrajectoryPoint(self.centre, yaw=self.heading)
+        # Per-sample constants: the carrier amplitudes of derivatives 1-4 (signs included; each
+        # product grouped as sample() would evaluate it, so the samples are unchanged), the
+        # envelope's ramp powers and the end of the full-amplitude part.
+        w = self.omega
+        w2 = 2.0 * w
+        ww, ww2 = w * w, w2 * w2
+        a1, a2 = self.a1, self.a2
+        self._u_amp = (a1 * w, -a1 * ww, -a1 * ww * w, a1 * ww * ww)
+        self._v_amp = (a2 * w2, -a2 * ww2, -a2 * ww2 * w2, a2 * ww2 * ww2)
+        r = self.ramp_s
+        self._ramp_pow = (r, r * r, r * r * r, r * r * r * r)
+        self._full_end_s = self.duration_s - r
 
     def envelope(self, t_s: float) -> tuple[float, float, float, float, float]:
         """The amplitude envelope and its first four derivatives at ``t_s``."""
-        r = self.ramp_s
+        r, r2, r3, r4 = self._ramp_pow
         if t_s < r:
-            s = smoothstep9(t_s / r)
-            return s[0], s[1] / r, s[2] / (r * r), s[3] / (r * r * r), s[4] / (r * r * r * r)
-        if t_s > self.duration_s - r:
-            s = smoothstep9((self.duration_s - t_s) / r)
-            return s[0], -s[1] / r, s[2] / (r * r), -s[3] / (r * r * r), s[4] / (r * r * r * r)
+            s0, s1, s2, s3, s4 = smoothstep9(t_s / r)
+            return s0, s1 / r, s2 / r2, s3 / r3, s4 / r4
+        if t_s > self._full_end_s:
+            s0, s1, s2, s3, s4 = smoothstep9((self.duration_s - t_s) / r)
+            return s0, -s1 / r, s2 / r2, -s3 / r3, s4 / r4
         return 1.0, 0.0, 0.0, 0.0, 0.0
 
     def sample(self, t_s: float) -> TrajectoryPoint:
         """The figure-8 at ``t_s``; the centre (at rest) outside [0, duration]."""
         if t_s <= 0.0 or t_s >= self.duration_s:
             return self._rest
-        w = self.omega
-        w2 = 2.0 * w
-        s1, c1 = math.sin(w * t_s), math.cos(w * t_s)
+        wt = self.omega * t_s
+        s1, c1 = math.sin(wt), math.cos(wt)
         s2, c2 = 2.0 * s1 * c1, 1.0 - 2.0 * s1 * s1
-        a1, a2 = self.a1, self.a2
-        ww = w * w
-        ww2 = w2 * w2
         # Carrier derivatives 0..4 of u = a1 sin(w t) and v = a2 sin(2 w t).
-        u0, u1, u2, u3, u4 = a1 * s1, a1 * w * c1, -a1 * ww * s1, -a1 * ww * w * c1, a1 * ww * ww * s1
-        v0, v1, v2, v3, v4 = a2 * s2, a2 * w2 * c2, -a2 * ww2 * s2, -a2 * ww2 * w2 * c2, a2 * ww2 * ww2 * s2
-        r = self.ramp_s
-        if r <= t_s <= self.duration_s - r:
-            pu, pv = (u0, u1, u2, u3, u4), (v0, v1, v2, v3, v4)
+        k1, k2, k3, k4 = self._u_amp
+        u0, u1, u2, u3, u4 = self.a1 * s1, k1 * c1, k2 * s1, k3 * c1, k4 * s1
+        k1, k2, k3, k4 = self._v_amp
+        v0, v1, v2, v3, v4 = self.a2 * s2, k1 * c2, k2 * s2, k3 * c2, k4 * s2
+        if self.ramp_s <= t_s <= self._full_end_s:
+            p0, p1, p2, p3, p4 = u0, u1, u2, u3, u4
+            q0, q1, q2, q3, q4 = v0, v1, v2, v3, v4
         else:
             e0, e1, e2, e3, e4 = self.envelope(t_s)
             # Leibniz rule for the product e * carrier.
-            pu = (e0 * u0, e0 * u1 + e1 * u0, e0 * u2 + 2.0 * e1 * u1 + e2 * u0,
-                  e0 * u3 + 3.0 * (e1 * u2 + e2 * u1) + e3 * u0,
-                  e0 * u4 + 4.0 * (e1 * u3 + e3 * u1) + 6.0 * e2 * u2 + e4 * u0)
-            pv = (e0 * v0, e0 * v1 + e1 * v0, e0 * v2 + 2.0 * e1 * v1 + e2 * v0,
-                  e0 * v3 + 3.0 * (e1 * v2 + e2 * v1) + e3 * v0,
-                  e0 * v4 + 4.0 * (e1 * v3 + e3 * v1) + 6.0 * e2 * v2 + e4 * v0)
+            p0, p1, p2 = e0 * u0, e0 * u1 + e1 * u0, e0 * u2 + 2.0 * e1 * u1 + e2 * u0
+            p3 = e0 * u3 + 3.0 * (e1 * u2 + e2 * u1) + e3 * u0
+            p4 = e0 * u4 + 4.0 * (e1 * u3 + e3 * u1) + 6.0 * e2 * u2 + e4 * u0
+            q0, q1, q2 = e0 * v0, e0 * v1 + e1 * v0, e0 * v2 + 2.0 * e1 * v1 + e2 * v0
+            q3 = e0 * v3 + 3.0 * (e1 * v2 + e2 * v1) + e3 * v0
+            q4 = e0 * v4 + 4.0 * (e1 * v3 + e3 * v1) + 6.0 * e2 * v2 + e4 * v0
         hn, he, _ = self.h_axis
         vn, ve, vd = self.v_axis
         cn, ce, cd = self.centre
-        p0, p1, p2, p3, p4 = pu
-        q0, q1, q2, q3, q4 = pv
-        return TrajectoryPoint(
+        return _point((
             (cn + hn * p0 + vn * q0, ce + he * p0 + ve * q0, cd + vd * q0),
             (hn * p1 + vn * q1, he * p1 + ve * q1, vd * q1),
             (hn * p2 + vn * q2, he * p2 + ve * q2, vd * q2),
             (hn * p3 + vn * q3, he * p3 + ve * q3, vd * q3),
             (hn * p4 + vn * q4, he * p4 + ve * q4, vd * q4),
             self.heading, 0.0, 0.0,
-        )
+        ))
 
 
 def paper_figure8(omega_rad_s: float = 0.4, loops: float = 2.0, ramp_s: float | None = None,

@@ -214,9 +214,22 @@ def _any(x):
     return x
 
 
+def _libm(name: str):
+    """A math function that Python's ``math`` and C both take from the C library (same rounding)."""
+    python = getattr(math, name)
+
+    def f(*args):
+        for a in args:
+            if isinstance(a, Value):
+                return a.trace.call(name, *args)
+        return python(*args)
+
+    return f
+
+
 TRACE_OPS = SimpleNamespace(
-    sqrt=lambda x: x.trace.call("sqrt", x) if isinstance(x, Value) else math.sqrt(x),
-    exp=lambda x: x.trace.call("exp", x) if isinstance(x, Value) else math.exp(x),
+    # Not math.hypot or **: Python computes those with its own algorithms, not the C library's.
+    **{name: _libm(name) for name in ("sqrt", "exp", "log", "sin", "cos", "tan", "asin", "acos", "atan", "atan2")},
     relu=lambda x: x.trace.select(x > 0.0, x, 0.0) if isinstance(x, Value) else (x if x > 0.0 else 0.0),
     # Python's min(a, b) keeps a unless b < a; max(a, b) keeps a unless b > a.
     minimum=lambda a, b: _trace_of(a, b).select(b < a, b, a),

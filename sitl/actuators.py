@@ -23,6 +23,9 @@ __all__ = [
 ]
 
 
+_INF = math.inf
+
+
 class CommandError(ValueError):
     """An actuator command is not a finite number (it is rejected, never applied)."""
 
@@ -65,17 +68,22 @@ def sanitize_command(command: ActuatorCommand, limits: ActuatorLimits) -> tuple[
     values = (*command.rotor_speed_rad_s, *command.mass_position_m)
     if len(values) != 4:
         raise CommandError(f"expected 2 rotor speeds and 2 mass positions, got {values!r}")
-    for value in values:
-        if not isinstance(value, (int, float)) or not math.isfinite(value):
-            raise CommandError(f"actuator command must be finite numbers, got {values!r}")
-    om1, om2, chi, ups = (float(v) for v in values)
+    om1, om2, chi, ups = values
+    if not (type(om1) is float and type(om2) is float and type(chi) is float and type(ups) is float
+            and -_INF < om1 < _INF and -_INF < om2 < _INF and -_INF < chi < _INF and -_INF < ups < _INF):
+        # Not four finite Python floats (the common case, checked above without a loop).
+        for value in values:
+            if not isinstance(value, (int, float)) or not math.isfinite(value):
+                raise CommandError(f"actuator command must be finite numbers, got {values!r}")
+        om1, om2, chi, ups = (float(v) for v in values)
     lo, hi, travel = limits.rotor_min_rad_s, limits.rotor_max_rad_s, limits.travel_m
     if command.armed:
-        om1 = min(max(om1, lo), hi)
-        om2 = min(max(om2, lo), hi)
+        om1 = lo if om1 < lo else (hi if om1 > hi else om1)
+        om2 = lo if om2 < lo else (hi if om2 > hi else om2)
     else:
         om1 = om2 = 0.0
-    return om1, om2, min(max(chi, -travel), travel), min(max(ups, -travel), travel)
+    return (om1, om2, -travel if chi < -travel else (travel if chi > travel else chi),
+            -travel if ups < -travel else (travel if ups > travel else ups))
 
 
 def first_order_response(x0, u, tau, slew, t, ops=SCALAR_OPS):

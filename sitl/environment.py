@@ -91,6 +91,9 @@ class Wind:
         self._phi = math.exp(-dt / tau)
         self._drive = math.sqrt(1.0 - self._phi * self._phi)
         self._active = any(s > 0 for s in self.config.turbulence_sigma_m_s)
+        self.constant_ned_m_s: tuple[float, float, float] | None = (
+            None if self._active or self.config.gusts else tuple(float(v) for v in self.config.steady_ned_m_s))
+        """The air velocity when it never changes (no turbulence, no gusts), else None."""
         sig = self.config.turbulence_sigma_m_s
         if self._active:
             self._turb = [s * self._rng.gauss(0.0, 1.0) for s in sig]

@@ -94,6 +94,7 @@ class Plant:
         self.rejected_commands = 0
         self._wind = Wind(self.wind_config, seed)
         self._step_consts = step_constants(self.limits, self.dt_s)
+        self._steps_of: dict[float, int] = {}  # frame duration -> physics steps, once validated
         self.reset(position_ned_m, yaw_rad, on_ground)
 
     # ------------------------------------------------------------------ set-up
@@ -140,10 +141,14 @@ class Plant:
         TruthState
             Ground truth at the end of the interval.
         """
-        ok = isinstance(duration_s, (int, float)) and math.isfinite(duration_s)
-        steps = round(duration_s / self.dt_s) if ok else 0
-        if steps < 1 or abs(steps * self.dt_s - duration_s) > 1e-9:
-            raise PlantError(f"duration {duration_s!r} s is not a positive multiple of the {self.dt_s} s physics step")
+        steps = self._steps_of.get(duration_s)
+        if steps is None:
+            ok = isinstance(duration_s, (int, float)) and math.isfinite(duration_s)
+            steps = round(duration_s / self.dt_s) if ok else 0
+            if steps < 1 or abs(steps * self.dt_s - duration_s) > 1e-9:
+                raise PlantError(f"duration {duration_s!r} s is not a positive multiple of the {self.dt_s} s "
+                                 "physics step")
+            self._steps_of[duration_s] = steps
         if command is not None:
             try:
                 self._cmd = sanitize_command(command, self.limits)
@@ -152,12 +157,19 @@ class Plant:
                 log.warning("plant rejected actuator command (%s); holding the previous one", exc)
             else:
                 self._consts[_CMD_AT:_CMD_AT + 4] = array("d", self._cmd)
-        winds = []
-        t, h, at = self.time_s, self.dt_s, self._wind.at
-        for _ in range(steps):
-            winds.extend(at(t))
-            t += h
-        self._winds = array("d", winds)
+        t, h = self.time_s, self.dt_s
+        constant = self._wind.constant_ned_m_s
+        if constant is None:
+            winds, at = [], self._wind.at
+            for _ in range(steps):
+                winds.extend(at(t))
+                t += h
+            self._winds = array("d", winds)
+        else:
+            for _ in range(steps):
+                t += h
+            if len(self._winds) != 3 * steps:
+                self._winds = array("d", constant * steps)
         done = kernel.run(self._consts, self._state, self._winds, steps)
         self._truth = None
         if done < steps:

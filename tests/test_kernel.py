@@ -105,6 +105,7 @@ def test_run_refuses_mismatched_buffers_and_stops_at_a_non_finite_state(run):
 def test_a_diverging_plant_raises_and_keeps_its_last_finite_state(monkeypatch):
     plant = Plant(on_ground=False)
     plant.step(None, 0.004)
+    monkeypatch.setattr(plant._wind, "constant_ned_m_s", None)
     monkeypatch.setattr(plant._wind, "at", lambda t: (math.nan, 0.0, 0.0) if t > 0.0055 else (0.0, 0.0, 0.0))
     with pytest.raises(PlantError, match="diverged at t = 0.006 s"):
         plant.step(None, 0.004)

@@ -180,23 +180,25 @@ def stage_kinematics(sc: StepConstants, act: Sequence, cmd: Sequence, h, ops=SCA
               (om1c - e1 * de, r1 * de, om2c - e2 * de, r2 * de))
     ec, eu = chic - chi0, upsc - ups0
     knee = sc.servo_knee_m
-
-    def linear():
-        # Both servos inside their slew limit: exponentials with precomputed decays.
-        ts = sc.servo_tau_s
-        vc, vu = ec / ts, eu / ts
-        sm, se = sc.servo_decay_mid, sc.servo_decay_end
-        return (chi0, vc, -vc / ts, ups0, vu, -vu / ts,
-                chic - ec * sm, vc * sm, -vc * sm / ts, upsc - eu * sm, vu * sm, -vu * sm / ts,
-                chic - ec * se, vc * se, -vc * se / ts, upsc - eu * se, vu * se, -vu * se / ts)
-
-    def slewing():
-        out = ()
-        for t in (0.0, 0.5 * h, h):
-            out += first_order_response(chi0, chic, sc.servo_tau_s, sc.servo_slew_m_s, t, ops)
-            out += first_order_response(ups0, upsc, sc.servo_tau_s, sc.servo_slew_m_s, t, ops)
-        return out
-
     inside = (ec >= -knee) & (ec <= knee) & (eu >= -knee) & (eu <= knee)
-    s = ops.cond(ops.all(inside), linear, slewing)
-    return tuple((*s[6 * i:6 * i + 6], *rotors[i]) for i in range(3))
+    s = ops.cond(ops.all(inside), _servos_linear, _servos_slewing, (sc, chi0, ups0, chic, upsc, ec, eu, h, ops))
+    return (*s[0:6], *rotors[0]), (*s[6:12], *rotors[1]), (*s[12:18], *rotors[2])
+
+
+def _servos_linear(sc, chi0, ups0, chic, upsc, ec, eu, h, ops):
+    """Both servos inside their slew limit: exponentials with precomputed decays (3 stages x 6)."""
+    ts = sc.servo_tau_s
+    vc, vu = ec / ts, eu / ts
+    sm, se = sc.servo_decay_mid, sc.servo_decay_end
+    return (chi0, vc, -vc / ts, ups0, vu, -vu / ts,
+            chic - ec * sm, vc * sm, -vc * sm / ts, upsc - eu * sm, vu * sm, -vu * sm / ts,
+            chic - ec * se, vc * se, -vc * se / ts, upsc - eu * se, vu * se, -vu * se / ts)
+
+
+def _servos_slewing(sc, chi0, ups0, chic, upsc, ec, eu, h, ops):
+    """A servo at its slew limit: the general closed form at each stage (3 stages x 6)."""
+    out = ()
+    for t in (0.0, 0.5 * h, h):
+        out += first_order_response(chi0, chic, sc.servo_tau_s, sc.servo_slew_m_s, t, ops)
+        out += first_order_response(ups0, upsc, sc.servo_tau_s, sc.servo_slew_m_s, t, ops)
+    return out

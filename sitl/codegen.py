@@ -22,7 +22,7 @@ from pathlib import Path
 from types import SimpleNamespace
 from typing import Callable, Sequence
 
-__all__ = ["TRACE_OPS", "Trace", "Value", "emit_c", "trace"]
+__all__ = ["FLOAT_OPS", "TRACE_OPS", "Trace", "Value", "emit_c", "trace"]
 
 _BINARY = {"+": "add", "-": "sub", "*": "mul", "/": "div"}
 _COMPARE = {"<": "lt", "<=": "le", ">": "gt", ">=": "ge"}
@@ -176,17 +176,18 @@ class Trace:
             raise TraceError("ops.where needs a boolean condition")
         return self.node(f"{condition.name} ? {self._operand(if_true)} : {self._operand(if_false)}", False)
 
-    def branch(self, condition, if_true: Callable[[], Sequence], if_false: Callable[[], Sequence]) -> tuple:
-        """Trace both branches into a C if/else; returns the merged outputs."""
+    def branch(self, condition, if_true: Callable[..., Sequence], if_false: Callable[..., Sequence],
+               args: tuple = ()) -> tuple:
+        """Trace ``if_true(*args)`` and ``if_false(*args)`` into a C if/else; returns the merged outputs."""
         if isinstance(condition, bool):
-            return tuple(if_true() if condition else if_false())
+            return tuple(if_true(*args) if condition else if_false(*args))
         if not (isinstance(condition, Value) and condition.is_bool):
             raise TraceError("ops.cond needs a boolean condition")
         bodies = []
         results = []
         for f in (if_true, if_false):
             self._scopes.append(([], {}))
-            out = tuple(f())
+            out = tuple(f(*args))
             lines, _ = self._scopes.pop()
             bodies.append(lines)
             results.append(out)
@@ -237,9 +238,27 @@ TRACE_OPS = SimpleNamespace(
     any=_any,
     all=_any,
     where=lambda c, a, b: _trace_of(c, a, b).select(c, a, b),
-    cond=lambda c, f, g: _trace_of(c).branch(c, f, g),
+    cond=lambda c, f, g, args=(): _trace_of(c).branch(c, f, g, args),
 )
 """Operations that record into the trace of their (traced) arguments."""
+
+
+FLOAT_OPS = SimpleNamespace(
+    **{name: getattr(math, name) for name in ("sqrt", "exp", "log", "sin", "cos", "tan", "asin", "acos", "atan",
+                                              "atan2")},
+    relu=lambda x: x if x > 0.0 else 0.0,
+    minimum=min,
+    maximum=max,
+    any=bool,
+    all=bool,
+    where=lambda c, a, b: a if c else b,
+    cond=lambda c, f, g, args=(): f(*args) if c else g(*args),
+)
+"""The same operations on Python floats: a traceable function run with these is the interpreted path.
+
+``cond(c, f, g, args)`` calls only the branch taken, ``f(*args)`` or ``g(*args)``, as the C
+``if``/``else`` does. Pass the branch's inputs in ``args`` rather than closing over them: in
+CPython, a local that a nested function captures becomes slower to use everywhere in its function."""
 
 
 def _trace_of(*xs) -> Trace:

@@ -51,8 +51,8 @@ def _relu(x):
     return x if x > 0.0 else 0.0
 
 
-def _cond(condition, if_true, if_false):
-    return if_true() if condition else if_false()
+def _cond(condition, if_true, if_false, args=()):
+    return if_true(*args) if condition else if_false(*args)
 
 
 SCALAR_OPS = SimpleNamespace(
@@ -61,8 +61,9 @@ SCALAR_OPS = SimpleNamespace(
 )
 """Operations for one vehicle on Python floats.
 
-``cond(c, f, g)`` is ``f()`` if ``c`` else ``g()``: only the branch taken is evaluated
-(a C ``if`` once compiled, see :mod:`sitl.codegen`); ``where`` evaluates both sides.
+``cond(c, f, g, args)`` is ``f(*args)`` if ``c`` else ``g(*args)``: only the branch taken
+is evaluated (a C ``if`` once compiled, see :mod:`sitl.codegen`); ``where`` evaluates both
+sides. Branch inputs go in ``args``, not in a closure (captured locals are slow in CPython).
 """
 
 ARRAY_OPS = SimpleNamespace(
@@ -312,10 +313,9 @@ def derivatives(p: DynamicsParams, y: Sequence, mt: MassTerms, wind: Sequence, o
     td = r20 * tx + r21 * ty + r22 * tz
     # Ground contact at the four feet, only when a foot can reach the ground.
     fn, fe, fdn, tn, te, td = ops.cond(
-        ops.any(pd + p.contact_reach_m > 0.0),
-        lambda: _with_ground(p, pd, vn, ve, vd, (r00, r01, r02, r10, r11, r12, r20, r21, r22),
-                             wx, wy, wz, cx, cy, cz, cdx, cdy, ops, (fn, fe, fdn, tn, te, td)),
-        lambda: (fn, fe, fdn, tn, te, td))
+        ops.any(pd + p.contact_reach_m > 0.0), _with_ground, _without_ground,
+        (p, pd, vn, ve, vd, (r00, r01, r02, r10, r11, r12, r20, r21, r22), wx, wy, wz, cx, cy, cz, cdx, cdy, ops,
+         (fn, fe, fdn, tn, te, td)))
     inv_m = 1.0 / p.total_mass_kg
     dy = [
         vn, ve, vd,
@@ -336,6 +336,11 @@ def derivatives(p: DynamicsParams, y: Sequence, mt: MassTerms, wind: Sequence, o
     bty = r01 * tn + r11 * te + r21 * td
     btz = r02 * tn + r12 * te + r22 * td
     return dy, (wx, wy, wz), (nfx, nfy, nfz), (btx, bty, btz), (hbx + hrx, hby + hry, hbz + hrz)
+
+
+def _without_ground(*args):
+    """The wrench (last argument) unchanged: no foot can reach the ground."""
+    return args[-1]
 
 
 def _with_ground(p, pd, vn, ve, vd, r, wx, wy, wz, cx, cy, cz, cdx, cdy, ops, wrench):

@@ -149,6 +149,21 @@ def _truth_flat(v, ops):
     return truth_outputs(p, v[s:s + 13], v[s + N_STATE:s + N_STATE_ROW], v[s + N_STATE_ROW:], ops)
 
 
+_unpacked: dict[bytes, tuple] = {}  # params and step constants of recently seen consts rows
+
+
+def _constants_of(consts, start: int) -> tuple:
+    """``(params, step_constants)`` of the consts row at ``start`` (memoised: they rarely change)."""
+    key = bytes(array("d", consts[start:start + _CMD]))
+    hit = _unpacked.get(key)
+    if hit is None:
+        if len(_unpacked) > 64:
+            _unpacked.clear()
+        row = consts[start:start + _CMD]
+        hit = _unpacked[key] = (dyn.DynamicsParams(*row[:_N_PARAMS]), StepConstants(*row[_N_PARAMS:_CMD]))
+    return hit
+
+
 def run_python(consts, state, varying, count: int) -> int:
     """Interpreted :func:`run`."""
     vehicles = len(consts) // N_CONSTS
@@ -160,25 +175,28 @@ def run_python(consts, state, varying, count: int) -> int:
     done_min = count
     isfinite = math.isfinite
     for v in range(vehicles):
-        p, sc, cmd, h = unpack_consts(consts[v * N_CONSTS:(v + 1) * N_CONSTS])
+        start = v * N_CONSTS
+        p, sc = _constants_of(consts, start)
+        cmd, h = tuple(consts[start + _CMD:start + _CMD + 4]), consts[start + _CMD + 4]
         base = v * N_STATE_ROW
-        y, act = list(state[base:base + 13]), tuple(state[base + 13:base + N_STATE])
+        y, act, row = list(state[base:base + 13]), tuple(state[base + 13:base + N_STATE]), None
         for i in range(count):
             j = 0 if broadcast else i * N_VARYING
             y1, act1, kin1 = substep(p, sc, cmd, h, y, act, varying[j:j + N_VARYING])
-            row = (*y1, *act1, *kin1)
-            if not all(map(isfinite, row)):
+            if not all(map(isfinite, y1)) or not all(map(isfinite, kin1)):
                 done_min = min(done_min, i)
                 break
-            state[base:base + N_STATE_ROW] = array("d", row)
-            y, act = y1, act1
+            y, act, row = y1, act1, (y1, act1, kin1)
+        if row is not None:
+            state[base:base + N_STATE_ROW] = array("d", [*row[0], *row[1], *row[2]])
     return done_min
 
 
 def truth_python(consts, state, varying, row: int) -> tuple:
     """Interpreted :func:`truth`."""
     j = row * N_VARYING
-    return _truth_flat([*consts[:N_CONSTS], *state[:N_STATE_ROW], *varying[j:j + N_VARYING]], dyn.SCALAR_OPS)
+    p, _ = _constants_of(consts, 0)
+    return truth_outputs(p, state[:13], state[N_STATE:N_STATE_ROW], varying[j:j + N_VARYING])
 
 
 # ---------------------------------------------------------------------- code generation

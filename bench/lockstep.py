@@ -3,11 +3,12 @@
 Measured in one run, so that the figures can be compared with each other:
 
 * the *bare floor*: a HIL_SENSOR / HIL_ACTUATOR_CONTROLS round trip between two Python
-  processes over loopback with bare pymavlink objects and the link's own sockets, no
-  simulation (the cost of the transport alone);
+  processes over loopback with the link's own sockets and codec, no simulation (the cost
+  of the transport alone), with the scheduler's placement and with both on one CPU;
 * the two-process SITL: ``mmc-vehicle`` and ``mmc-autopilot`` at ``--speedup 0``, 1 kHz
   physics, 250 Hz frames, sensors, truth messages at 50 Hz, a scripted take-off and hover;
-  real-time factor from the vehicle's own account (lockstep time only);
+  real-time factor from the vehicle's own account (lockstep time only), median of
+  ``--repeat`` runs, with the scheduler's placement and with both on one CPU (``--cpu``);
 * the same vehicle and flight software in one process (:class:`sitl.vehicle_main.InProcessPeer`);
 * the vehicle alone (plant + sensors per frame, no autopilot) and the autopilot step
   alone, which bound what the lockstep can reach;
@@ -34,12 +35,11 @@ ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
-
 from sitl.link import (  # noqa: E402
-    AUTOPILOT_COMPONENT, ID_HIL_ACTUATOR_CONTROLS, ID_HIL_SENSOR, VEHICLE_COMPONENT, DatagramParser, LinkStats,
-    UdpEndpoint, pack_messages,
+    AUTOPILOT_COMPONENT, ID_HIL_ACTUATOR_CONTROLS, ID_HIL_SENSOR, VEHICLE_COMPONENT, ActuatorScale, DatagramParser,
+    LinkStats, Packer, UdpEndpoint, command_message, frame_messages, parse_cpus, pin_cpus,
 )
+from sitl.messages import ActuatorCommand, SensorFrame  # noqa: E402
 
 PY = sys.executable
 FRAME_S = 0.004
@@ -56,44 +56,54 @@ def _echo(port: int, spin_s: float) -> None:
     stats = LinkStats()
     endpoint = UdpEndpoint(port, stats, spin_s)
     parser = DatagramParser(1, VEHICLE_COMPONENT, (ID_HIL_SENSOR,), stats)
-    mav = mavlink2.MAVLink(None, 1, AUTOPILOT_COMPONENT)
+    packer = Packer(1, AUTOPILOT_COMPONENT)
+    scale = ActuatorScale(1.0, 1.0)
+    command = ActuatorCommand((0.5, 0.5), (0.0, 0.0), armed=True)
     while True:
         got = endpoint.receive(3.0)
         if got is None:
             return
-        for m in parser.parse(got[0]):
-            answer = mavlink2.MAVLink_hil_actuator_controls_message(m.time_usec, [0.5] * 4 + [0.0] * 12, 128, 1)
-            endpoint.send(pack_messages(mav, [answer]), got[1])
+        for _, values in parser.parse(got[0]):
+            endpoint.send(packer.pack([command_message(command, values[0], scale)]), got[1])
 
 
-def bench_floor(frames: int, spin_s: float) -> float:
-    """Median-of-3 round trip in microseconds of the bare HIL_SENSOR / HIL_ACTUATOR_CONTROLS exchange."""
+def bench_floor(frames: int, spin_s: float, cpu: str | None = None) -> float:
+    """Median-of-3 round trip in microseconds of the bare HIL_SENSOR / HIL_ACTUATOR_CONTROLS exchange.
+
+    ``cpu``: pin both ends to this CPU list (this process only while it measures).
+    """
     port = _free_port()
-    child = subprocess.Popen([PY, __file__, "--echo", str(port), "--spin", repr(spin_s)], start_new_session=True)
+    child = subprocess.Popen([PY, __file__, "--echo", str(port), "--spin", repr(spin_s)]
+                             + (["--echo-cpu", cpu] if cpu is not None else []), start_new_session=True)
+    placement = os.sched_getaffinity(0)
     try:
         time.sleep(0.5)
+        if cpu is not None:
+            pin_cpus(parse_cpus(cpu))
         stats = LinkStats()
         endpoint = UdpEndpoint(0, stats, spin_s)
         parser = DatagramParser(1, AUTOPILOT_COMPONENT, (ID_HIL_ACTUATOR_CONTROLS,), stats)
-        mav = mavlink2.MAVLink(None, 1, VEHICLE_COMPONENT)
+        packer = Packer(1, VEHICLE_COMPONENT)
         runs = []
         t_us = 0
         for _ in range(3):
             t0 = time.perf_counter()
             for _ in range(frames):
                 t_us += 4000
-                sensor = mavlink2.MAVLink_hil_sensor_message(t_us, *([0.1] * 9), 1013.0, 0.0, 100.0, 20.0, 0x1FFF, 0)
-                endpoint.send(pack_messages(mav, [sensor]), ("127.0.0.1", port))
+                frame = SensorFrame(t_us, (0.1, 0.1, -9.8), (0.0, 0.0, 0.0), (0.2, 0.0, 0.4), 101300.0, 100.0, 20.0,
+                                    (0.0, 0.0), (0.0, 0.0), True, True, None, None)
+                endpoint.send(packer.pack(frame_messages(frame)[-1:]), ("127.0.0.1", port))
                 while True:
                     got = endpoint.receive(1.0)
                     if got is None:
                         raise RuntimeError("echo process did not answer")
-                    if any(m.time_usec == t_us for m in parser.parse(got[0])):
+                    if any(values[0] == t_us for _, values in parser.parse(got[0])):
                         break
             runs.append((time.perf_counter() - t0) / frames * 1e6)
         endpoint.close()
         return statistics.median(runs)
     finally:
+        os.sched_setaffinity(0, placement)
         os.killpg(child.pid, signal.SIGKILL)
         child.wait(5)
 
@@ -108,13 +118,17 @@ def _rss_kb(pid: int) -> int | None:
     return None
 
 
-def bench_two_process(sim_s: float, autopilot: str, spin_s: float, rss_every_s: float | None = None) -> dict:
-    """Run a two-process flight of ``sim_s`` vehicle seconds; RTF and (optionally) RSS samples."""
+def bench_two_process(sim_s: float, autopilot: str, spin_s: float, rss_every_s: float | None = None,
+                      cpu: str | None = None) -> dict:
+    """Run a two-process flight of ``sim_s`` vehicle seconds; RTF and (optionally) RSS samples.
+
+    ``cpu``: the ``--cpu`` of both programs (None: the scheduler places them).
+    """
     sensors = "mocap" if autopilot == "standin" else "gps"
     port = _free_port()
     with tempfile.TemporaryDirectory() as tmp:
         vstats = Path(tmp) / "v.json"
-        common = ["--spin", repr(spin_s), "--peer-timeout", "5"]
+        common = ["--spin", repr(spin_s), "--peer-timeout", "5"] + (["--cpu", cpu] if cpu is not None else [])
         vehicle = subprocess.Popen(
             [PY, "-m", "sitl.vehicle_main", "--sensors", sensors, "--speedup", "0", "--duration", repr(sim_s),
              "--port", str(port), "--stats-json", str(vstats), *common],
@@ -205,25 +219,35 @@ def main(argv=None) -> int:
     parser.add_argument("--sim", type=float, default=30.0, help="simulated seconds of each RTF run")
     parser.add_argument("--long", type=float, default=600.0, help="simulated seconds of the RSS run (0: skip)")
     parser.add_argument("--spin", type=float, default=0.0, help="busy-poll time of both programs (their default: 0)")
+    parser.add_argument("--cpu", default="0", help="CPU of the one-CPU runs (both programs pinned to it)")
+    parser.add_argument("--repeat", type=int, default=3, help="two-process runs per placement (the median is shown)")
     parser.add_argument("--echo", type=int, help=argparse.SUPPRESS)
+    parser.add_argument("--echo-cpu", type=parse_cpus, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.echo is not None:
+        pin_cpus(args.echo_cpu)
         _echo(args.echo, args.spin)
         return 0
     kinds = ["standin"] + (["real"] if _real_available() else [])
     print(f"lockstep benchmark: 1 kHz physics, 250 Hz frames, speedup 0, spin {args.spin * 1e6:.0f} us; "
           f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
+    placements = ((None, "any CPU"), (args.cpu, f"CPU {args.cpu}"))
     for spin in sorted({0.0, args.spin, 0.0005}):
-        floor = bench_floor(2000, spin)
-        print(f"bare floor (spin {spin * 1e6:.0f} us): {floor:.0f} us per HIL_SENSOR/HIL_ACTUATOR_CONTROLS round trip"
-              f" -> at most {FRAME_S * 1e6 / floor:.0f}x real time for the transport alone")
+        for cpu, where in placements:
+            floor = bench_floor(2000, spin, cpu)
+            print(f"bare floor (spin {spin * 1e6:.0f} us, {where}): {floor:.0f} us per HIL_SENSOR/HIL_ACTUATOR_CONTROLS"
+                  f" round trip -> at most {FRAME_S * 1e6 / floor:.0f}x real time for the transport alone")
     for kind in kinds:
         vehicle_us, pilot_us = bench_parts(1000, kind)
         print(f"[{kind}] vehicle alone {vehicle_us:.0f} us/frame, autopilot step {pilot_us:.0f} us/frame "
               f"-> serial compute bound {FRAME_S * 1e6 / (vehicle_us + pilot_us):.1f}x")
-        two = bench_two_process(args.sim, kind, args.spin)
-        print(f"[{kind}] two-process: {two['rtf']:.1f}x real time ({two['frames']} frames, "
-              f"{two['wall_s'] / two['frames'] * 1e6:.0f} us/frame; resent {two['link']['resent']})")
+        for cpu, where in placements:
+            runs = sorted((bench_two_process(args.sim, kind, args.spin, cpu=cpu) for _ in range(args.repeat)),
+                          key=lambda r: r["rtf"])
+            two = runs[len(runs) // 2]
+            spread = ", ".join(f"{r['rtf']:.1f}" for r in runs)
+            print(f"[{kind}] two-process, {where}: {two['rtf']:.1f}x real time (median of {len(runs)}: {spread}; "
+                  f"{two['wall_s'] / two['frames'] * 1e6:.0f} us/frame; resent {two['link']['resent']})")
         print(f"[{kind}] in-process:  {bench_inprocess(args.sim, kind):.1f}x real time")
     if args.long > 0:
         for kind in kinds:

@@ -23,8 +23,8 @@ from dataclasses import dataclass
 
 from sitl.airframe import Airframe, AirframeError, load_airframe, reference_airframe
 from sitl.link import (
-    EXIT_ERROR, EXIT_OK, EXIT_USAGE, ActuatorScale, LinkError, StopRequested, add_link_options,
-    install_stop_handlers, parse_home, system_id, write_stats,
+    EXIT_ERROR, EXIT_OK, EXIT_USAGE, ID_HIL_STATE_QUATERNION, ActuatorScale, LinkError, StopRequested,
+    add_link_options, install_stop_handlers, parse_home, pin_cpus, pymavlink_message, system_id, write_stats,
 )
 from sitl.messages import ActuatorCommand, SensorFrame
 
@@ -382,11 +382,11 @@ class TruthForwarder:
         self._last_us = -1
 
     def __call__(self, software: FlightSoftware, frame: SensorFrame, command: ActuatorCommand) -> None:
-        message = software.truth_message
-        if message is None or message.time_usec == self._last_us:
+        values = software.truth_message
+        if values is None or values[0] == self._last_us:
             return
-        self._last_us = message.time_usec
-        self.service.broadcast(message)
+        self._last_us = values[0]
+        self.service.broadcast(pymavlink_message(ID_HIL_STATE_QUATERNION, values))
 
 
 def build_software(args: argparse.Namespace, airframe: Airframe, home) -> FlightSoftware:
@@ -431,9 +431,10 @@ def main(argv: list[str] | None = None) -> int:
                         format="%(asctime)s mmc-autopilot %(levelname)s: %(message)s", stream=sys.stderr)
     try:
         system_id(args.instance)
+        pin_cpus(args.cpu)
         airframe = load_airframe(args.airframe) if args.airframe else reference_airframe()
         home = parse_home(args.home)
-    except (AirframeError, ValueError) as exc:
+    except (AirframeError, LinkError, ValueError) as exc:
         log.error("%s", exc)
         return EXIT_USAGE
     if args.gcs_port is None:

@@ -22,8 +22,9 @@ from sitl.geodesy import Home
 from sitl.link import (
     AUTOPILOT_COMPONENT, EXIT_OK, EXIT_PEER_ABORTED, EXIT_PEER_TIMEOUT, HOST, ID_ACTUATOR_OUTPUT_STATUS,
     ID_ATT_POS_MOCAP, ID_HEARTBEAT, ID_HIL_GPS, ID_HIL_SENSOR, ID_HIL_STATE_QUATERNION, ID_STATUSTEXT,
-    VEHICLE_COMPONENT, ActuatorScale, DatagramParser, HilTruth, LinkStats, UdpEndpoint, command_message,
-    frame_from_messages, heartbeat_message, notice_messages, pack_messages, sim_port, system_id, truth_from_message,
+    VEHICLE_COMPONENT, ActuatorScale, DatagramParser, HilTruth, LinkStats, Packer, UdpEndpoint, command_message,
+    frame_from_messages, heartbeat_message, heartbeat_status, notice_messages, sim_port, statustext_text, system_id,
+    truth_from_message,
 )
 from sitl.messages import ActuatorCommand, SensorFrame
 
@@ -66,8 +67,9 @@ class FlightSoftware:
         self.services: list[LinkService] = list(services)
         #: Latest ground truth from the vehicle (HIL_STATE_QUATERNION), for logs only.
         self.truth: HilTruth | None = None
-        #: The HIL_STATE_QUATERNION it came in (forwarded to the ground station in SITL).
-        self.truth_message = None
+        #: The wire values of the HIL_STATE_QUATERNION it came in (forwarded to the ground
+        #: station in SITL; :func:`sitl.link.pymavlink_message` makes a message of them).
+        self.truth_message: tuple | None = None
         #: Set by :meth:`request_finish`: the reason the run ends, else None.
         self.finish_reason: str | None = None
         self.finish_ok = True
@@ -160,7 +162,7 @@ class AutopilotLink:
         self.timeout_s = timeout_s
         self.start_timeout_s = start_timeout_s
         self.stats = LinkStats()
-        self.mav = mavlink2.MAVLink(None, self.system, AUTOPILOT_COMPONENT)
+        self.packer = Packer(self.system, AUTOPILOT_COMPONENT)
         self.parser = DatagramParser(
             self.system, VEHICLE_COMPONENT,
             (ID_HIL_SENSOR, ID_HIL_GPS, ID_ATT_POS_MOCAP, ID_ACTUATOR_OUTPUT_STATUS, ID_HIL_STATE_QUATERNION,
@@ -188,7 +190,7 @@ class AutopilotLink:
             aborted; :attr:`message` says why.
         """
         clock = time.perf_counter
-        heartbeat = pack_messages(self.mav, [heartbeat_message(AUTOPILOT_COMPONENT, mavlink2.MAV_STATE_STANDBY)])
+        heartbeat = self.packer.pack([heartbeat_message(AUTOPILOT_COMPONENT, mavlink2.MAV_STATE_STANDBY)])
         log.info("autopilot on udp %s:%d, looking for the vehicle at udp %s:%d (system id %d)",
                  *self.address, *self.vehicle, self.system)
         start = clock()
@@ -236,26 +238,26 @@ class AutopilotLink:
             self.stats.foreign_source += 1
             return None
         sensor = feedback = gps = pose = truth = None
-        for m in msgs:
-            mid = m._header.msgId
-            if mid == ID_HIL_SENSOR:
-                sensor = m
-            elif mid == ID_ACTUATOR_OUTPUT_STATUS:
-                feedback = m
-            elif mid == ID_HIL_GPS:
-                gps = m
-            elif mid == ID_ATT_POS_MOCAP:
-                pose = m
-            elif mid == ID_HIL_STATE_QUATERNION:
-                truth = m
-            elif mid == ID_STATUSTEXT:
-                self._peer_text = m.text if isinstance(m.text, str) else m.text.decode("utf-8", "replace")
-            elif mid == ID_HEARTBEAT:
-                if m.system_status == mavlink2.MAV_STATE_POWEROFF:
+        for msg_id, values in msgs:
+            if msg_id == ID_HIL_SENSOR:
+                sensor = values
+            elif msg_id == ID_ACTUATOR_OUTPUT_STATUS:
+                feedback = values
+            elif msg_id == ID_HIL_GPS:
+                gps = values
+            elif msg_id == ID_ATT_POS_MOCAP:
+                pose = values
+            elif msg_id == ID_HIL_STATE_QUATERNION:
+                truth = values
+            elif msg_id == ID_STATUSTEXT:
+                self._peer_text = statustext_text(values)
+            elif msg_id == ID_HEARTBEAT:
+                status = heartbeat_status(values)
+                if status == mavlink2.MAV_STATE_POWEROFF:
                     self.message = f"vehicle ended the run: {self._peer_text or 'no reason given'}"
                     log.info("%s", self.message)
                     return EXIT_OK
-                if m.system_status == mavlink2.MAV_STATE_FLIGHT_TERMINATION:
+                if status == mavlink2.MAV_STATE_FLIGHT_TERMINATION:
                     self.message = f"vehicle aborted the run: {self._peer_text or 'no reason given'}"
                     log.error("%s", self.message)
                     return EXIT_PEER_ABORTED
@@ -263,7 +265,7 @@ class AutopilotLink:
             if feedback is not None or gps is not None or pose is not None:
                 self.stats.incomplete += 1
             return None
-        t = sensor.time_usec
+        t = sensor[0]
         if t == self.last_time_usec:
             self.stats.duplicates += 1
             self.stats.resent += 1
@@ -273,7 +275,7 @@ class AutopilotLink:
         if t < self.last_time_usec:
             self.stats.stale += 1
             return None
-        if feedback is None or feedback.time_usec != t:
+        if feedback is None or feedback[0] != t:
             self.stats.incomplete += 1
             return None
         frame = frame_from_messages(sensor, feedback, gps, pose)
@@ -287,7 +289,7 @@ class AutopilotLink:
         out = [command_message(command, t, self.scale)]
         if software.finished:
             out += notice_messages(AUTOPILOT_COMPONENT, software.finish_ok, software.finish_reason)
-        self._cached = pack_messages(self.mav, out)
+        self._cached = self.packer.pack(out)
         self.endpoint.send(self._cached, self.vehicle)
         self.last_time_usec = t
         self.frames += 1
@@ -297,7 +299,7 @@ class AutopilotLink:
 
     def notify(self, finished: bool, text: str, repeats: int = 3) -> None:
         """Tell the vehicle the run ended (``finished``) or is aborted; sent a few times."""
-        data = pack_messages(self.mav, notice_messages(AUTOPILOT_COMPONENT, finished, text))
+        data = self.packer.pack(notice_messages(AUTOPILOT_COMPONENT, finished, text))
         for _ in range(repeats):
             self.endpoint.send(data, self.vehicle)
 

@@ -14,11 +14,17 @@ This module is shared by both ends and by the in-process mode. It holds
   :func:`command_message` / :func:`command_from_message`. :func:`quantise_frame` and
   :func:`quantise_command` return what the other end rebuilds from the wire (float32
   fields, integer units), so the in-process mode gives the autopilot bit-identical
-  inputs and the plant bit-identical commands;
+  inputs and the plant bit-identical commands. A message is ``(message id, wire
+  values)``, the field values in payload order; :class:`Packer` frames messages and
+  :class:`DatagramParser` takes datagrams apart with ``struct`` and pymavlink's CRC, the
+  frames byte for byte what pymavlink packs (pymavlink objects cost about 10 us per
+  message and frame, this about 1 us; :func:`pymavlink_message` converts for the
+  ground-station links);
 * the transport: :class:`DatagramParser` (one datagram at a time, every bad input
-  counted in :class:`LinkStats`), :class:`UdpEndpoint` (loopback socket, spin-then-poll
+  counted in :class:`LinkStats`), :class:`UdpEndpoint` (loopback socket, spin-then-block
   receive, test-only injected loss) and :class:`VehicleLink` (the vehicle's lockstep
-  with re-send, duplicate detection and the peer watchdog).
+  with re-send, duplicate detection and the peer watchdog);
+* :func:`pin_cpus` (``--cpu``): CPU placement of the programs.
 
 It imports only :mod:`sitl.messages`, :mod:`sitl.geodesy` and pymavlink, never the plant,
 so the autopilot may use it.
@@ -32,9 +38,9 @@ import logging
 import math
 import os
 import random
-import select
 import signal
 import socket
+import struct
 import time
 from array import array
 from dataclasses import dataclass, fields
@@ -42,6 +48,7 @@ from pathlib import Path
 from typing import Iterable, Sequence
 
 from pymavlink.dialects.v20 import common as mavlink2
+from pymavlink.generator import mavcrc
 
 from .geodesy import Home, geodetic_to_ned, ned_to_geodetic
 from .messages import ActuatorCommand, GpsFix, PoseFix, SensorFrame, TruthState
@@ -49,11 +56,11 @@ from .messages import ActuatorCommand, GpsFix, PoseFix, SensorFrame, TruthState
 __all__ = [
     "ActuatorScale", "add_link_options", "AUTOPILOT_COMPONENT", "command_from_message", "command_message",
     "DatagramParser", "EXIT_ERROR", "EXIT_OK", "EXIT_PEER_ABORTED", "EXIT_PEER_TIMEOUT", "EXIT_USAGE",
-    "frame_from_messages", "frame_messages", "heartbeat_message", "HilTruth", "HOST", "install_stop_handlers",
-    "LinkError", "LinkStats", "LinkTimeout", "nonnegative_float", "notice_messages", "pack_messages", "parse_home",
-    "PeerAborted", "positive_float", "quantise_command", "quantise_frame", "QuantisedAutopilot", "sim_port",
-    "SIM_PORT", "StopRequested", "system_id", "truth_from_message", "truth_message", "UdpEndpoint",
-    "VEHICLE_COMPONENT", "VehicleLink", "write_stats",
+    "frame_from_messages", "frame_messages", "heartbeat_message", "heartbeat_status", "HilTruth", "HOST",
+    "install_stop_handlers", "LinkError", "LinkStats", "LinkTimeout", "nonnegative_float", "notice_messages", "Packer",
+    "parse_cpus", "parse_home", "PeerAborted", "pin_cpus", "positive_float", "pymavlink_message", "quantise_command",
+    "quantise_frame", "QuantisedAutopilot", "sim_port", "SIM_PORT", "statustext_text", "StopRequested", "system_id",
+    "truth_from_message", "truth_message", "UdpEndpoint", "VEHICLE_COMPONENT", "VehicleLink", "write_stats",
 ]
 
 log = logging.getLogger(__name__)
@@ -88,11 +95,11 @@ FEEDBACK_ACTIVE = 0b1111
 _MODE_ARMED = mavlink2.MAV_MODE_FLAG_SAFETY_ARMED | mavlink2.MAV_MODE_FLAG_HIL_ENABLED
 _MODE_DISARMED = mavlink2.MAV_MODE_FLAG_HIL_ENABLED
 _STANDARD_GRAVITY = 9.80665
-_ZEROS12 = [0.0] * 12
-_ZEROS15 = [0.0] * 15
-_ZEROS28 = [0.0] * 28
+_ZEROS12 = (0.0,) * 12
+_ZEROS28 = (0.0,) * 28
 _UINT16_UNKNOWN = 65535
 _RECV_BUFFER = 2048
+_TIMEVAL = struct.Struct("@ll")  # struct timeval of SO_RCVTIMEO
 
 ID_HEARTBEAT = mavlink2.MAVLINK_MSG_ID_HEARTBEAT
 ID_STATUSTEXT = mavlink2.MAVLINK_MSG_ID_STATUSTEXT
@@ -102,6 +109,45 @@ ID_ATT_POS_MOCAP = mavlink2.MAVLINK_MSG_ID_ATT_POS_MOCAP
 ID_ACTUATOR_OUTPUT_STATUS = mavlink2.MAVLINK_MSG_ID_ACTUATOR_OUTPUT_STATUS
 ID_HIL_STATE_QUATERNION = mavlink2.MAVLINK_MSG_ID_HIL_STATE_QUATERNION
 ID_HIL_ACTUATOR_CONTROLS = mavlink2.MAVLINK_MSG_ID_HIL_ACTUATOR_CONTROLS
+
+#: Wire values: index of ACTUATOR_OUTPUT_STATUS.actuator[0], HIL_ACTUATOR_CONTROLS.controls[0]
+#: and .mode, HEARTBEAT.system_status, STATUSTEXT.text (payload order, see :class:`Packer`).
+_FEEDBACK_ACTUATOR = 2
+_CONTROLS = 2
+_CONTROLS_MODE = 18
+_HEARTBEAT_STATUS = 4
+_STATUSTEXT_TEXT = 1
+
+#: MAVLink 2 framing: magic, then length, incompatibility and compatibility flags, sequence,
+#: system, component, 24-bit message id; payload; CRC-16/MCRF4XX over all but the magic and
+#: the message's CRC extra byte; a signature if flagged.
+_MAGIC_V2 = mavlink2.PROTOCOL_MARKER_V2
+_MAGIC_V2_BYTE = bytes((_MAGIC_V2,))
+_MAGIC_V1 = mavlink2.PROTOCOL_MARKER_V1
+_HEADER_V2 = struct.Struct("<BBBBBBHB")
+_HEADER_V2_LEN = mavlink2.HEADER_LEN_V2
+_HEADER_V1_LEN = mavlink2.HEADER_LEN_V1
+_CRC = struct.Struct("<H")
+_CRC_LEN = 2
+_SIGNATURE_LEN = mavlink2.MAVLINK_SIGNATURE_BLOCK_LEN
+_IFLAG_SIGNED = mavlink2.MAVLINK_IFLAG_SIGNED
+_MIN_FRAME_V2 = _HEADER_V2_LEN + _CRC_LEN
+_MIN_FRAME_V1 = _HEADER_V1_LEN + _CRC_LEN
+#: Payload layout and CRC extra byte of every message of the dialect (pymavlink's tables).
+_LAYOUTS = {msg_id: cls.unpacker for msg_id, cls in mavlink2.mavlink_map.items()}
+_CRC_EXTRA = {msg_id: bytes((cls.crc_extra,)) for msg_id, cls in mavlink2.mavlink_map.items()}
+
+
+def _crc16_python(data: bytes, crc: int) -> int:
+    """pymavlink's pure-Python CRC-16/MCRF4XX (when fastcrc is not installed)."""
+    acc = mavcrc.x25crc()
+    acc.crc = crc
+    acc.accumulate(data)
+    return acc.crc
+
+
+#: CRC-16/MCRF4XX of ``(data, initial value)``: fastcrc's, as pymavlink uses it.
+_crc16 = mavcrc.mcrf4xx or _crc16_python
 
 
 def sim_port(instance: int) -> int:
@@ -123,14 +169,13 @@ def _f32(values: Iterable[float]) -> list[float]:
 
 
 def _to_int(value: float, scale: float, low: int, high: int, invalid: int) -> int:
+    """``value * scale`` rounded and clamped to ``[low, high]``; NaN becomes ``invalid``."""
     x = value * scale
+    if low < x < high:
+        return round(x)
     if x != x:
         return invalid
-    if x <= low:
-        return low
-    if x >= high:
-        return high
-    return int(round(x))
+    return low if x <= low else high
 
 
 @dataclass(frozen=True, slots=True)
@@ -160,8 +205,8 @@ class ActuatorScale:
         return cls(float(airframe.rotor_speed_max_rad_s), float(airframe.mass_travel_m))
 
 
-def frame_messages(frame: SensorFrame) -> list:
-    """The MAVLink messages of one frame, HIL_SENSOR last.
+def frame_messages(frame: SensorFrame) -> list[tuple[int, tuple]]:
+    """The messages of one frame, HIL_SENSOR last, as ``(message id, wire values)``.
 
     Float fields are already rounded to float32 and integer fields scaled and clamped,
     so packing them is exact and :func:`frame_from_messages` on the receiving end sees
@@ -169,7 +214,7 @@ def frame_messages(frame: SensorFrame) -> list:
 
     Returns
     -------
-    list of MAVLink_message
+    list of (int, tuple)
         [HIL_GPS], [ATT_POS_MOCAP], ACTUATOR_OUTPUT_STATUS, HIL_SENSOR.
     """
     ax, ay, az = frame.accel_frd_m_s2
@@ -186,21 +231,20 @@ def frame_messages(frame: SensorFrame) -> list:
         out.append(_gps_message(frame.gps))
     if frame.pose is not None:
         out.append(_pose_message(frame.pose))
-    out.append(mavlink2.MAVLink_actuator_output_status_message(t, FEEDBACK_ACTIVE, v[12:16] + _ZEROS28))
-    out.append(mavlink2.MAVLink_hil_sensor_message(t, v[0], v[1], v[2], v[3], v[4], v[5], v[6], v[7], v[8], v[9],
-                                                   0.0, v[10], v[11], updated, 0))
+    out.append((ID_ACTUATOR_OUTPUT_STATUS, (t, FEEDBACK_ACTIVE, *v[12:16], *_ZEROS28)))
+    out.append((ID_HIL_SENSOR, (t, *v[0:10], 0.0, v[10], v[11], updated, 0)))
     return out
 
 
-def _gps_message(fix: GpsFix):
+def _gps_message(fix: GpsFix) -> tuple[int, tuple]:
     vn, ve, vd = fix.vel_ned_m_s
     speed = math.hypot(vn, ve)
     if speed > 0.05:
         cog = _to_int(math.degrees(math.atan2(ve, vn)) % 360.0, 100.0, 0, 35999, _UINT16_UNKNOWN)
     else:
         cog = _UINT16_UNKNOWN
-    return mavlink2.MAVLink_hil_gps_message(
-        fix.time_us, int(fix.fix_type),
+    return ID_HIL_GPS, (
+        fix.time_us,
         _to_int(fix.lat_deg, 1e7, -900000000, 900000000, 0),
         _to_int(fix.lon_deg, 1e7, -1800000000, 1800000000, 0),
         _to_int(fix.alt_m, 1000.0, -2**31, 2**31 - 1, 0),
@@ -210,90 +254,86 @@ def _gps_message(fix: GpsFix):
         _to_int(vn, 100.0, -32767, 32767, 0),
         _to_int(ve, 100.0, -32767, 32767, 0),
         _to_int(vd, 100.0, -32767, 32767, 0),
-        cog, min(max(int(fix.satellites_visible), 0), 254), 0, 0,
+        cog, int(fix.fix_type), min(max(int(fix.satellites_visible), 0), 254), 0, 0,
     )
 
 
-def _pose_message(pose: PoseFix):
+def _pose_message(pose: PoseFix) -> tuple[int, tuple]:
     pn, pe, pd = pose.position_ned_m
     v = _f32((*pose.quaternion_wxyz, pn, pe, pd, pose.position_std_m ** 2, pose.attitude_std_rad ** 2))
     pv, av = v[7], v[8]
     # Upper triangle of the 6x6 pose covariance (x y z roll pitch yaw), row-major.
-    cov = [pv, 0.0, 0.0, 0.0, 0.0, 0.0, pv, 0.0, 0.0, 0.0, 0.0, pv, 0.0, 0.0, 0.0, av, 0.0, 0.0, av, 0.0, av]
-    return mavlink2.MAVLink_att_pos_mocap_message(pose.time_us, v[0:4], v[4], v[5], v[6], cov)
+    cov = (pv, 0.0, 0.0, 0.0, 0.0, 0.0, pv, 0.0, 0.0, 0.0, 0.0, pv, 0.0, 0.0, 0.0, av, 0.0, 0.0, av, 0.0, av)
+    return ID_ATT_POS_MOCAP, (pose.time_us, *v[0:7], *cov)
 
 
-def _gps_from_message(m) -> GpsFix:
-    eph = m.eph / 100.0 if m.eph != _UINT16_UNKNOWN else math.nan
-    epv = m.epv / 100.0 if m.epv != _UINT16_UNKNOWN else math.nan
-    return GpsFix(m.time_usec, m.lat / 1e7, m.lon / 1e7, m.alt / 1000.0, (m.vn / 100.0, m.ve / 100.0, m.vd / 100.0),
-                  eph, epv, m.fix_type, m.satellites_visible)
+def _gps_from_message(values: tuple) -> GpsFix:
+    t, lat, lon, alt, eph, epv, _vel, vn, ve, vd, _cog, fix_type, satellites, _id, _yaw = values
+    return GpsFix(t, lat / 1e7, lon / 1e7, alt / 1000.0, (vn / 100.0, ve / 100.0, vd / 100.0),
+                  eph / 100.0 if eph != _UINT16_UNKNOWN else math.nan,
+                  epv / 100.0 if epv != _UINT16_UNKNOWN else math.nan, fix_type, satellites)
 
 
-def _pose_from_message(m) -> PoseFix:
-    q = m.q
-    cov = m.covariance
-    pos_std = math.sqrt(cov[0]) if cov[0] >= 0 else math.nan
-    att_std = math.sqrt(cov[15]) if cov[15] >= 0 else math.nan
-    return PoseFix(m.time_usec, (m.x, m.y, m.z), (q[0], q[1], q[2], q[3]), pos_std, att_std)
+def _pose_from_message(values: tuple) -> PoseFix:
+    t, qw, qx, qy, qz, x, y, z = values[:8]
+    pos_var, att_var = values[8], values[8 + 15]
+    return PoseFix(t, (x, y, z), (qw, qx, qy, qz), math.sqrt(pos_var) if pos_var >= 0 else math.nan,
+                   math.sqrt(att_var) if att_var >= 0 else math.nan)
 
 
-def frame_from_messages(sensor, feedback, gps=None, pose=None) -> SensorFrame:
-    """Rebuild the :class:`SensorFrame` of one frame datagram.
+def frame_from_messages(sensor: tuple, feedback: tuple, gps: tuple | None = None,
+                        pose: tuple | None = None) -> SensorFrame:
+    """Rebuild the :class:`SensorFrame` of one frame datagram from wire values.
 
     Parameters
     ----------
-    sensor : MAVLink_hil_sensor_message
-    feedback : MAVLink_actuator_output_status_message
-        Servo and rotor-speed feedback of the same ``time_usec``.
-    gps : MAVLink_hil_gps_message, optional
-    pose : MAVLink_att_pos_mocap_message, optional
+    sensor : tuple
+        HIL_SENSOR.
+    feedback : tuple
+        ACTUATOR_OUTPUT_STATUS with the servo and rotor-speed feedback, same ``time_usec``.
+    gps : tuple, optional
+        HIL_GPS.
+    pose : tuple, optional
+        ATT_POS_MOCAP.
     """
-    s = sensor
-    act = feedback.actuator
-    updated = s.fields_updated
+    t, ax, ay, az, gx, gy, gz, mx, my, mz, pressure, _diff, alt, temperature, updated, _id = sensor
+    act = feedback[_FEEDBACK_ACTUATOR:]
     return SensorFrame(
-        s.time_usec, (s.xacc, s.yacc, s.zacc), (s.xgyro, s.ygyro, s.zgyro), (s.xmag, s.ymag, s.zmag),
-        s.abs_pressure * 100.0, s.pressure_alt, s.temperature, (act[FB_CHI], act[FB_UPSILON]),
-        (act[FB_ROTOR1], act[FB_ROTOR2]), bool(updated & FIELDS_MAG), bool(updated & FIELDS_BARO),
-        _gps_from_message(gps) if gps is not None else None, _pose_from_message(pose) if pose is not None else None,
+        t, (ax, ay, az), (gx, gy, gz), (mx, my, mz), pressure * 100.0, alt, temperature,
+        (act[FB_CHI], act[FB_UPSILON]), (act[FB_ROTOR1], act[FB_ROTOR2]), bool(updated & FIELDS_MAG),
+        bool(updated & FIELDS_BARO), _gps_from_message(gps) if gps is not None else None,
+        _pose_from_message(pose) if pose is not None else None,
     )
 
 
 def quantise_frame(frame: SensorFrame) -> SensorFrame:
     """The frame exactly as the autopilot rebuilds it from the wire."""
     msgs = frame_messages(frame)
-    gps = pose = None
-    for m in msgs[:-2]:
-        if m._header.msgId == ID_HIL_GPS:
-            gps = m
-        else:
-            pose = m
-    return frame_from_messages(msgs[-1], msgs[-2], gps, pose)
+    parts = dict(msgs[:-2])
+    return frame_from_messages(msgs[-1][1], msgs[-2][1], parts.get(ID_HIL_GPS), parts.get(ID_ATT_POS_MOCAP))
 
 
-def command_message(command: ActuatorCommand, time_usec: int, scale: ActuatorScale):
+def command_message(command: ActuatorCommand, time_usec: int, scale: ActuatorScale) -> tuple[int, tuple]:
     """HIL_ACTUATOR_CONTROLS answering the frame of ``time_usec`` (normalised channels)."""
     o1, o2 = command.rotor_speed_rad_s
     chi, ups = command.mass_position_m
     c = _f32((o1 / scale.rotor_max_rad_s, o2 / scale.rotor_max_rad_s, chi / scale.mass_travel_m,
               ups / scale.mass_travel_m))
     mode = _MODE_ARMED if command.armed else _MODE_DISARMED
-    return mavlink2.MAVLink_hil_actuator_controls_message(time_usec, c + _ZEROS12, mode,
-                                                          mavlink2.HIL_ACTUATOR_CONTROLS_FLAGS_LOCKSTEP)
+    return ID_HIL_ACTUATOR_CONTROLS, (time_usec, mavlink2.HIL_ACTUATOR_CONTROLS_FLAGS_LOCKSTEP, *c, *_ZEROS12, mode)
 
 
-def command_from_message(msg, scale: ActuatorScale) -> ActuatorCommand:
-    """The :class:`ActuatorCommand` an HIL_ACTUATOR_CONTROLS carries (SI units)."""
-    c = msg.controls
+def command_from_message(values: tuple, scale: ActuatorScale) -> ActuatorCommand:
+    """The :class:`ActuatorCommand` of HIL_ACTUATOR_CONTROLS wire values (SI units)."""
+    c = values[_CONTROLS:_CONTROLS + 4]
     rmax, travel = scale.rotor_max_rad_s, scale.mass_travel_m
     return ActuatorCommand((c[CH_ROTOR1] * rmax, c[CH_ROTOR2] * rmax), (c[CH_CHI] * travel, c[CH_UPSILON] * travel),
-                           bool(msg.mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED))
+                           bool(values[_CONTROLS_MODE] & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED))
 
 
 def quantise_command(command: ActuatorCommand, scale: ActuatorScale) -> ActuatorCommand:
     """The command exactly as the vehicle rebuilds it from the wire."""
-    return command_from_message(command_message(command, 0, scale), scale)
+    return command_from_message(command_message(command, 0, scale)[1], scale)
 
 
 @dataclass(frozen=True, slots=True)
@@ -307,58 +347,121 @@ class HilTruth:
     angular_velocity_frd_rad_s: tuple[float, float, float]
 
 
-def truth_message(truth: TruthState, home: Home):
+def truth_message(truth: TruthState, home: Home) -> tuple[int, tuple]:
     """HIL_STATE_QUATERNION of a :class:`TruthState` (positions via ``home``)."""
     lat, lon, alt = ned_to_geodetic(home, *truth.position_ned_m)
     vn, ve, vd = truth.velocity_ned_m_s
     wn, we, wd = truth.wind_ned_m_s
-    airspeed = math.sqrt((vn - wn) ** 2 + (ve - we) ** 2 + (vd - wd) ** 2)
+    airspeed = _to_int(math.sqrt((vn - wn) ** 2 + (ve - we) ** 2 + (vd - wd) ** 2), 100.0, 0, 65534, 0)
     fx, fy, fz = truth.specific_force_imu_frd_m_s2
     v = _f32((*truth.quaternion_wxyz, *truth.angular_velocity_frd_rad_s))
     mg = 1000.0 / _STANDARD_GRAVITY
-    return mavlink2.MAVLink_hil_state_quaternion_message(
-        round(truth.time_s * 1e6), v[0:4], v[4], v[5], v[6],
+    return ID_HIL_STATE_QUATERNION, (
+        round(truth.time_s * 1e6), *v,
         _to_int(lat, 1e7, -900000000, 900000000, 0), _to_int(lon, 1e7, -1800000000, 1800000000, 0),
         _to_int(alt, 1000.0, -2**31, 2**31 - 1, 0),
         _to_int(vn, 100.0, -32767, 32767, 0), _to_int(ve, 100.0, -32767, 32767, 0),
-        _to_int(vd, 100.0, -32767, 32767, 0),
-        _to_int(airspeed, 100.0, 0, 65534, 0), _to_int(airspeed, 100.0, 0, 65534, 0),
+        _to_int(vd, 100.0, -32767, 32767, 0), airspeed, airspeed,
         _to_int(fx, mg, -32767, 32767, 0), _to_int(fy, mg, -32767, 32767, 0), _to_int(fz, mg, -32767, 32767, 0),
     )
 
 
-def truth_from_message(msg, home: Home) -> HilTruth:
-    """The :class:`HilTruth` of an HIL_STATE_QUATERNION."""
-    q = msg.attitude_quaternion
-    return HilTruth(msg.time_usec, geodetic_to_ned(home, msg.lat / 1e7, msg.lon / 1e7, msg.alt / 1000.0),
-                    (msg.vx / 100.0, msg.vy / 100.0, msg.vz / 100.0), (q[0], q[1], q[2], q[3]),
-                    (msg.rollspeed, msg.pitchspeed, msg.yawspeed))
+def truth_from_message(values: tuple, home: Home) -> HilTruth:
+    """The :class:`HilTruth` of HIL_STATE_QUATERNION wire values."""
+    t, qw, qx, qy, qz, p, q, r, lat, lon, alt, vn, ve, vd = values[:14]
+    return HilTruth(t, geodetic_to_ned(home, lat / 1e7, lon / 1e7, alt / 1000.0),
+                    (vn / 100.0, ve / 100.0, vd / 100.0), (qw, qx, qy, qz), (p, q, r))
 
 
-def heartbeat_message(component: int, system_status: int):
+def heartbeat_message(component: int, system_status: int) -> tuple[int, tuple]:
     """HEARTBEAT of one end; ``system_status`` POWEROFF ends the run, FLIGHT_TERMINATION aborts it."""
     if component == AUTOPILOT_COMPONENT:
         kind, autopilot = mavlink2.MAV_TYPE_COAXIAL, mavlink2.MAV_AUTOPILOT_GENERIC
     else:
         kind, autopilot = mavlink2.MAV_TYPE_GENERIC, mavlink2.MAV_AUTOPILOT_INVALID
-    return mavlink2.MAVLink_heartbeat_message(kind, autopilot, mavlink2.MAV_MODE_FLAG_HIL_ENABLED, 0, system_status, 3)
+    return ID_HEARTBEAT, (0, kind, autopilot, mavlink2.MAV_MODE_FLAG_HIL_ENABLED, system_status, 3)
 
 
-def notice_messages(component: int, finished: bool, text: str) -> list:
+def heartbeat_status(values: tuple) -> int:
+    """``system_status`` of HEARTBEAT wire values."""
+    return values[_HEARTBEAT_STATUS]
+
+
+def notice_messages(component: int, finished: bool, text: str) -> list[tuple[int, tuple]]:
     """STATUSTEXT + HEARTBEAT telling the peer the run ended (``finished``) or was aborted."""
     severity = mavlink2.MAV_SEVERITY_INFO if finished else mavlink2.MAV_SEVERITY_CRITICAL
     status = mavlink2.MAV_STATE_POWEROFF if finished else mavlink2.MAV_STATE_FLIGHT_TERMINATION
     raw = text.encode("utf-8", "replace")[:50]
-    return [mavlink2.MAVLink_statustext_message(severity, raw, 0, 0), heartbeat_message(component, status)]
+    return [(ID_STATUSTEXT, (severity, raw, 0, 0)), heartbeat_message(component, status)]
 
 
-def pack_messages(mav, messages: Sequence) -> bytes:
-    """Pack messages into one datagram with ``mav``'s ids and sequence numbers."""
-    parts = []
-    for m in messages:
-        parts.append(m.pack(mav))
-        mav.seq = (mav.seq + 1) & 0xFF
-    return b"".join(parts)
+def statustext_text(values: tuple) -> str:
+    """The text of STATUSTEXT wire values."""
+    return values[_STATUSTEXT_TEXT].rstrip(b"\0").decode("utf-8", "replace")
+
+
+def pymavlink_message(msg_id: int, values: tuple):
+    """The pymavlink message object of wire values (to hand them on to pymavlink users).
+
+    Parameters
+    ----------
+    msg_id : int
+    values : tuple
+        Field values in wire order (see :class:`Packer`).
+
+    Returns
+    -------
+    MAVLink_message
+    """
+    cls = mavlink2.mavlink_map[msg_id]
+    fields_by_name = {}
+    i = 0
+    for name, length in zip(cls.ordered_fieldnames, cls.array_lengths):
+        value = values[i]
+        if isinstance(value, bytes):
+            fields_by_name[name] = value.rstrip(b"\0")
+            i += 1
+        elif length:
+            fields_by_name[name] = list(values[i:i + length])
+            i += length
+        else:
+            fields_by_name[name] = value
+            i += 1
+    return cls(**fields_by_name)
+
+
+class Packer:
+    """MAVLink 2 framing for one sender: its system and component id and sequence number.
+
+    A message is ``(message id, wire values)``: the field values in the order of the
+    message's MAVLink 2 payload (pymavlink's ``unpacker`` layout: fields sorted by type
+    size, extensions last, arrays flattened, a char array as one ``bytes``). Frames are
+    unsigned, with the payload's trailing zero bytes cut as MAVLink 2 prescribes: byte
+    for byte what pymavlink packs for the same message and sequence number.
+
+    Parameters
+    ----------
+    system : int
+    component : int
+    """
+
+    def __init__(self, system: int, component: int) -> None:
+        self.system = system
+        self.component = component
+        self.seq = 0
+
+    def pack(self, messages: Iterable[tuple[int, tuple]]) -> bytes:
+        """Pack messages into one datagram, one sequence number each."""
+        parts = []
+        seq = self.seq
+        for msg_id, values in messages:
+            payload = _LAYOUTS[msg_id].pack(*values).rstrip(b"\0") or b"\0"
+            head = _HEADER_V2.pack(len(payload), 0, 0, seq, self.system, self.component, msg_id & 0xFFFF, msg_id >> 16)
+            body = head + payload
+            parts += (_MAGIC_V2_BYTE, body, _CRC.pack(_crc16(body + _CRC_EXTRA[msg_id], 0xFFFF)))
+            seq = (seq + 1) & 0xFF
+        self.seq = seq
+        return b"".join(parts)
 
 
 class QuantisedAutopilot:
@@ -410,6 +513,53 @@ def nonnegative_float(text: str) -> float:
     return value
 
 
+def parse_cpus(text: str) -> frozenset[int]:
+    """argparse type: a CPU list such as ``0``, ``0,1`` or ``0-3`` (as ``taskset -c`` takes it)."""
+    cpus = set()
+    try:
+        for part in text.split(","):
+            first, _, last = part.partition("-")
+            low, high = int(first), int(last or first)
+            if not 0 <= low <= high:
+                raise ValueError
+            cpus.update(range(low, high + 1))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a CPU list such as 0, 0,1 or 0-3, got {text!r}") from None
+    return frozenset(cpus)
+
+
+def pin_cpus(cpus: Iterable[int] | None) -> None:
+    """Restrict this process to ``cpus`` (None: leave the placement to the scheduler).
+
+    The lockstep hands over twice per frame; within one CPU a hand-over is a context
+    switch, across two it is the wake-up of an idle virtual CPU, which on the project's
+    VMs goes through the host (vehicle and autopilot pinned to different CPUs ran 30-40 %
+    slower). Left alone, the scheduler mostly keeps the two together by itself; pinning
+    pays when several simulations share the machine: give each pair its own CPU.
+
+    Raises
+    ------
+    LinkError
+        If the CPUs do not exist, are not allowed to this process or the platform cannot pin.
+    """
+    if cpus is None:
+        return
+    wanted = sorted(cpus)
+    try:
+        os.sched_setaffinity(0, wanted)
+    except (OSError, ValueError, AttributeError) as exc:
+        raise LinkError(f"cannot pin to CPU {','.join(map(str, wanted))}: {getattr(exc, 'strerror', None) or exc}"
+                        f" (CPUs allowed: {_allowed_cpus()})") from exc
+    log.debug("pinned to CPU %s", ",".join(map(str, wanted)))
+
+
+def _allowed_cpus() -> str:
+    try:
+        return ",".join(map(str, sorted(os.sched_getaffinity(0))))
+    except (OSError, AttributeError):
+        return "unknown"
+
+
 def add_link_options(parser: argparse.ArgumentParser) -> None:
     """Sim-link options shared by ``mmc-vehicle`` and ``mmc-autopilot``."""
     parser.add_argument("-i", "--instance", type=int, default=0,
@@ -420,6 +570,9 @@ def add_link_options(parser: argparse.ArgumentParser) -> None:
                         help="wall-clock seconds to wait for the peer to appear")
     parser.add_argument("--spin", type=nonnegative_float, default=0.0,
                         help="seconds to busy-poll the socket before blocking (0: never spin)")
+    parser.add_argument("--cpu", type=parse_cpus,
+                        help="pin the program to these CPUs, e.g. 0 (give both programs the same ones: a hand-over "
+                             "between two CPUs costs a wake-up; default: the scheduler places them)")
     parser.add_argument("--stats-json", help="write the link counters and the outcome to this JSON file at exit")
     parser.add_argument("--test-drop-rate", type=float, default=0.0,
                         help="TEST ONLY: drop this fraction of outgoing sim-link datagrams")
@@ -527,10 +680,15 @@ class LinkStats:
 
 
 class DatagramParser:
-    """Parse one datagram at a time with a bare pymavlink object; keep only valid input.
+    """Parse one datagram at a time; keep only valid input from the peer, count the rest.
 
-    The parser state is reset before each datagram, so a truncated frame never
-    swallows the start of the next datagram.
+    Each datagram is parsed on its own, so a truncated frame never swallows the start of
+    the next datagram. The checks are pymavlink's robust parsing, in its order: bytes
+    that start no frame, a bad CRC, unknown incompatibility flags or a frame cut short
+    make the datagram ``malformed`` (once); a valid MAVLink 1 frame is ``not_mavlink2``;
+    a message id outside the dialect or not taken on this end is ``unexpected_message``;
+    a valid frame from another system or component is ``wrong_system``. Signatures are
+    not checked (the sim link does not sign).
 
     Parameters
     ----------
@@ -544,54 +702,85 @@ class DatagramParser:
     """
 
     def __init__(self, system: int, component: int, accepted: Iterable[int], stats: LinkStats) -> None:
-        self.mav = mavlink2.MAVLink(None, system, component)
-        self.mav.robust_parsing = True
         self.system = system
         self.component = component
         self.accepted = frozenset(accepted)
+        unknown = self.accepted - _LAYOUTS.keys()
+        if unknown:
+            raise ValueError(f"message ids {sorted(unknown)} are not in the MAVLink dialect")
         self.stats = stats
 
-    def parse(self, data: bytes | bytearray | memoryview) -> list:
-        """The valid, accepted messages of one datagram, in order (bad input counted)."""
-        mav = self.mav
-        mav.buf = bytearray()
-        mav.buf_index = 0
-        mav.expected_length = mavlink2.HEADER_LEN_V1 + 2
-        mav.have_prefix_error = False
+    def parse(self, data: bytes) -> list[tuple[int, tuple]]:
+        """The valid, accepted messages of one datagram as ``(message id, wire values)``, in order."""
         stats = self.stats
-        try:
-            msgs = mav.parse_buffer(data) or []
-            malformed = mav.buf_len() > 0
-        except Exception as exc:  # a parser fault on hostile bytes must not stop the link
-            log.debug("sim link: unparseable datagram (%s)", exc)
-            msgs, malformed = [], True
+        accepted = self.accepted
         out = []
-        for m in msgs:
-            header = m._header
-            mid = header.msgId
-            if mid == mavlink2.MAVLINK_MSG_ID_BAD_DATA:
+        end = len(data)
+        pos = 0
+        malformed = False
+        while pos < end:
+            magic = data[pos]
+            if magic == _MAGIC_V2:
+                if pos + _MIN_FRAME_V2 > end:
+                    malformed = True
+                    break
+                length, flags = data[pos + 1], data[pos + 2]
+                crc_at = pos + _HEADER_V2_LEN + length
+                after = crc_at + _CRC_LEN + (_SIGNATURE_LEN if flags & _IFLAG_SIGNED else 0)
+                if after > end:
+                    malformed = True
+                    break
+                msg_id = data[pos + 7] | data[pos + 8] << 8 | data[pos + 9] << 16
+                extra = _CRC_EXTRA.get(msg_id)
+                if flags & ~_IFLAG_SIGNED:
+                    malformed = True
+                elif extra is None:
+                    stats.unexpected_message += 1
+                elif _crc16(data[pos + 1:crc_at] + extra, 0xFFFF) != data[crc_at] | data[crc_at + 1] << 8:
+                    malformed = True
+                elif data[pos + 5] != self.system or data[pos + 6] != self.component:
+                    stats.wrong_system += 1
+                elif msg_id not in accepted:
+                    stats.unexpected_message += 1
+                else:
+                    layout = _LAYOUTS[msg_id]
+                    payload = data[pos + _HEADER_V2_LEN:crc_at]
+                    if length < layout.size:
+                        payload += bytes(layout.size - length)
+                    out.append((msg_id, layout.unpack_from(payload)))
+                pos = after
+            elif magic == _MAGIC_V1:
+                if pos + _MIN_FRAME_V1 > end:
+                    malformed = True
+                    break
+                crc_at = pos + _HEADER_V1_LEN + data[pos + 1]
+                if crc_at + _CRC_LEN > end:
+                    malformed = True
+                    break
+                extra = _CRC_EXTRA.get(data[pos + 5])
+                crc = data[crc_at] | data[crc_at + 1] << 8
+                if extra is None or _crc16(data[pos + 1:crc_at] + extra, 0xFFFF) == crc:
+                    stats.not_mavlink2 += 1
+                else:
+                    malformed = True
+                pos = crc_at + _CRC_LEN
+            else:
                 malformed = True
-                continue
-            if m._msgbuf[0] != mavlink2.PROTOCOL_MARKER_V2:
-                stats.not_mavlink2 += 1
-                continue
-            if mid == mavlink2.MAVLINK_MSG_ID_UNKNOWN:
-                stats.unexpected_message += 1
-                continue
-            if header.srcSystem != self.system or header.srcComponent != self.component:
-                stats.wrong_system += 1
-                continue
-            if mid not in self.accepted:
-                stats.unexpected_message += 1
-                continue
-            out.append(m)
+                pos += 1
+                while pos < end and data[pos] != _MAGIC_V2 and data[pos] != _MAGIC_V1:
+                    pos += 1
         if malformed:
             stats.malformed += 1
         return out
 
 
 class UdpEndpoint:
-    """A loopback UDP socket with a spin-then-poll receive and test-only loss injection.
+    """A loopback UDP socket with a spin-then-block receive and test-only loss injection.
+
+    A waiting receive is one blocking ``recvfrom`` bounded by the kernel's receive
+    timeout (``SO_RCVTIMEO``, set in whole milliseconds and only when it changes), not a
+    ``poll`` and then a ``recvfrom``: one system call instead of two or three per frame
+    and end, which the lockstep pays twice per frame.
 
     Parameters
     ----------
@@ -599,8 +788,8 @@ class UdpEndpoint:
         Local port to bind on 127.0.0.1 (0: any free port).
     stats : LinkStats
     spin_s : float
-        Busy-poll this long before blocking in ``poll`` (cuts the wake-up latency when
-        the peer answers quickly; 0 disables spinning).
+        Busy-poll this long before blocking (cuts the wake-up latency when the peer
+        answers quickly; 0 disables spinning).
     drop_rate : float
         Test only: probability of dropping each outgoing datagram.
     drop_seed : int
@@ -624,10 +813,9 @@ class UdpEndpoint:
             self.sock.close()
             raise LinkError(f"cannot bind udp {HOST}:{port}: {exc.strerror or exc} "
                             f"(another instance running? use -i N for another port)") from exc
-        self.sock.setblocking(False)
+        self.sock.setblocking(True)
         self.address = self.sock.getsockname()
-        self._poll = select.poll()
-        self._poll.register(self.sock, select.POLLIN)
+        self._timeout_ms = 0  # the SO_RCVTIMEO set; 0 (block forever) is never set
         self._buf = bytearray(_RECV_BUFFER)
         self._view = memoryview(self._buf)
 
@@ -637,15 +825,16 @@ class UdpEndpoint:
             self.stats.injected_drops += 1
             return
         try:
-            self.sock.sendto(data, address)
+            self.sock.sendto(data, socket.MSG_DONTWAIT, address)
             self.stats.datagrams_out += 1
         except OSError as exc:
             self.stats.send_errors += 1
             log.debug("sim link: send to %s:%d failed: %s", address[0], address[1], exc)
 
-    def _try_recv(self):
+    def _try_recv(self, flags: int = socket.MSG_DONTWAIT):
+        """One datagram: at once (``MSG_DONTWAIT``) or within ``SO_RCVTIMEO`` (flags 0), else None."""
         try:
-            n, address = self.sock.recvfrom_into(self._buf)
+            n, address = self.sock.recvfrom_into(self._buf, 0, flags)
         except (BlockingIOError, InterruptedError):
             return None
         except OSError as exc:  # e.g. an ICMP error reported on the socket
@@ -660,11 +849,11 @@ class UdpEndpoint:
     def receive(self, timeout_s: float):
         """One datagram as ``(bytes, address)``, or None after ``timeout_s`` wall-clock seconds.
 
-        Always tries once without waiting, even with a zero timeout.
+        Always tries once, even with a zero timeout; may wait up to a millisecond longer
+        than ``timeout_s`` (the kernel's timeout is set in whole milliseconds).
         """
-        got = self._try_recv()
-        if got is not None or timeout_s <= 0.0:
-            return got
+        if timeout_s <= 0.0:
+            return self._try_recv()
         clock = time.perf_counter
         start = clock()
         deadline = start + timeout_s
@@ -676,14 +865,18 @@ class UdpEndpoint:
                 if got is not None:
                     return got
                 yield_cpu()  # let ksoftirqd deliver loopback packets when both ends spin
-        while True:
+        remaining = deadline - clock()
+        while remaining > 0.0:
+            timeout_ms = math.ceil(remaining * 1000.0)
+            if timeout_ms != self._timeout_ms:
+                self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVTIMEO,
+                                     _TIMEVAL.pack(timeout_ms // 1000, timeout_ms % 1000 * 1000))
+                self._timeout_ms = timeout_ms
+            got = self._try_recv(0)
+            if got is not None:
+                return got
             remaining = deadline - clock()
-            if remaining <= 0.0:
-                return self._try_recv()
-            if self._poll.poll(remaining * 1000.0):
-                got = self._try_recv()
-                if got is not None:
-                    return got
+        return self._try_recv()
 
     def close(self) -> None:
         """Close the socket."""
@@ -723,7 +916,7 @@ class VehicleLink:
         self.timeout_s = timeout_s
         self.start_timeout_s = start_timeout_s
         self.stats = LinkStats()
-        self.mav = mavlink2.MAVLink(None, self.system, VEHICLE_COMPONENT)
+        self.packer = Packer(self.system, VEHICLE_COMPONENT)
         self.parser = DatagramParser(self.system, AUTOPILOT_COMPONENT,
                                      (ID_HIL_ACTUATOR_CONTROLS, ID_HEARTBEAT, ID_STATUSTEXT), self.stats)
         self.endpoint = UdpEndpoint(sim_port(instance) if port is None else port, self.stats, spin_s,
@@ -748,9 +941,9 @@ class VehicleLink:
             got = self.endpoint.receive(max(0.0, deadline - time.perf_counter()))
             if got is not None:
                 data, address = got
-                for m in self.parser.parse(data):
-                    if m._header.msgId == ID_HEARTBEAT and m.system_status not in (mavlink2.MAV_STATE_POWEROFF,
-                                                                         mavlink2.MAV_STATE_FLIGHT_TERMINATION):
+                for msg_id, values in self.parser.parse(data):
+                    if msg_id == ID_HEARTBEAT and heartbeat_status(values) not in (
+                            mavlink2.MAV_STATE_POWEROFF, mavlink2.MAV_STATE_FLIGHT_TERMINATION):
                         self.peer = address
                         log.info("autopilot connected from udp %s:%d", *address)
                         return address
@@ -758,8 +951,8 @@ class VehicleLink:
                 raise LinkTimeout(f"no autopilot heartbeat on udp {self.address[0]}:{self.address[1]} within "
                                   f"{self.start_timeout_s:g} s: is mmc-autopilot running with -i {self.instance}?")
 
-    def exchange(self, messages: Sequence, time_usec: int):
-        """Send one frame datagram and return the HIL_ACTUATOR_CONTROLS answering it.
+    def exchange(self, messages: Sequence[tuple[int, tuple]], time_usec: int) -> tuple:
+        """Send one frame datagram and return the wire values of the HIL_ACTUATOR_CONTROLS answering it.
 
         Re-sends the same datagram every ``resend_s`` until the answer with this
         ``time_usec`` arrives; older answers (to re-sends) are counted and ignored.
@@ -773,7 +966,7 @@ class VehicleLink:
         """
         if self.peer is None:
             raise LinkError("exchange before the autopilot connected")
-        data = pack_messages(self.mav, messages)
+        data = self.packer.pack(messages)
         peer = self.peer
         endpoint = self.endpoint
         stats = self.stats
@@ -811,25 +1004,25 @@ class VehicleLink:
             self.stats.foreign_source += 1
             return None
         answer = None
-        for m in msgs:
-            mid = m._header.msgId
-            if mid == ID_HIL_ACTUATOR_CONTROLS:
-                t = m.time_usec
+        for msg_id, values in msgs:
+            if msg_id == ID_HIL_ACTUATOR_CONTROLS:
+                t = values[0]
                 if t == time_usec:
                     if answer is None:
-                        answer = m
+                        answer = values
                     else:
                         self.stats.duplicates += 1
                 elif t < time_usec:
                     self.stats.stale += 1
                 else:
                     self.stats.unexpected_message += 1
-            elif mid == ID_STATUSTEXT:
-                self._peer_text = m.text if isinstance(m.text, str) else m.text.decode("utf-8", "replace")
-            elif mid == ID_HEARTBEAT:
-                if m.system_status == mavlink2.MAV_STATE_POWEROFF:
+            elif msg_id == ID_STATUSTEXT:
+                self._peer_text = statustext_text(values)
+            elif msg_id == ID_HEARTBEAT:
+                status = heartbeat_status(values)
+                if status == mavlink2.MAV_STATE_POWEROFF:
                     self.peer_finished = self._peer_text
-                elif m.system_status == mavlink2.MAV_STATE_FLIGHT_TERMINATION:
+                elif status == mavlink2.MAV_STATE_FLIGHT_TERMINATION:
                     raise PeerAborted(f"autopilot aborted the run: {self._peer_text or 'no reason given'}")
         if answer is None and self.peer_finished is not None:
             raise PeerAborted(f"autopilot ended the run outside the lockstep: {self.peer_finished or 'no reason'}")
@@ -839,7 +1032,7 @@ class VehicleLink:
         """Tell the autopilot the run ended (``finished``) or is aborted; sent a few times."""
         if self.peer is None:
             return
-        data = pack_messages(self.mav, notice_messages(VEHICLE_COMPONENT, finished, text))
+        data = self.packer.pack(notice_messages(VEHICLE_COMPONENT, finished, text))
         for _ in range(repeats):
             self.endpoint.send(data, self.peer)
 

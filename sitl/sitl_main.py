@@ -23,8 +23,8 @@ import sys
 import time
 
 from .link import (
-    EXIT_ERROR, EXIT_OK, EXIT_PEER_ABORTED, EXIT_USAGE, PeerAborted, nonnegative_float, parse_home, positive_float,
-    sim_port, system_id,
+    EXIT_ERROR, EXIT_OK, EXIT_PEER_ABORTED, EXIT_USAGE, PeerAborted, nonnegative_float, parse_cpus, parse_home,
+    pin_cpus, positive_float, sim_port, system_id,
 )
 from .vehicle_main import add_vehicle_options
 
@@ -53,6 +53,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help="wall-clock seconds the programs wait for each other at start")
     parser.add_argument("--spin", type=nonnegative_float, default=0.0,
                         help="seconds each program busy-polls its socket before blocking")
+    parser.add_argument("--cpu", type=parse_cpus,
+                        help="pin both programs to these CPUs, e.g. 0 (a CPU of its own for each of several "
+                             "simulations running side by side; default: the scheduler places them)")
     parser.add_argument("--log", help="trajectory log file of the vehicle")
     parser.add_argument("--inprocess", action="store_true", help="run vehicle and autopilot in this process")
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging in both programs")
@@ -62,12 +65,18 @@ def build_parser() -> argparse.ArgumentParser:
 def _common(args: argparse.Namespace) -> list[str]:
     out = ["-i", str(args.instance), "--peer-timeout", repr(args.peer_timeout),
            "--start-timeout", repr(args.start_timeout), "--spin", repr(args.spin)]
+    if args.cpu is not None:
+        out += ["--cpu", ",".join(map(str, sorted(args.cpu)))]
     return out + (["-v"] if args.verbose else [])
 
 
 def vehicle_argv(args: argparse.Namespace) -> list[str]:
-    """Command line of the vehicle child for the launcher's options."""
-    argv = [sys.executable, "-m", "sitl.vehicle_main", "--condition", args.condition, "--wind", args.wind,
+    """Command line of the vehicle child for the launcher's options.
+
+    The children start with ``-P``: they import the installed package, never a source tree
+    that happens to be the working directory (it may lack the compiled plant kernel).
+    """
+    argv = [sys.executable, "-P", "-m", "sitl.vehicle_main", "--condition", args.condition, "--wind", args.wind,
             "--seed", str(args.seed), "--sensors", args.sensors, "--home", args.home, "--imu-rate", repr(args.imu_rate),
             "--physics-rate", repr(args.physics_rate), "--truth-rate", repr(args.truth_rate),
             "--speedup", repr(args.speedup)]
@@ -82,8 +91,8 @@ def vehicle_argv(args: argparse.Namespace) -> list[str]:
 
 def autopilot_argv(args: argparse.Namespace) -> list[str]:
     """Command line of the autopilot child for the launcher's options."""
-    argv = [sys.executable, "-m", "firmware_py.autopilot_main", "--home", args.home, "--autopilot", args.autopilot,
-            "--gcs-port", str(args.gcs_port), "--api-port", str(args.api_port)]
+    argv = [sys.executable, "-P", "-m", "firmware_py.autopilot_main", "--home", args.home,
+            "--autopilot", args.autopilot, "--gcs-port", str(args.gcs_port), "--api-port", str(args.api_port)]
     if args.airframe:
         argv += ["--airframe", args.airframe]
     if args.controller:
@@ -113,6 +122,7 @@ def _run_inprocess(args: argparse.Namespace) -> int:
     from .vehicle_main import InProcessPeer, TrajectoryLog, build_vehicle
 
     try:
+        pin_cpus(args.cpu)
         sim, scale = build_vehicle(args)
         airframe = load_airframe(args.airframe) if args.airframe else reference_airframe()
         software = build_software(args, airframe, sim.home)

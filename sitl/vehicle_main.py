@@ -31,8 +31,8 @@ from .geodesy import Home
 from .link import (
     EXIT_ERROR, EXIT_OK, EXIT_PEER_ABORTED, EXIT_PEER_TIMEOUT, EXIT_USAGE, ActuatorScale, LinkError, LinkTimeout,
     PeerAborted, StopRequested, VehicleLink, add_link_options, command_from_message, frame_messages,
-    install_stop_handlers, nonnegative_float, parse_home, positive_float, quantise_command, quantise_frame, sim_port,
-    system_id, truth_from_message, truth_message, write_stats,
+    install_stop_handlers, nonnegative_float, parse_home, pin_cpus, positive_float, quantise_command, quantise_frame,
+    sim_port, system_id, truth_from_message, truth_message, write_stats,
 )
 from .messages import ActuatorCommand, SensorFrame, TruthState
 from .plant import Plant, PlantError
@@ -113,8 +113,8 @@ class LinkPeer:
         """What the autopilot said when it ended the run."""
         return self.link.peer_finished or ""
 
-    def exchange(self, frame: SensorFrame, truth_msg) -> tuple[ActuatorCommand, bool]:
-        """Send the frame, return (the answer, whether the autopilot ended the run)."""
+    def exchange(self, frame: SensorFrame, truth_msg: tuple | None) -> tuple[ActuatorCommand, bool]:
+        """Send the frame (and the truth message, if any), return (the answer, whether the autopilot ended the run)."""
         msgs = frame_messages(frame)
         if truth_msg is not None:
             msgs.insert(0, truth_msg)
@@ -145,11 +145,11 @@ class InProcessPeer:
         """What the flight software said when it ended the run."""
         return self.software.finish_reason or ""
 
-    def exchange(self, frame: SensorFrame, truth_msg) -> tuple[ActuatorCommand, bool]:
+    def exchange(self, frame: SensorFrame, truth_msg: tuple | None) -> tuple[ActuatorCommand, bool]:
         """Step the flight software on the frame, return (its command, whether it ended the run)."""
         software = self.software
         if truth_msg is not None:
-            software.truth = truth_from_message(truth_msg, self.home)
+            software.truth = truth_from_message(truth_msg[1], self.home)
         finished = software.finished  # as behind the link: a request from frame k ends the run at k + 1
         command = quantise_command(software.step(quantise_frame(frame)), self.scale)
         if finished and not software.finish_ok:
@@ -312,6 +312,7 @@ def main(argv: list[str] | None = None) -> int:
     _configure_logging("mmc-vehicle", args.verbose)
     try:
         system_id(args.instance)
+        pin_cpus(args.cpu)
         sim, scale = build_vehicle(args)
         link = VehicleLink(args.instance, args.port, args.resend_timeout, args.peer_timeout, args.start_timeout,
                            args.spin, args.test_drop_rate, args.test_drop_seed)

@@ -31,11 +31,13 @@ from firmware_py.autopilot_main import add_software_options, build_software
 from firmware_py.hil_link import FlightSoftware
 from sitl.airframe import reference_airframe
 from sitl.inprocess import InProcessSim
+from sitl.geodesy import Home
 from sitl.link import (
-    AUTOPILOT_COMPONENT, EXIT_PEER_TIMEOUT, ID_ACTUATOR_OUTPUT_STATUS, ID_ATT_POS_MOCAP, ID_HIL_ACTUATOR_CONTROLS,
-    ID_HIL_GPS, ID_HIL_SENSOR, VEHICLE_COMPONENT, ActuatorScale, DatagramParser, LinkStats, QuantisedAutopilot,
-    command_from_message, command_message, frame_from_messages, frame_messages, pack_messages, quantise_command,
-    quantise_frame,
+    AUTOPILOT_COMPONENT, EXIT_PEER_TIMEOUT, ID_ACTUATOR_OUTPUT_STATUS, ID_ATT_POS_MOCAP, ID_HEARTBEAT,
+    ID_HIL_ACTUATOR_CONTROLS, ID_HIL_GPS, ID_HIL_SENSOR, ID_HIL_STATE_QUATERNION, ID_STATUSTEXT, VEHICLE_COMPONENT,
+    ActuatorScale, DatagramParser, LinkError, LinkStats, Packer, QuantisedAutopilot, UdpEndpoint, command_from_message,
+    command_message, frame_from_messages, frame_messages, heartbeat_message, notice_messages, parse_cpus, pin_cpus,
+    pymavlink_message, quantise_command, quantise_frame, statustext_text, truth_message,
 )
 from sitl.messages import ActuatorCommand
 from sitl.plant import Plant
@@ -160,14 +162,143 @@ def _frames(preset: str, n: int, seed: int = 3):
     return out
 
 
+def _pymavlink_pack(system: int, component: int, messages, seq: int = 0, **options) -> bytes:
+    """The reference encoder: pymavlink packs ``(id, wire values)`` messages or pymavlink objects."""
+    mav = mavlink2.MAVLink(None, system, component)
+    mav.seq = seq
+    out = b""
+    for m in messages:
+        out += (m if isinstance(m, mavlink2.MAVLink_message) else pymavlink_message(*m)).pack(mav, **options)
+        mav.seq = (mav.seq + 1) & 0xFF
+    return out
+
+
+def _every_message_kind(n: int):
+    """``n`` frames' worth of every message of the sim link, both directions, as datagrams."""
+    plant = Plant(on_ground=False, position_ned_m=(1.0, -2.0, -3.0))
+    sensors = SensorSuite("mocap_gps", seed=5)
+    home = Home()
+    hover = plant.airframe.hover_rotor_speed_rad_s
+    for k in range(n):
+        truth = plant.truth
+        command = ActuatorCommand((hover + k, hover - k), (0.001 * (k % 9), -0.002), armed=k % 2 == 0)
+        yield [truth_message(truth, home), *frame_messages(sensors.sample(truth))]
+        yield [command_message(command, 4000 * k, SCALE), heartbeat_message(AUTOPILOT_COMPONENT, k % 8),
+               *notice_messages(VEHICLE_COMPONENT, k % 3 == 0, f"note {k} " * (k % 9))]
+        plant.step(command, 0.004)
+
+
+def test_packer_frames_are_byte_identical_to_pymavlink():
+    packer = Packer(3, VEHICLE_COMPONENT)
+    reference = mavlink2.MAVLink(None)
+    kinds = set()
+    count = 0
+    for messages in _every_message_kind(60):  # > 256 messages: the sequence number wraps
+        seq = packer.seq
+        count += len(messages)
+        ours = packer.pack(messages)
+        assert ours == _pymavlink_pack(3, VEHICLE_COMPONENT, messages, seq)
+        decoded = reference.parse_buffer(ours)  # valid MAVLink 2 frames for pymavlink too
+        assert [m.get_msgId() for m in decoded] == [msg_id for msg_id, _ in messages]
+        assert all(m.get_srcSystem() == 3 and m.get_msgbuf()[0] == 0xFD for m in decoded)
+        kinds.update(msg_id for msg_id, _ in messages)
+    assert count > 256 and packer.seq == count % 256 and reference.total_receive_errors == 0
+    assert kinds == {ID_HIL_STATE_QUATERNION, ID_HIL_GPS, ID_ATT_POS_MOCAP, ID_ACTUATOR_OUTPUT_STATUS, ID_HIL_SENSOR,
+                     ID_HIL_ACTUATOR_CONTROLS, ID_HEARTBEAT, ID_STATUSTEXT}
+
+
+def test_parser_reads_pymavlink_frames_as_the_packer_wrote_them():
+    stats = LinkStats()
+    parser = DatagramParser(3, VEHICLE_COMPONENT, (
+        ID_HIL_STATE_QUATERNION, ID_HIL_GPS, ID_ATT_POS_MOCAP, ID_ACTUATOR_OUTPUT_STATUS, ID_HIL_SENSOR,
+        ID_HIL_ACTUATOR_CONTROLS, ID_HEARTBEAT, ID_STATUSTEXT), stats)
+    for messages in _every_message_kind(30):
+        expected = [(msg_id, mavlink2.mavlink_map[msg_id].unpacker.unpack(
+            mavlink2.mavlink_map[msg_id].unpacker.pack(*values))) for msg_id, values in messages]
+        assert parser.parse(_pymavlink_pack(3, VEHICLE_COMPONENT, messages)) == expected
+    # Signed frames are taken as they are (the sim link does not sign or check signatures).
+    signer = mavlink2.MAVLink(None, 3, VEHICLE_COMPONENT)
+    signer.signing.secret_key = bytes(range(32))
+    signer.signing.sign_outgoing = True
+    heartbeat = heartbeat_message(VEHICLE_COMPONENT, mavlink2.MAV_STATE_STANDBY)
+    assert parser.parse(pymavlink_message(*heartbeat).pack(signer)) == [heartbeat]
+    assert stats.bad_input == 0
+    assert statustext_text(parser.parse(Packer(3, VEHICLE_COMPONENT).pack(
+        notice_messages(VEHICLE_COMPONENT, True, "done: ünïcode")))[0][1]) == "done: ünïcode"
+
+
+def _reference_parse(system: int, component: int, accepted, data: bytes, stats: LinkStats) -> list:
+    """The sim link's parser before its struct codec: pymavlink's robust parser, every bad input counted."""
+    mav = mavlink2.MAVLink(None, system, component)
+    mav.robust_parsing = True
+    try:
+        msgs = mav.parse_buffer(data) or []
+        malformed = mav.buf_len() > 0
+    except Exception:
+        msgs, malformed = [], True
+    out = []
+    for m in msgs:
+        mid = m.get_msgId()
+        if mid == mavlink2.MAVLINK_MSG_ID_BAD_DATA:
+            malformed = True
+        elif m.get_msgbuf()[0] != mavlink2.PROTOCOL_MARKER_V2:
+            stats.not_mavlink2 += 1
+        elif mid == mavlink2.MAVLINK_MSG_ID_UNKNOWN:
+            stats.unexpected_message += 1
+        elif m.get_srcSystem() != system or m.get_srcComponent() != component:
+            stats.wrong_system += 1
+        elif mid not in accepted:
+            stats.unexpected_message += 1
+        else:
+            layout = type(m).unpacker
+            payload = bytes(m.get_msgbuf()[10:10 + m.get_msgbuf()[1]])
+            out.append((mid, layout.unpack((payload + bytes(layout.size))[:layout.size])))
+    stats.malformed += malformed
+    return out
+
+
+def test_parser_accepts_and_counts_exactly_as_pymavlink_on_mangled_input():
+    rng = random.Random(4)
+    accepted = (ID_HIL_SENSOR, ID_ACTUATOR_OUTPUT_STATUS, ID_HIL_GPS, ID_HEARTBEAT)
+    ours, theirs = LinkStats(), LinkStats()
+    parser = DatagramParser(1, VEHICLE_COMPONENT, accepted, ours)
+    frames = []
+    for messages in _every_message_kind(20):
+        frames += [_pymavlink_pack(1, VEHICLE_COMPONENT, [m], rng.randrange(256)) for m in messages]
+    frames += [_pymavlink_pack(2, VEHICLE_COMPONENT, [heartbeat_message(0, 3)]),
+               _pymavlink_pack(1, 1, [heartbeat_message(0, 3)]),
+               mavlink2.MAVLink_heartbeat_message(2, 0, 0, 0, 0, 3).pack(mavlink2.MAVLink(None, 1, 1),
+                                                                        force_mavlink1=True),
+               _pymavlink_pack(1, VEHICLE_COMPONENT, [mavlink2.MAVLink_attitude_message(0, 0, 0, 0, 0, 0, 0)])]
+    for _ in range(3000):
+        data = bytearray(b"".join(rng.choice(frames) for _ in range(rng.randrange(1, 4))))
+        mangle = rng.randrange(7)
+        if mangle == 1:
+            data = data[:rng.randrange(len(data))]
+        elif mangle == 2:
+            data[rng.randrange(len(data))] ^= 1 << rng.randrange(8)
+        elif mangle == 3:
+            data[rng.randrange(len(data))] = rng.choice((0xFD, 0xFE, 0x00, 0xFF, 0x01))
+        elif mangle == 4:
+            data = bytes(rng.randrange(256) for _ in range(rng.randrange(1, 30))) + data
+        elif mangle == 5:
+            data += bytes(rng.randrange(256) for _ in range(rng.randrange(1, 30)))
+        elif mangle == 6:
+            data[2] = rng.randrange(256)  # incompatibility flags of the first frame
+        data = bytes(data)
+        assert parser.parse(data) == _reference_parse(1, VEHICLE_COMPONENT, accepted, data, theirs), data.hex()
+    assert ours == theirs
+    assert min(ours.malformed, ours.not_mavlink2, ours.wrong_system, ours.unexpected_message) > 0
+
+
 def test_frame_codec_rebuilds_exactly_what_quantise_frame_gives():
     stats = LinkStats()
     parser = DatagramParser(1, VEHICLE_COMPONENT, (ID_HIL_SENSOR, ID_ACTUATOR_OUTPUT_STATUS, ID_HIL_GPS,
                                                    ID_ATT_POS_MOCAP), stats)
-    mav = mavlink2.MAVLink(None, 1, VEHICLE_COMPONENT)
+    packer = Packer(1, VEHICLE_COMPONENT)
     seen_gps = seen_pose = 0
     for frame in _frames("mocap_gps", 200):
-        msgs = {m._header.msgId: m for m in parser.parse(pack_messages(mav, frame_messages(frame)))}
+        msgs = dict(parser.parse(packer.pack(frame_messages(frame))))
         rebuilt = frame_from_messages(msgs[ID_HIL_SENSOR], msgs[ID_ACTUATOR_OUTPUT_STATUS], msgs.get(ID_HIL_GPS),
                                       msgs.get(ID_ATT_POS_MOCAP))
         assert rebuilt == quantise_frame(frame)
@@ -186,15 +317,34 @@ def test_frame_codec_rebuilds_exactly_what_quantise_frame_gives():
     assert seen_gps > 3 and seen_pose > 50 and stats.bad_input == 0
 
 
+def test_frame_fields_as_pymavlink_reads_them():
+    frame = next(f for f in _frames("mocap_gps", 300) if f.gps is not None and f.pose is not None)
+    msgs = {msg_id: pymavlink_message(msg_id, values) for msg_id, values in frame_messages(frame)}
+    sensor, feedback = msgs[ID_HIL_SENSOR], msgs[ID_ACTUATOR_OUTPUT_STATUS]
+    gps, pose = msgs[ID_HIL_GPS], msgs[ID_ATT_POS_MOCAP]
+    assert sensor.time_usec == feedback.time_usec == frame.time_us and sensor.id == 0
+    assert (sensor.xacc, sensor.ygyro, sensor.zmag) == pytest.approx(
+        (frame.accel_frd_m_s2[0], frame.gyro_frd_rad_s[1], frame.mag_frd_gauss[2]), rel=1e-6)
+    assert sensor.abs_pressure == pytest.approx(frame.baro_pressure_pa / 100.0, rel=1e-6)
+    assert feedback.active == 0b1111 and feedback.actuator[4:] == [0.0] * 28
+    assert feedback.actuator[:4] == pytest.approx([*frame.rotor_speed_rad_s, *frame.servo_position_m], rel=1e-6)
+    assert gps.lat == round(frame.gps.lat_deg * 1e7) and gps.fix_type == frame.gps.fix_type
+    assert gps.vd == round(frame.gps.vel_ned_m_s[2] * 100.0)
+    assert pose.q == pytest.approx(list(frame.pose.quaternion_wxyz), rel=1e-6)
+    assert pose.covariance[0] == pose.covariance[6] == pose.covariance[11] == pytest.approx(
+        frame.pose.position_std_m ** 2, rel=1e-6)
+
+
 def test_actuator_channels_are_normalised_and_round_trip():
     cmd = ActuatorCommand((140.0, 280.0), (-0.1, 0.05), armed=True)
-    msg = command_message(cmd, 123456, SCALE)
-    assert msg.time_usec == 123456
+    msg_id, values = command_message(cmd, 123456, SCALE)
+    msg = pymavlink_message(msg_id, values)
+    assert msg_id == ID_HIL_ACTUATOR_CONTROLS and msg.time_usec == 123456
     assert msg.controls[:4] == [0.5, 1.0, -0.5, 0.25]
     assert msg.controls[4:] == [0.0] * 12
     assert msg.mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
     assert msg.flags == mavlink2.HIL_ACTUATOR_CONTROLS_FLAGS_LOCKSTEP
-    assert command_from_message(msg, SCALE) == cmd
+    assert command_from_message(values, SCALE) == cmd
     off = quantise_command(ActuatorCommand((200.1, 199.9), (0.0123, -0.0045), armed=False), SCALE)
     assert not off.armed and off.rotor_speed_rad_s == pytest.approx((200.1, 199.9), rel=1e-6)
     assert quantise_command(off, SCALE) == off
@@ -203,24 +353,77 @@ def test_actuator_channels_are_normalised_and_round_trip():
 def test_parser_counts_every_kind_of_bad_input():
     stats = LinkStats()
     parser = DatagramParser(1, AUTOPILOT_COMPONENT, (ID_HIL_ACTUATOR_CONTROLS,), stats)
-    good = pack_messages(mavlink2.MAVLink(None, 1, AUTOPILOT_COMPONENT),
-                         [command_message(ActuatorCommand(), 4000, SCALE)])
+    good = _pymavlink_pack(1, AUTOPILOT_COMPONENT, [command_message(ActuatorCommand(), 4000, SCALE)])
     rng = random.Random(1)
     assert parser.parse(bytes(rng.randrange(256) for _ in range(60))) == []
     assert parser.parse(good[:-7]) == []  # truncated
     corrupt = bytearray(good)
     corrupt[12] ^= 0xFF
     assert parser.parse(bytes(corrupt)) == []  # bad CRC
-    wrong_sys = pack_messages(mavlink2.MAVLink(None, 9, AUTOPILOT_COMPONENT),
-                              [command_message(ActuatorCommand(), 1, SCALE)])
+    wrong_sys = _pymavlink_pack(9, AUTOPILOT_COMPONENT, [command_message(ActuatorCommand(), 1, SCALE)])
     assert parser.parse(wrong_sys) == []
     attitude = mavlink2.MAVLink_attitude_message(0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
-    assert parser.parse(pack_messages(mavlink2.MAVLink(None, 1, AUTOPILOT_COMPONENT), [attitude])) == []
+    assert parser.parse(_pymavlink_pack(1, AUTOPILOT_COMPONENT, [attitude])) == []
     v1 = mavlink2.MAVLink_heartbeat_message(2, 0, 0, 0, 0, 3).pack(mavlink2.MAVLink(None, 1, 1), force_mavlink1=True)
     assert parser.parse(v1) == []
     assert (stats.malformed, stats.wrong_system, stats.unexpected_message, stats.not_mavlink2) == (3, 1, 1, 1)
-    # The parser state is per datagram: a good frame after all of that still parses.
-    assert [m.time_usec for m in parser.parse(good)] == [4000]
+    unknown_id = bytearray(good)
+    unknown_id[7:10] = (0xFF, 0xFF, 0xFF)  # no such message: taken as valid, but not for this end
+    assert parser.parse(bytes(unknown_id)) == [] and stats.unexpected_message == 2
+    flags = bytearray(good)
+    flags[2] = 0x02  # an incompatibility flag nobody knows
+    assert parser.parse(bytes(flags)) == [] and stats.malformed == 4
+    # The parser state is per datagram: a good frame after all of that still parses, also after garbage.
+    assert [values[0] for _, values in parser.parse(good)] == [4000]
+    assert [values[0] for _, values in parser.parse(b"\x00\x13" + good)] == [4000] and stats.malformed == 5
+    with pytest.raises(ValueError, match="not in the MAVLink dialect"):
+        DatagramParser(1, AUTOPILOT_COMPONENT, (999999,), stats)
+
+
+def test_endpoint_receive_waits_within_its_timeout_and_never_blocks_on_zero():
+    stats = LinkStats()
+    endpoint = UdpEndpoint(0, stats)
+    try:
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as peer:
+            peer.bind(("127.0.0.1", 0))
+            t0 = time.perf_counter()
+            assert endpoint.receive(0.0) is None
+            assert endpoint.receive(0.03) is None
+            waited = time.perf_counter() - t0
+            assert 0.03 <= waited < 0.5
+            peer.sendto(b"one", endpoint.address)
+            peer.sendto(b"two", endpoint.address)
+            deadline = time.monotonic() + 2.0
+            got = endpoint.receive(1.0)
+            assert got == (b"one", peer.getsockname())
+            while (second := endpoint.receive(0.0)) is None and time.monotonic() < deadline:
+                pass  # loopback delivery is immediate; this only guards a slow machine
+            assert second == (b"two", peer.getsockname())
+            t0 = time.perf_counter()
+            assert endpoint.receive(0.002) is None and time.perf_counter() - t0 < 0.5  # shorter after a longer one
+        endpoint.send(b"x" * 10, ("127.0.0.1", 9))  # nobody listens: the ICMP error is ignored
+        assert endpoint.receive(0.01) is None
+        assert stats.datagrams_in == 2 and stats.datagrams_out == 1 and stats.send_errors == 0
+    finally:
+        endpoint.close()
+
+
+def test_cpu_lists_parse_like_taskset():
+    assert parse_cpus("0") == {0}
+    assert parse_cpus("0,2-4") == {0, 2, 3, 4}
+    for bad in ("", "a", "-1", "3-1", "0,,1"):
+        with pytest.raises(argparse.ArgumentTypeError):
+            parse_cpus(bad)
+    allowed = os.sched_getaffinity(0)
+    try:
+        pin_cpus(None)
+        assert os.sched_getaffinity(0) == allowed
+        pin_cpus({min(allowed)})
+        assert os.sched_getaffinity(0) == {min(allowed)}
+        with pytest.raises(LinkError, match="cannot pin to CPU 4096"):
+            pin_cpus({4096})
+    finally:
+        os.sched_setaffinity(0, allowed)
 
 
 # ---------------------------------------------------------------------------------- flights
@@ -295,15 +498,15 @@ def test_ten_percent_loss_flies_identically(procs, baseline):
 def _bad_datagrams(system: int, component: int, msg) -> dict[str, list[bytes]]:
     """Bad input of every kind, built around ``msg`` (a message the receiver does take)."""
     rng = random.Random(11)
-    good = pack_messages(mavlink2.MAVLink(None, system, component), [msg])
+    good = _pymavlink_pack(system, component, [msg])
     attitude = mavlink2.MAVLink_attitude_message(0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
     return {
         "malformed": [bytes(rng.randrange(256) for _ in range(rng.randrange(1, 200))) for _ in range(5)]
         + [good[: len(good) - k] for k in (1, 5, 20)],
-        "unexpected_message": [pack_messages(mavlink2.MAVLink(None, system, component), [attitude])] * 4,
-        "wrong_system": [pack_messages(mavlink2.MAVLink(None, system + 40, component), [msg]),
-                         pack_messages(mavlink2.MAVLink(None, system, component + 1), [msg])],
-        "not_mavlink2": [msg.pack(mavlink2.MAVLink(None, system, component), force_mavlink1=True)] * 2,
+        "unexpected_message": [_pymavlink_pack(system, component, [attitude])] * 4,
+        "wrong_system": [_pymavlink_pack(system + 40, component, [msg]),
+                         _pymavlink_pack(system, component + 1, [msg])],
+        "not_mavlink2": [_pymavlink_pack(system, component, [msg], force_mavlink1=True)] * 2,
         "foreign_source": [good] * 3,
     }
 

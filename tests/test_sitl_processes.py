@@ -178,3 +178,25 @@ def test_a_busy_sim_port_is_a_clear_error(launcher):
         vehicle = launcher.start("vehicle", ["-m", "sitl.vehicle_main", "--port", str(s.getsockname()[1])])
         assert vehicle.wait(10) == EXIT_USAGE
     assert "cannot bind udp 127.0.0.1" in launcher.text("vehicle", "err")
+
+
+def test_cpu_option_pins_both_children(launcher):
+    cpu = min(os.sched_getaffinity(0))
+    n = _free_instance()
+    p = launcher.start("sitl", ["-m", "sitl.sitl_main", "--sensors", "mocap", "--autopilot", "standin",
+                                "--speedup", "1", "-i", str(n), "--cpu", str(cpu)])
+    pids = launcher.banner_pids("sitl")
+    deadline = time.monotonic() + 20
+    while "lockstep started" not in launcher.text("sitl", "err"):
+        assert time.monotonic() < deadline and p.poll() is None, launcher.text("sitl", "err")
+        time.sleep(0.02)
+    assert [os.sched_getaffinity(pid) for pid in pids] == [{cpu}, {cpu}]
+    os.kill(p.pid, signal.SIGTERM)
+    assert p.wait(5) == 0
+
+
+@pytest.mark.parametrize("program", ["sitl.vehicle_main", "firmware_py.autopilot_main"])
+def test_a_cpu_that_does_not_exist_is_a_clear_error(launcher, program):
+    p = launcher.start("program", ["-m", program, "--cpu", "4096", "--start-timeout", "0.5"])
+    assert p.wait(20) == EXIT_USAGE
+    assert "cannot pin to CPU 4096" in launcher.text("program", "err")

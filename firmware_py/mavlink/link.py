@@ -15,6 +15,7 @@ from __future__ import annotations
 import errno
 import ipaddress
 import logging
+import select
 import socket
 import time
 from dataclasses import dataclass, field
@@ -121,6 +122,8 @@ class UdpLink:
             raise
         self.sock.setblocking(False)
         self.local_address: tuple[str, int] = self.sock.getsockname()
+        self._readable = select.poll()
+        self._readable.register(self.sock, select.POLLIN)
         self._tx = mavlink.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
         self._rx = mavlink.MAVLink(None)
         self._rx.robust_parsing = True
@@ -138,7 +141,7 @@ class UdpLink:
             Decoded messages that passed the signing check, in arrival order.
         """
         out = []
-        if self._closed:
+        if self._closed or not self._readable.poll(0):  # polled every frame: mostly nothing there
             return out
         deadline = time.perf_counter() + max_time_s
         c = self.counters

@@ -81,6 +81,8 @@ class Telemetry:
         self.streams: dict[str, dict[int, list]] = {}
         self._cache: dict[int, object] = {}
         self._last_t_us: int | None = None
+        #: Earliest vehicle time any stream is due (-inf: unknown, scan the streams).
+        self._next_due_us = -math.inf
         self.builders = {
             M.MAVLINK_MSG_ID_HEARTBEAT: self.heartbeat,
             M.MAVLINK_MSG_ID_SYS_STATUS: self.sys_status,
@@ -106,6 +108,7 @@ class Telemetry:
     def add_link(self, link) -> None:
         """Give ``link`` the default streams."""
         self.streams[link.name] = {mid: [int(round(1e6 / hz)), None] for mid, hz in DEFAULT_RATES_HZ.items()}
+        self._next_due_us = -math.inf
 
     def set_interval(self, link, msg_id: int, interval_us: float) -> bool:
         """MAV_CMD_SET_MESSAGE_INTERVAL; False if the message is not available."""
@@ -122,6 +125,7 @@ class Telemetry:
             table.pop(msg_id, None)
         else:
             table[msg_id] = [max(int(interval_us), _MIN_INTERVAL_US), None]
+        self._next_due_us = -math.inf
         return True
 
     def get_interval(self, link, msg_id: int) -> int:
@@ -143,7 +147,10 @@ class Telemetry:
         return msg
 
     def poll(self, t_us: int | None) -> None:
-        """Send what is due at vehicle time ``t_us`` on every link."""
+        """Send what is due at vehicle time ``t_us`` on every link.
+
+        Called every frame; returns at once while no stream is due (most frames).
+        """
         self._cache.clear()
         if t_us is None:
             return
@@ -151,22 +158,28 @@ class Telemetry:
             for table in self.streams.values():
                 for entry in table.values():
                     entry[1] = None
+            self._next_due_us = -math.inf
         self._last_t_us = t_us
+        if t_us < self._next_due_us:
+            return
+        next_due = math.inf
         for link in self.service.links:
             for msg_id, entry in self.streams[link.name].items():
                 due = entry[1]
                 if due is None:
                     entry[1] = t_us + entry[0]
-                    due = t_us
                 elif t_us < due:
+                    next_due = min(next_due, due)
                     continue
                 else:
                     entry[1] = due + entry[0]
                     if entry[1] <= t_us:
                         entry[1] = t_us + entry[0]
+                next_due = min(next_due, entry[1])
                 msg = self.build(msg_id)
                 if msg is not None:
                     link.send(msg)
+        self._next_due_us = next_due
 
     # ------------------------------------------------------------------ state helpers
     @property

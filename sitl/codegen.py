@@ -12,7 +12,9 @@ checks that the committed file is what the current equations generate.
 
 Branches that would need a Python ``if`` on a traced value are written with
 ``ops.where`` (both sides evaluated, one selected) or ``ops.cond`` (only the chosen
-branch evaluated: a C ``if``/``else`` block).
+branch evaluated: a C ``if``/``else`` block). :data:`FLOAT_OPS` runs the same functions
+on Python floats. The controller's law (:mod:`firmware_py.control.law`) is compiled the
+same way.
 """
 
 from __future__ import annotations

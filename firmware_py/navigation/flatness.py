@@ -13,12 +13,13 @@ attitude, the body rates and the body angular acceleration the reference demands
   - n (w x (w x e3) + w' x e3)``, so ``w'_x = (s_by - 2 n' w_x) / n + w_y w_z`` and
   ``w'_y = -(s_bx + 2 n' w_y) / n - w_x w_z``; ``w'_z`` from the yaw acceleration.
 
-Plain floats, no allocation beyond the returned tuple (it runs every control step).
+Scalar arithmetic on plain floats, in the subset :mod:`sitl.codegen` traces (branches through
+``ops.cond``, no ``hypot``), so that the controller's compiled step includes it.
 """
 
 from __future__ import annotations
 
-import math
+from sitl.codegen import FLOAT_OPS
 
 __all__ = ["flat_state", "FLAT_FIELDS"]
 
@@ -30,12 +31,11 @@ FLAT_FIELDS = (
 )
 
 _N_MIN = 1e-6
-_hypot, _cos, _sin = math.hypot, math.cos, math.sin
 
 
 def flat_state(ax: float, ay: float, az: float, jx: float, jy: float, jz: float,
                sx: float, sy: float, sz: float, yaw: float, yaw_rate: float, yaw_accel: float,
-               gravity: float) -> tuple:
+               gravity: float, ops=FLOAT_OPS) -> tuple:
     """Thrust, attitude, body rates and angular acceleration from a flat output.
 
     Parameters
@@ -45,6 +45,9 @@ def flat_state(ax: float, ay: float, az: float, jx: float, jy: float, jz: float,
     yaw, yaw_rate, yaw_accel : float
         ZYX yaw and its derivatives.
     gravity : float
+    ops : namespace, optional
+        :data:`sitl.codegen.FLOAT_OPS` (plain floats, the default) or
+        :data:`sitl.codegen.TRACE_OPS` (to generate C).
 
     Returns
     -------
@@ -56,20 +59,24 @@ def flat_state(ax: float, ay: float, az: float, jx: float, jy: float, jz: float,
         upright and the rates are zero.
     """
     tx, ty, tz = -ax, -ay, gravity - az
-    n = _hypot(tx, ty, tz)
-    cy, sy_ = _cos(yaw), _sin(yaw)
-    if n < _N_MIN * (gravity + 1.0):
-        return (n, 0.0, cy, -sy_, 0.0, sy_, cy, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, yaw_rate, 0.0, 0.0, yaw_accel)
+    n = ops.sqrt(tx * tx + ty * ty + tz * tz)
+    cy, sy_ = ops.cos(yaw), ops.sin(yaw)
+    return ops.cond(n < _N_MIN * (gravity + 1.0), _free_fall, _thrusting,
+                    (n, tx, ty, tz, cy, sy_, jx, jy, jz, sx, sy, sz, yaw_rate, yaw_accel, ops))
+
+
+def _free_fall(n, tx, ty, tz, cy, sy_, jx, jy, jz, sx, sy, sz, yaw_rate, yaw_accel, ops):
+    """No thrust direction: level attitude at the reference yaw, no roll or pitch rates."""
+    return n, 0.0, cy, -sy_, 0.0, sy_, cy, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, yaw_rate, 0.0, 0.0, yaw_accel
+
+
+def _thrusting(n, tx, ty, tz, cy, sy_, jx, jy, jz, sx, sy, sz, yaw_rate, yaw_accel, ops):
     inv = 1.0 / n
     zx, zy, zz = tx * inv, ty * inv, tz * inv
     # x_b = y_c x z_b / |.|, y_c = (-sin yaw, cos yaw, 0).
     xx, xy, xz = cy * zz, sy_ * zz, -sy_ * zy - cy * zx
-    xn = _hypot(xx, xy, xz)
-    if xn < 1e-9:
-        xx, xy, xz = cy, sy_, 0.0
-    else:
-        xi = 1.0 / xn
-        xx, xy, xz = xx * xi, xy * xi, xz * xi
+    xn = ops.sqrt(xx * xx + xy * xy + xz * xz)
+    xx, xy, xz = ops.cond(xn < 1e-9, _heading_axis, _normalised, (xx, xy, xz, xn, cy, sy_))
     # y_b = z_b x x_b.
     yx = zy * xz - zz * xy
     yy = zz * xx - zx * xz
@@ -78,14 +85,33 @@ def flat_state(ax: float, ay: float, az: float, jx: float, jy: float, jz: float,
     wx = (yx * jx + yy * jy + yz * jz) * inv
     wy = -(xx * jx + xy * jy + xz * jz) * inv
     n_dot = -(zx * jx + zy * jy + zz * jz)
-    sbx = xx * sx + xy * sy + xz * sz
-    sby = yx * sx + yy * sy + yz * sz
     # ZYX: sin(theta) = -r20 = -xz, cos(theta) = |(r00, r10)|, cos(theta) sin(phi) = r21 = yz,
     # cos(theta) cos(phi) = r22 = zz.
+    ctheta = ops.sqrt(xx * xx + xy * xy)
+    attitude = (n, n_dot, xx, yx, zx, xy, yy, zy, xz, yz, zz, wx, wy)
+    return ops.cond((zz <= 1e-9) | (ctheta <= 1e-9), _upright, _rates,
+                    (attitude, ctheta, inv, sx, sy, sz, yaw_rate, yaw_accel))
+
+
+def _heading_axis(xx, xy, xz, xn, cy, sy_):
+    return cy, sy_, 0.0
+
+
+def _normalised(xx, xy, xz, xn, cy, sy_):
+    xi = 1.0 / xn
+    return xx * xi, xy * xi, xz * xi
+
+
+def _upright(attitude, ctheta, inv, sx, sy, sz, yaw_rate, yaw_accel):
+    """Tilted by 90 deg or more: the attitude, no yaw rate and no angular acceleration."""
+    return (*attitude, 0.0, 0.0, 0.0, 0.0)
+
+
+def _rates(attitude, ctheta, inv, sx, sy, sz, yaw_rate, yaw_accel):
+    _, n_dot, xx, yx, _, xy, yy, _, xz, yz, zz, wx, wy = attitude
+    sbx = xx * sx + xy * sy + xz * sz
+    sby = yx * sx + yy * sy + yz * sz
     stheta = -xz
-    ctheta = _hypot(xx, xy)
-    if zz <= 1e-9 or ctheta <= 1e-9:
-        return (n, n_dot, xx, yx, zx, xy, yy, zy, xz, yz, zz, wx, wy, 0.0, 0.0, 0.0, 0.0)
     ic = 1.0 / ctheta
     sphi, cphi = yz * ic, zz * ic
     icphi = 1.0 / cphi
@@ -96,4 +122,4 @@ def flat_state(ax: float, ay: float, az: float, jx: float, jy: float, jz: float,
     theta_dot = cphi * wy - sphi * wz
     wz_dot = (yaw_accel * ctheta - yaw_rate * stheta * theta_dot - cphi * phi_dot * wy - sphi * wy_dot
               + sphi * phi_dot * wz) * icphi
-    return (n, n_dot, xx, yx, zx, xy, yy, zy, xz, yz, zz, wx, wy, wz, wx_dot, wy_dot, wz_dot)
+    return (*attitude, wz, wx_dot, wy_dot, wz_dot)

@@ -19,12 +19,18 @@ same way.
 
 from __future__ import annotations
 
+import hashlib
+import importlib
+import logging
 import math
+import os
 from pathlib import Path
 from types import SimpleNamespace
 from typing import Callable, Sequence
 
-__all__ = ["FLOAT_OPS", "TRACE_OPS", "Trace", "Value", "emit_c", "trace"]
+__all__ = ["FLOAT_OPS", "TRACE_OPS", "Trace", "Value", "digest", "emit_c", "load_native", "trace", "write_or_check"]
+
+log = logging.getLogger(__name__)
 
 _BINARY = {"+": "add", "-": "sub", "*": "mul", "/": "div"}
 _COMPARE = {"<": "lt", "<=": "le", ">": "gt", ">=": "ge"}
@@ -317,25 +323,55 @@ def emit_c(functions: dict[str, tuple[Callable, int]], header: str, template: st
     return "\n".join(parts).rstrip() + "\n"
 
 
-def _main(argv=None) -> int:
+def digest(text: str) -> str:
+    """Short SHA-256 of generated C: compiled into the module, checked against the file at import."""
+    return hashlib.sha256(text.encode()).hexdigest()[:32]
+
+
+def load_native(name: str, source: Path, digest_attr: str, what: str):
+    """Import a compiled module, or None (the caller then runs interpreted).
+
+    None when ``MMC_NATIVE=0`` is set, when the module was not built (no C compiler at
+    install), or when its ``digest_attr`` does not appear in ``source``, the C file it is
+    built from (an old build, e.g. an editable install not reinstalled after regeneration).
+    """
+    if os.environ.get("MMC_NATIVE", "1") == "0":
+        log.info("MMC_NATIVE=0: %s runs interpreted", what)
+        return None
+    try:
+        module = importlib.import_module(name)
+    except ImportError:
+        log.info("%s is not built (no C compiler at install?): %s runs interpreted", name, what)
+        return None
+    if source.exists() and getattr(module, digest_attr, "") not in source.read_text():
+        log.warning("%s was built from another version of %s: reinstall the package to rebuild it; %s runs "
+                    "interpreted meanwhile", name, source.name, what)
+        return None
+    return module
+
+
+def write_or_check(path: Path, text: str, argv=None, description: str = "") -> int:
+    """Command line of a generator: write ``text`` to ``path``, or with ``--check`` compare (exit 1 if stale)."""
     import argparse
 
-    from . import kernel
-
-    parser = argparse.ArgumentParser(description="Regenerate sitl/_native.c from the plant's Python equations.")
+    parser = argparse.ArgumentParser(description=description or f"Regenerate {path.name}.")
     parser.add_argument("--check", action="store_true", help="exit 1 if the committed file is out of date")
     args = parser.parse_args(argv)
-    path = Path(__file__).with_name("_native.c")
-    text = kernel.generate_c()
     if args.check:
-        current = path.read_text() if path.exists() else ""
-        if current != text:
-            print(f"{path} is out of date: run python -m sitl.codegen")
+        if (path.read_text() if path.exists() else "") != text:
+            print(f"{path} is out of date: regenerate it")
             return 1
         return 0
     path.write_text(text)
     print(f"wrote {path} ({len(text.splitlines())} lines)")
     return 0
+
+
+def _main(argv=None) -> int:
+    from . import kernel
+
+    return write_or_check(Path(__file__).with_name("_native.c"), kernel.generate_c(), argv,
+                          "Regenerate sitl/_native.c from the plant's Python equations.")
 
 
 if __name__ == "__main__":

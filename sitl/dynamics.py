@@ -30,6 +30,7 @@ from typing import Sequence
 import numpy as np
 
 from .airframe import Airframe
+from .codegen import FLOAT_OPS
 
 __all__ = [
     "ARRAY_OPS",
@@ -47,19 +48,8 @@ __all__ = [
 ]
 
 
-def _relu(x):
-    return x if x > 0.0 else 0.0
-
-
-def _cond(condition, if_true, if_false, args=()):
-    return if_true(*args) if condition else if_false(*args)
-
-
-SCALAR_OPS = SimpleNamespace(
-    sqrt=math.sqrt, exp=math.exp, relu=_relu, minimum=min, maximum=max, any=bool, all=bool,
-    where=lambda cond, a, b: a if cond else b, cond=_cond,
-)
-"""Operations for one vehicle on Python floats.
+SCALAR_OPS = FLOAT_OPS
+"""Operations for one vehicle on Python floats (:data:`sitl.codegen.FLOAT_OPS`).
 
 ``cond(c, f, g, args)`` is ``f(*args)`` if ``c`` else ``g(*args)``: only the branch taken
 is evaluated (a C ``if`` once compiled, see :mod:`sitl.codegen`); ``where`` evaluates both
@@ -68,7 +58,7 @@ sides. Branch inputs go in ``args``, not in a closure (captured locals are slow 
 
 ARRAY_OPS = SimpleNamespace(
     sqrt=np.sqrt, exp=np.exp, relu=lambda x: np.maximum(x, 0.0), minimum=np.minimum, maximum=np.maximum,
-    any=np.any, all=np.all, where=np.where, cond=_cond,
+    any=np.any, all=np.all, where=np.where, cond=FLOAT_OPS.cond,
 )
 """The same operations, element-wise on numpy arrays (a batch of vehicles)."""
 

@@ -20,15 +20,14 @@ vehicle:
 
 from __future__ import annotations
 
-import hashlib
 import logging
 import math
-import os
 from array import array
 from pathlib import Path
 
 from . import dynamics as dyn
 from .actuators import StepConstants, stage_kinematics
+from .codegen import load_native
 
 __all__ = [
     "N_CONSTS", "N_STATE", "N_STATE_ROW", "N_TRUTH", "N_VARYING", "NATIVE", "generate_c", "pack_consts",
@@ -368,34 +367,16 @@ sitl/actuators.py: do not edit. Compile without floating-point contraction
 
 def generate_c() -> str:
     """The C source of ``sitl._native`` for the current equations."""
-    from .codegen import emit_c
+    from .codegen import digest, emit_c
 
     functions = {"substep": (_substep_flat, N_CONSTS + N_STATE + N_VARYING),
                  "truth": (_truth_flat, N_CONSTS + N_STATE_ROW + N_VARYING)}
     body = emit_c(functions, _HEADER, "")
-    digest = hashlib.sha256(body.encode()).hexdigest()[:32]
-    template = _TEMPLATE.format(nc=N_CONSTS, ns=N_STATE, nrow=N_STATE_ROW, nv=N_VARYING, digest=digest)
+    template = _TEMPLATE.format(nc=N_CONSTS, ns=N_STATE, nrow=N_STATE_ROW, nv=N_VARYING, digest=digest(body))
     return body + template.lstrip("\n")
 
 
-def _load_native():
-    if os.environ.get("MMC_NATIVE", "1") == "0":
-        log.info("MMC_NATIVE=0: the plant runs interpreted")
-        return None
-    try:
-        from . import _native
-    except ImportError:
-        log.info("sitl._native is not built (no C compiler at install?): the plant runs interpreted")
-        return None
-    source = Path(__file__).with_name("_native.c")
-    if source.exists() and f'EQUATIONS_DIGEST[] = "{_native.equations_digest}"' not in source.read_text():
-        log.warning("sitl._native was built from older equations than sitl/_native.c: reinstall the "
-                    "package to rebuild it; the plant runs interpreted meanwhile")
-        return None
-    return _native
-
-
-NATIVE = _load_native()
+NATIVE = load_native("sitl._native", Path(__file__).with_name("_native.c"), "equations_digest", "the plant")
 """The compiled kernel, or None (then :func:`run` and :func:`truth` are interpreted)."""
 
 run = NATIVE.run if NATIVE is not None else run_python

@@ -8,8 +8,8 @@ NED (north, east, down) for the world, FRD (forward, right, down) for the body, 
 origin at the frame centre where the thrust acts. Quaternions are scalar-first
 ``(w, x, y, z)`` and rotate body vectors into NED.
 
-The autopilot (``firmware_py``) may import this module and :mod:`sitl.geodesy`; it never
-imports the plant.
+The autopilot (``firmware_py``) may import this module, :mod:`sitl.geodesy`, :mod:`sitl.link`
+and the code generator :mod:`sitl.codegen`; it never imports the plant.
 """
 
 from __future__ import annotations

@@ -19,7 +19,9 @@ from firmware_py.commander import MissionLeg
 from firmware_py.control.controller import Controller
 from firmware_py.estimation.state import EstimatorState
 from firmware_py.navigation import Hover, TrajectoryPoint, paper_figure8
+from sitl import kernel
 from sitl.airframe import reference_airframe
+from sitl.codegen import load_native
 
 from flight import fly_figure8, make_flight, paper_case, take_off_to_centre
 
@@ -42,16 +44,19 @@ def test_native_law_is_built_where_a_compiler_exists():
 
 
 @native
-def test_a_stale_build_is_refused_and_mmc_native_0_forces_the_interpreted_law(tmp_path, monkeypatch, caplog):
+@pytest.mark.parametrize("module, name, attr", [(law, "firmware_py.control._native", "law_digest"),
+                                                (kernel, "sitl._native", "equations_digest")])
+def test_a_stale_build_is_refused_and_mmc_native_0_forces_the_interpreted_path(tmp_path, monkeypatch, caplog,
+                                                                               module, name, attr):
+    source = Path(module.__file__).with_name("_native.c")
+    built = getattr(module.NATIVE, attr)
     stale = tmp_path / "_native.c"
-    stale.write_text(law.generate_c().replace(law.NATIVE.law_digest, "0" * len(law.NATIVE.law_digest)))
-    monkeypatch.setattr(law, "_SOURCE", stale)
-    assert law._load_native() is None
-    assert "older law" in caplog.text
-    monkeypatch.setattr(law, "_SOURCE", Path(law.__file__).with_name("_native.c"))
-    assert law._load_native() is law.NATIVE
+    stale.write_text(module.generate_c().replace(built, "0" * len(built)))
+    assert load_native(name, stale, attr, "it") is None
+    assert "another version of _native.c" in caplog.text
+    assert load_native(name, source, attr, "it") is module.NATIVE
     monkeypatch.setenv("MMC_NATIVE", "0")
-    assert law._load_native() is None
+    assert load_native(name, source, attr, "it") is None
 
 
 def _fly_recorded() -> list:

@@ -24,15 +24,13 @@ Both forms of :func:`step` work on flat buffers of doubles, as the plant kernel 
 
 from __future__ import annotations
 
-import hashlib
 import logging
-import os
 from array import array
 from pathlib import Path
 from typing import NamedTuple
 
 from firmware_py.navigation.flatness import flat_state
-from sitl.codegen import FLOAT_OPS
+from sitl.codegen import FLOAT_OPS, digest, emit_c, load_native, write_or_check
 
 from .allocation import INVALID_INPUT, NO_COLLECTIVE, AllocationConstants, allocate_wrench, safe_speed
 
@@ -554,32 +552,13 @@ _SOURCE = Path(__file__).with_name("_native.c")
 
 def generate_c() -> str:
     """The C source of ``firmware_py.control._native`` for the current law."""
-    from sitl.codegen import emit_c
 
     body = emit_c({"step": (_step_flat, N_CONSTS + N_STATE + N_INPUTS)}, _HEADER, "")
-    digest = hashlib.sha256(body.encode()).hexdigest()[:32]
     sizes = f"#define NC {N_CONSTS}\n#define NS {N_STATE}\n#define STEP_INPUTS {N_INPUTS}\n"
-    return body + sizes + _TEMPLATE.format(digest=digest)
+    return body + sizes + _TEMPLATE.format(digest=digest(body))
 
 
-def _load_native():
-    if os.environ.get("MMC_NATIVE", "1") == "0":
-        log.info("MMC_NATIVE=0: the control law runs interpreted")
-        return None
-    try:
-        from . import _native
-    except ImportError:
-        log.info("firmware_py.control._native is not built (no C compiler at install?): the control law runs "
-                 "interpreted")
-        return None
-    if _SOURCE.exists() and f'LAW_DIGEST[] = "{_native.law_digest}"' not in _SOURCE.read_text():
-        log.warning("firmware_py.control._native was built from an older law than firmware_py/control/_native.c: "
-                    "reinstall the package to rebuild it; the control law runs interpreted meanwhile")
-        return None
-    return _native
-
-
-NATIVE = _load_native()
+NATIVE = load_native("firmware_py.control._native", _SOURCE, "law_digest", "the control law")
 """The compiled law, or None (then :func:`step` is interpreted)."""
 
 step = NATIVE.step if NATIVE is not None else step_python
@@ -590,20 +569,7 @@ list) of numbers, together :data:`INPUT_FIELDS` in order; returns :data:`RESULT_
 
 
 def _main(argv=None) -> int:
-    import argparse
-
-    parser = argparse.ArgumentParser(description="Regenerate firmware_py/control/_native.c from the control law.")
-    parser.add_argument("--check", action="store_true", help="exit 1 if the committed file is out of date")
-    args = parser.parse_args(argv)
-    text = generate_c()
-    if args.check:
-        if (_SOURCE.read_text() if _SOURCE.exists() else "") != text:
-            print(f"{_SOURCE} is out of date: run python -m firmware_py.control.law")
-            return 1
-        return 0
-    _SOURCE.write_text(text)
-    print(f"wrote {_SOURCE} ({len(text.splitlines())} lines)")
-    return 0
+    return write_or_check(_SOURCE, generate_c(), argv, "Regenerate firmware_py/control/_native.c from the control law.")
 
 
 if __name__ == "__main__":

@@ -150,6 +150,7 @@ class InProcessPeer:
         software = self.software
         if truth_msg is not None:
             software.truth = truth_from_message(truth_msg[1], self.home)
+            software.truth_message = truth_msg[1]  # forwarded to the ground station, as behind the link
         finished = software.finished  # as behind the link: a request from frame k ends the run at k + 1
         command = quantise_command(software.step(quantise_frame(frame)), self.scale)
         if finished and not software.finish_ok:

@@ -13,13 +13,14 @@ from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 INSTANCE = 9
 
 
-def _session(param_file, action, wall_limit_s=20.0):
-    """Run mmc-sitl, talk to its API link, return what ``action(send, msgs)`` returns."""
+def _session(param_file, action, wall_limit_s=20.0, extra=()):
+    """Run mmc-sitl (with ``extra`` options), talk to its API link, return what ``action(send, msgs)`` returns."""
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sock.bind(("127.0.0.1", 14540 + INSTANCE))
     sock.settimeout(0.2)
     proc = subprocess.Popen([sys.executable, "-m", "sitl.sitl_main", "-i", str(INSTANCE), "--speedup", "1",
-                             "--sensors", "mocap", "--param-file", str(param_file)],
+                             "--sensors", "mocap", *(("--param-file", str(param_file)) if param_file else ()),
+                             *extra],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True)
     tx = mavlink.MAVLink(None, srcSystem=245, srcComponent=190)
     rx = mavlink.MAVLink(None)
@@ -77,3 +78,12 @@ def test_parameters_persist_across_restarts_and_truth_reaches_the_gcs(tmp_path):
     assert heartbeat.get_srcSystem() == 1 + INSTANCE and heartbeat.type == mavlink.MAV_TYPE_COAXIAL
     value, _ = _session(path, _param("MIS_TAKEOFF_ALT"))
     assert value == 2.5  # read back after a restart
+
+
+def test_inprocess_mode_also_forwards_the_ground_truth():
+    def truth(send, msgs):
+        return next((m for m in msgs if m.get_type() == "HIL_STATE_QUATERNION"), None)
+
+    msg, seen = _session(None, truth, extra=("--inprocess",))
+    assert msg is not None, sorted({m.get_type() for m in seen})
+    assert msg.get_srcSystem() == 1 + INSTANCE and abs(msg.attitude_quaternion[0]) > 0.9

@@ -6,6 +6,26 @@
 #include <math.h>
 #include <string.h>
 
+/* A contiguous buffer of doubles (writable if asked) holding exactly n of them (any number if n < 0):
+ * TypeError for another kind of buffer, ValueError for another length; nothing held on failure. */
+static int get_doubles(PyObject *obj, Py_buffer *view, int writable, Py_ssize_t n, const char *what)
+{
+    int flags = PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0);
+    if (PyObject_GetBuffer(obj, view, flags) < 0)
+        return -1;
+    if (view->itemsize != 8 || (view->format != NULL && strcmp(view->format, "d") != 0)) {
+        PyBuffer_Release(view);
+        PyErr_Format(PyExc_TypeError, "%s must be a contiguous buffer of doubles", what);
+        return -1;
+    }
+    if (n >= 0 && view->len != 8 * n) {
+        PyBuffer_Release(view);
+        PyErr_Format(PyExc_ValueError, "%s must hold %zd doubles, not %zd", what, n, view->len / 8);
+        return -1;
+    }
+    return 0;
+}
+
 #define SUBSTEP_IN 68
 #define SUBSTEP_OUT 27
 static void substep(const double *restrict in, double *restrict out)
@@ -3333,31 +3353,18 @@ static void truth(const double *restrict in, double *restrict out)
 #define NROW 27
 #define NV 3
 
-static const char EQUATIONS_DIGEST[] = "6da2c2a219c2971b1e12282a7d2f3e9d";
-
-static int get_doubles(PyObject *obj, Py_buffer *view, int writable, const char *what)
-{
-    int flags = PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0);
-    if (PyObject_GetBuffer(obj, view, flags) < 0)
-        return -1;
-    if (view->itemsize != 8 || (view->format != NULL && strcmp(view->format, "d") != 0)) {
-        PyBuffer_Release(view);
-        PyErr_Format(PyExc_TypeError, "%s must be a contiguous buffer of doubles", what);
-        return -1;
-    }
-    return 0;
-}
+static const char EQUATIONS_DIGEST[] = "11e6c3b91a71a52749856b2d49d1a92c";
 
 /* consts, state (writable if asked) and varying from args[0..2]; all released on failure. */
 static int get_buffers(PyObject *const *args, Py_buffer *cb, Py_buffer *sb, Py_buffer *vb, int state_writable)
 {
-    if (get_doubles(args[0], cb, 0, "consts") < 0)
+    if (get_doubles(args[0], cb, 0, -1, "consts") < 0)
         return -1;
-    if (get_doubles(args[1], sb, state_writable, "state") < 0) {
+    if (get_doubles(args[1], sb, state_writable, -1, "state") < 0) {
         PyBuffer_Release(cb);
         return -1;
     }
-    if (get_doubles(args[2], vb, 0, "varying") < 0) {
+    if (get_doubles(args[2], vb, 0, -1, "varying") < 0) {
         PyBuffer_Release(cb);
         PyBuffer_Release(sb);
         return -1;

@@ -295,6 +295,28 @@ def trace(function: Callable, n_inputs: int) -> tuple[list[str], int]:
     return lines, len(outputs)
 
 
+_BINDING_HELPERS = r"""/* A contiguous buffer of doubles (writable if asked) holding exactly n of them (any number if n < 0):
+ * TypeError for another kind of buffer, ValueError for another length; nothing held on failure. */
+static int get_doubles(PyObject *obj, Py_buffer *view, int writable, Py_ssize_t n, const char *what)
+{
+    int flags = PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0);
+    if (PyObject_GetBuffer(obj, view, flags) < 0)
+        return -1;
+    if (view->itemsize != 8 || (view->format != NULL && strcmp(view->format, "d") != 0)) {
+        PyBuffer_Release(view);
+        PyErr_Format(PyExc_TypeError, "%s must be a contiguous buffer of doubles", what);
+        return -1;
+    }
+    if (n >= 0 && view->len != 8 * n) {
+        PyBuffer_Release(view);
+        PyErr_Format(PyExc_ValueError, "%s must hold %zd doubles, not %zd", what, n, view->len / 8);
+        return -1;
+    }
+    return 0;
+}
+"""
+
+
 def emit_c(functions: dict[str, tuple[Callable, int]], header: str, template: str) -> str:
     """C source: one ``static void NAME(const double *in, double *out)`` per traced function.
 
@@ -306,10 +328,12 @@ def emit_c(functions: dict[str, tuple[Callable, int]], header: str, template: st
         Comment text for the top of the file.
     template : str
         C text that follows the functions (the Python bindings). ``NAME_IN`` and
-        ``NAME_OUT`` are defined as the functions' sizes.
+        ``NAME_OUT`` are defined as the functions' sizes, and ``get_doubles(obj, view,
+        writable, n, what)`` acquires a buffer of ``n`` doubles (any number if ``n < 0``).
     """
     parts = ["/* " + "\n * ".join(header.strip().splitlines()) + " */",
-             "#define PY_SSIZE_T_CLEAN", "#include <Python.h>", "#include <math.h>", "#include <string.h>", ""]
+             "#define PY_SSIZE_T_CLEAN", "#include <Python.h>", "#include <math.h>", "#include <string.h>", "",
+             _BINDING_HELPERS]
     for name, (function, n_inputs) in functions.items():
         lines, n_outputs = trace(function, n_inputs)
         parts.append(f"#define {name.upper()}_IN {n_inputs}")

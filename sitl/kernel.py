@@ -207,29 +207,16 @@ _TEMPLATE = r"""
 
 static const char EQUATIONS_DIGEST[] = "{digest}";
 
-static int get_doubles(PyObject *obj, Py_buffer *view, int writable, const char *what)
-{{
-    int flags = PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0);
-    if (PyObject_GetBuffer(obj, view, flags) < 0)
-        return -1;
-    if (view->itemsize != 8 || (view->format != NULL && strcmp(view->format, "d") != 0)) {{
-        PyBuffer_Release(view);
-        PyErr_Format(PyExc_TypeError, "%s must be a contiguous buffer of doubles", what);
-        return -1;
-    }}
-    return 0;
-}}
-
 /* consts, state (writable if asked) and varying from args[0..2]; all released on failure. */
 static int get_buffers(PyObject *const *args, Py_buffer *cb, Py_buffer *sb, Py_buffer *vb, int state_writable)
 {{
-    if (get_doubles(args[0], cb, 0, "consts") < 0)
+    if (get_doubles(args[0], cb, 0, -1, "consts") < 0)
         return -1;
-    if (get_doubles(args[1], sb, state_writable, "state") < 0) {{
+    if (get_doubles(args[1], sb, state_writable, -1, "state") < 0) {{
         PyBuffer_Release(cb);
         return -1;
     }}
-    if (get_doubles(args[2], vb, 0, "varying") < 0) {{
+    if (get_doubles(args[2], vb, 0, -1, "varying") < 0) {{
         PyBuffer_Release(cb);
         PyBuffer_Release(sb);
         return -1;

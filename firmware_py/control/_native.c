@@ -7,6 +7,26 @@
 #include <math.h>
 #include <string.h>
 
+/* A contiguous buffer of doubles (writable if asked) holding exactly n of them (any number if n < 0):
+ * TypeError for another kind of buffer, ValueError for another length; nothing held on failure. */
+static int get_doubles(PyObject *obj, Py_buffer *view, int writable, Py_ssize_t n, const char *what)
+{
+    int flags = PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0);
+    if (PyObject_GetBuffer(obj, view, flags) < 0)
+        return -1;
+    if (view->itemsize != 8 || (view->format != NULL && strcmp(view->format, "d") != 0)) {
+        PyBuffer_Release(view);
+        PyErr_Format(PyExc_TypeError, "%s must be a contiguous buffer of doubles", what);
+        return -1;
+    }
+    if (n >= 0 && view->len != 8 * n) {
+        PyBuffer_Release(view);
+        PyErr_Format(PyExc_ValueError, "%s must hold %zd doubles, not %zd", what, n, view->len / 8);
+        return -1;
+    }
+    return 0;
+}
+
 #define STEP_IN 108
 #define STEP_OUT 25
 static void step(const double *restrict in, double *restrict out)
@@ -1058,20 +1078,7 @@ static void step(const double *restrict in, double *restrict out)
 #define NS 12
 #define STEP_INPUTS 36
 
-static const char LAW_DIGEST[] = "276ccd3debcbb728d90f8a4402ca82e0";
-
-static int get_doubles(PyObject *obj, Py_buffer *view, int writable, Py_ssize_t n, const char *what)
-{
-    int flags = PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0);
-    if (PyObject_GetBuffer(obj, view, flags) < 0)
-        return -1;
-    if (view->itemsize != 8 || (view->format != NULL && strcmp(view->format, "d") != 0) || view->len != 8 * n) {
-        PyBuffer_Release(view);
-        PyErr_Format(PyExc_ValueError, "%s must be a contiguous buffer of %zd doubles", what, n);
-        return -1;
-    }
-    return 0;
-}
+static const char LAW_DIGEST[] = "c3b9538959e13c8fb82eb344255b1da8";
 
 /* Append obj, a number or a tuple or list of numbers, to x[*n]. */
 static int append_input(PyObject *obj, double *x, int *n)

@@ -442,19 +442,6 @@ def step_python(consts, state, *inputs) -> tuple:
 _TEMPLATE = r"""
 static const char LAW_DIGEST[] = "{digest}";
 
-static int get_doubles(PyObject *obj, Py_buffer *view, int writable, Py_ssize_t n, const char *what)
-{{
-    int flags = PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0);
-    if (PyObject_GetBuffer(obj, view, flags) < 0)
-        return -1;
-    if (view->itemsize != 8 || (view->format != NULL && strcmp(view->format, "d") != 0) || view->len != 8 * n) {{
-        PyBuffer_Release(view);
-        PyErr_Format(PyExc_ValueError, "%s must be a contiguous buffer of %zd doubles", what, n);
-        return -1;
-    }}
-    return 0;
-}}
-
 /* Append obj, a number or a tuple or list of numbers, to x[*n]. */
 static int append_input(PyObject *obj, double *x, int *n)
 {{

@@ -35,7 +35,7 @@ log = logging.getLogger("mmc-gcs")
 
 _EPILOG = """\
 examples:
-  mmc-gcs paper                          the paper's experiment into ./results/paper (about 2 min)
+  mmc-gcs paper                          the paper's experiment into ./results/paper (about a minute)
   mmc-gcs paper --conditions nominal,cond3 --controllers lqr --out /tmp/quick
   mmc-sitl --speedup 0 &                 then, in the same shell:
   mmc-gcs fly --out results/fly          the paper's figure-8 on that SITL
@@ -111,6 +111,8 @@ def build_parser() -> argparse.ArgumentParser:
     paper.add_argument("--sensors", default="mocap", choices=("gps", "rtk", "mocap", "mocap_gps"),
                        help="SITL sensor preset (default mocap: measured states, as in the paper)")
     paper.add_argument("--seed", type=int, default=1, help="turbulence and sensor-noise seed (default 1)")
+    paper.add_argument("--measured-only", action="store_true",
+                       help="end each run after the measured loop (no ramp-out or landing; about a fifth faster)")
     paper.add_argument("--no-progress", action="store_true", help="no progress bar")
 
     fly = sub.add_parser(
@@ -179,7 +181,7 @@ def _paper(args: argparse.Namespace) -> int:
     config = PaperConfig(conditions=tuple(args.conditions or CONDITION_NAMES),
                          controllers=tuple(args.controllers or CONTROLLER_NAMES), omega_rad_s=args.omega,
                          loops=args.loops, ramp_periods=args.ramp_periods, sensors=args.sensors, seed=args.seed,
-                         jobs=args.jobs)
+                         jobs=args.jobs, stop_after_window=args.measured_only)
     out = Path(args.out).resolve()
     try:
         config.validate()

@@ -14,8 +14,9 @@ Figs. 5-7, the run's report).
 To keep the experiment short (ten runs in under two minutes on two cores) the figure-8 is
 one full-amplitude loop at the paper's omega = 0.4 rad/s after a one-period amplitude ramp,
 preceded by a brisk take-off (:data:`PAPER_PARAMS`); the metrics are taken over that loop
-(after the ramp-in, as the issue asks) and each run ends with it: the ramp-out and the
-landing, which are not measured, are not flown (:attr:`PaperConfig.stop_after_window`).
+(after the ramp-in, as the issue asks). Each run then flies the ramp-out and lands, as a
+mission does; :attr:`PaperConfig.stop_after_window` (``mmc-gcs paper --measured-only``)
+ends each run after the measured loop instead, about a fifth faster.
 """
 
 from __future__ import annotations
@@ -526,7 +527,8 @@ class PaperConfig:
     params : mapping
         Parameters set before each flight.
     stop_after_window : bool
-        End each run after the measured loop (no ramp-out, no landing: a third shorter).
+        End each run after the measured loop (no ramp-out, no landing: about a fifth less
+        wall time).
     sitl_command : sequence of str, optional
         Launcher (default ``python -m sitl.sitl_main``).
     """
@@ -541,7 +543,7 @@ class PaperConfig:
     jobs: int = 0
     speedup: float = 0.0
     params: Mapping[str, float] = field(default_factory=lambda: dict(PAPER_PARAMS))
-    stop_after_window: bool = True
+    stop_after_window: bool = False
     sitl_command: Sequence[str] | None = None
 
     def validate(self) -> None:

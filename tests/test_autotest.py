@@ -207,6 +207,9 @@ def test_figure8_tracking_bounds(figure8_runs, condition, monkeypatch):
         monkeypatch.delenv("MAVLINK20")
         mavutil.set_dialect(before)
     assert {"HEARTBEAT", "HIL_STATE_QUATERNION", "POSITION_TARGET_LOCAL_NED", "ACTUATOR_OUTPUT_STATUS"} <= types
+    # The whole mission is flown: ramp-out and landing back at the start.
+    assert run["status"] == "ok"
+    assert_back_at_start(table)
 
 
 def test_figure8_options_are_the_paper_by_default():

@@ -151,6 +151,21 @@ def test_unknown_options_are_usage_errors(argv, expected, capsys):
     assert expected in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("option, measured_only", [((), False), (("--measured-only",), True)])
+def test_paper_flies_whole_missions_unless_measured_only(tmp_path, monkeypatch, option, measured_only):
+    import gcs.paper
+
+    seen = []
+
+    def capture(out, config, **kw):
+        seen.append(config)
+        raise ValueError("captured")
+
+    monkeypatch.setattr(gcs.paper, "run_paper", capture)
+    assert cli.main(["paper", "--out", str(tmp_path), *option]) == cli.EXIT_USAGE
+    assert seen[0].stop_after_window is measured_only
+
+
 def test_paper_refuses_unknown_conditions_and_controllers(tmp_path, capsys):
     assert cli.main(["paper", "--conditions", "nominal,cond9", "--out", str(tmp_path)]) == cli.EXIT_USAGE
     assert "cond9" in capsys.readouterr().err

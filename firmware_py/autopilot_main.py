@@ -24,7 +24,7 @@ from dataclasses import dataclass
 from sitl.airframe import Airframe, AirframeError, load_airframe, reference_airframe
 from sitl.link import (
     EXIT_ERROR, EXIT_OK, EXIT_USAGE, ID_HIL_STATE_QUATERNION, ActuatorScale, LinkError, StopRequested,
-    add_link_options, install_stop_handlers, parse_home, pin_cpus, pymavlink_message, system_id, write_stats,
+    add_link_options, install_stop_handlers, parse_home, pin_cpus, system_id, write_stats,
 )
 from sitl.messages import ActuatorCommand, SensorFrame
 
@@ -386,7 +386,7 @@ class TruthForwarder:
         if values is None or values[0] == self._last_us:
             return
         self._last_us = values[0]
-        self.service.broadcast(pymavlink_message(ID_HIL_STATE_QUATERNION, values))
+        self.service.broadcast_wire(ID_HIL_STATE_QUATERNION, values)
 
 
 def build_software(args: argparse.Namespace, airframe: Airframe, home) -> FlightSoftware:

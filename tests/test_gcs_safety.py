@@ -47,6 +47,39 @@ def verify_frame(frame: bytes, key: bytes) -> bool:
     return bool(frame[2] & 1) and hashlib.sha256(key + frame[:-6]).digest()[:6] == frame[-6:]
 
 
+def test_wire_values_are_sent_as_pymavlink_would_on_plain_and_signed_links():
+    import socket
+
+    from firmware_py.mavlink.link import UdpLink
+    from sitl.link import ID_HIL_STATE_QUATERNION, pymavlink_message
+
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rx.bind(("127.0.0.1", 0))
+    rx.settimeout(2.0)
+    # Wire order: time, quaternion, rates, lat, lon, alt, velocity, airspeeds, acceleration.
+    values = (1_234_567, 1.0, 0.0, 0.0, 0.0, 0.1, -0.2, 0.3, 473_977_418, 85_455_939, 488_000, 10, -20, 30,
+              100, 120, 5, -3, 981)
+    try:
+        plain = UdpLink(LinkConfig("plain", ("127.0.0.1", 0), rx.getsockname()), system_id=3)
+        twin = UdpLink(LinkConfig("twin", ("127.0.0.1", 0), rx.getsockname()), system_id=3)
+        signed = UdpLink(LinkConfig("signed", ("127.0.0.1", 0), rx.getsockname(), signing=Signing(key=KEY)),
+                         system_id=3)
+        for _ in range(300):  # across the sequence-number wrap
+            plain.send_wire(ID_HIL_STATE_QUATERNION, values)
+            twin.send(pymavlink_message(ID_HIL_STATE_QUATERNION, values))
+            assert rx.recv(512) == rx.recv(512)
+        signed.send_wire(ID_HIL_STATE_QUATERNION, values)
+        frame = rx.recv(512)
+        reader = M.MAVLink(None)
+        reader.signing.secret_key = KEY
+        msg = reader.parse_char(frame)
+        assert msg.get_type() == "HIL_STATE_QUATERNION" and msg.get_signed() and msg.time_usec == 1_234_567
+    finally:
+        for link in (plain, twin, signed):
+            link.close()
+        rx.close()
+
+
 # ---------------------------------------------------------------------------------- signing
 @pytest.fixture
 def signed():

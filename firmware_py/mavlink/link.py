@@ -20,6 +20,8 @@ import socket
 import time
 from dataclasses import dataclass, field
 
+from sitl.link import Packer, pymavlink_message
+
 from .dialect import mavlink
 from .signing import Signing
 
@@ -125,6 +127,7 @@ class UdpLink:
         self._readable = select.poll()
         self._readable.register(self.sock, select.POLLIN)
         self._tx = mavlink.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
+        self._packer = Packer(system_id, component_id)
         self._rx = mavlink.MAVLink(None)
         self._rx.robust_parsing = True
         self.peers: dict[tuple[str, int], float] = {}
@@ -251,7 +254,28 @@ class UdpLink:
         """Send ``msg`` to ``addr``, or to every destination."""
         if self._closed:
             return
-        buf = self.pack(msg)
+        self._send_frame(self.pack(msg), addr)
+
+    def send_wire(self, msg_id: int, values: tuple) -> None:
+        """Send a message given as wire values (:class:`sitl.link.Packer`) to every destination.
+
+        Unsigned, it is framed directly (about 1 us, against about 10 us through a
+        pymavlink object); a signing link goes through pymavlink. Both continue the link's
+        sequence numbers.
+        """
+        if self._closed:
+            return
+        sig = self.signing
+        if sig is not None and sig.key is not None:
+            self.send(pymavlink_message(msg_id, values))
+            return
+        tx, packer = self._tx, self._packer
+        packer.seq = tx.seq
+        buf = packer.pack(((msg_id, values),))
+        tx.seq = packer.seq
+        self._send_frame(buf, None)
+
+    def _send_frame(self, buf: bytes, addr: tuple[str, int] | None) -> None:
         for dest in ([addr] if addr is not None else self.destinations()):
             try:
                 self.sock.sendto(buf, dest)

@@ -295,6 +295,11 @@ class GcsService:
         for link in self.links:
             link.send(msg)
 
+    def broadcast_wire(self, msg_id: int, values: tuple) -> None:
+        """:meth:`broadcast` of a message given as wire values (:meth:`UdpLink.send_wire`)."""
+        for link in self.links:
+            link.send_wire(msg_id, values)
+
     def statustext(self, severity: int, text: str, link: UdpLink | None = None, addr=None) -> None:
         """STATUSTEXT (chunked above 50 characters) to one peer, or to everyone."""
         data = text.encode("ascii", errors="replace")

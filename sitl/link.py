@@ -60,7 +60,8 @@ __all__ = [
     "install_stop_handlers", "LinkError", "LinkStats", "LinkTimeout", "nonnegative_float", "notice_messages", "Packer",
     "parse_cpus", "parse_home", "PeerAborted", "pin_cpus", "positive_float", "pymavlink_message", "quantise_command",
     "quantise_frame", "QuantisedAutopilot", "sim_port", "SIM_PORT", "statustext_text", "StopRequested", "system_id",
-    "truth_from_message", "truth_message", "UdpEndpoint", "VEHICLE_COMPONENT", "VehicleLink", "write_stats",
+    "truth_from_message", "truth_message", "UdpEndpoint", "VEHICLE_COMPONENT", "VehicleLink", "WIRE_MESSAGE_IDS",
+    "write_stats",
 ]
 
 log = logging.getLogger(__name__)
@@ -136,6 +137,8 @@ _MIN_FRAME_V1 = _HEADER_V1_LEN + _CRC_LEN
 #: Payload layout and CRC extra byte of every message of the dialect (pymavlink's tables).
 _LAYOUTS = {msg_id: cls.unpacker for msg_id, cls in mavlink2.mavlink_map.items()}
 _CRC_EXTRA = {msg_id: bytes((cls.crc_extra,)) for msg_id, cls in mavlink2.mavlink_map.items()}
+#: The messages :class:`Packer` can frame (the common dialect's).
+WIRE_MESSAGE_IDS = frozenset(_LAYOUTS)
 
 
 def _crc16_python(data: bytes, crc: int) -> int:

@@ -150,6 +150,27 @@ def test_streams_rates_interval_and_request_message(vehicle):
         assert send_command(vehicle, g, M.MAV_CMD_REQUEST_MESSAGE, msg_id).result == M.MAV_RESULT_UNSUPPORTED
 
 
+def test_streamed_messages_framed_from_wire_values_are_pymavlinks_bytes(flying):
+    from firmware_py.mavlink.link import wire_values
+    from firmware_py.mavlink.telemetry import DEFAULT_RATES_HZ
+    from sitl.link import Packer
+
+    telemetry = flying.service.telemetry
+    mav = M.MAVLink(None, srcSystem=1, srcComponent=1)
+    packer = Packer(1, 1)
+    framed = []
+    for msg_id in sorted(set(DEFAULT_RATES_HZ) | set(telemetry.builders)):
+        msg = telemetry.build(msg_id)
+        wire = wire_values(msg) if msg is not None else None
+        if wire is None:
+            continue
+        for seq in (0, 77, 255):
+            mav.seq = packer.seq = seq
+            assert packer.pack([(msg_id, wire)]) == msg.pack(mav), msg.get_type()
+        framed.append(msg_id)
+    assert set(DEFAULT_RATES_HZ) <= set(framed)  # every default stream takes the fast path
+
+
 def test_telemetry_content_in_flight(flying):
     v = flying
     g = v.clients["gcs"]

@@ -20,7 +20,7 @@ import socket
 import time
 from dataclasses import dataclass, field
 
-from sitl.link import Packer, pymavlink_message
+from sitl.link import WIRE_MESSAGE_IDS, Packer, pymavlink_message
 
 from .dialect import mavlink
 from .signing import Signing
@@ -31,6 +31,33 @@ log = logging.getLogger(__name__)
 
 #: Largest datagram parsed (bytes); MAVLink over UDP keeps datagrams below the MTU.
 MAX_DATAGRAM = 8192
+
+
+_NOT_WIRE = object()
+_WIRE_LAYOUTS: dict[type, object] = {}
+
+
+def wire_values(msg) -> tuple | None:
+    """The wire values (:class:`sitl.link.Packer`) of a pymavlink message, or None.
+
+    None for a message outside the common dialect or with a character field (those go
+    through pymavlink). The layout of each message class is worked out once.
+    """
+    cls = type(msg)
+    layout = _WIRE_LAYOUTS.get(cls)
+    if layout is None:
+        known = cls.id in WIRE_MESSAGE_IDS and "s" not in cls.unpacker.format
+        layout = _WIRE_LAYOUTS[cls] = (tuple(zip(cls.ordered_fieldnames, cls.array_lengths)) if known
+                                       else _NOT_WIRE)
+    if layout is _NOT_WIRE:
+        return None
+    values = []
+    for name, length in layout:
+        if length:
+            values.extend(getattr(msg, name))
+        else:
+            values.append(getattr(msg, name))
+    return tuple(values)
 
 
 @dataclass
@@ -256,18 +283,18 @@ class UdpLink:
             return
         self._send_frame(self.pack(msg), addr)
 
-    def send_wire(self, msg_id: int, values: tuple) -> None:
+    def send_wire(self, msg_id: int, values: tuple, msg=None) -> None:
         """Send a message given as wire values (:class:`sitl.link.Packer`) to every destination.
 
         Unsigned, it is framed directly (about 1 us, against about 10 us through a
-        pymavlink object); a signing link goes through pymavlink. Both continue the link's
-        sequence numbers.
+        pymavlink object); a signing link goes through pymavlink (``msg`` if given, else an
+        object made from the values). Both continue the link's sequence numbers.
         """
         if self._closed:
             return
         sig = self.signing
         if sig is not None and sig.key is not None:
-            self.send(pymavlink_message(msg_id, values))
+            self.send(msg if msg is not None else pymavlink_message(msg_id, values))
             return
         tx, packer = self._tx, self._packer
         packer.seq = tx.seq

@@ -24,6 +24,7 @@ from firmware_py.navigation.trajectory import Land
 from sitl.geodesy import ned_to_geodetic
 
 from .dialect import mavlink
+from .link import wire_values
 from .modes import MODES, custom_mode_of, mode_info
 
 __all__ = ["Telemetry", "DEFAULT_RATES_HZ", "CAPABILITIES", "FLIGHT_SW_VERSION"]
@@ -53,6 +54,7 @@ CAPABILITIES = (M.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | M.MAV_PROTOCOL_CAPABILITY_M
 #: flight_sw_version: 0.1.0, release (major << 24 | minor << 16 | patch << 8 | type 255).
 FLIGHT_SW_VERSION = (0 << 24) | (1 << 16) | (0 << 8) | 255
 _MIN_INTERVAL_US = 1000
+_UNSET = object()
 _UINT16_MAX = 65535
 
 _SENSORS = (M.MAV_SYS_STATUS_SENSOR_3D_GYRO | M.MAV_SYS_STATUS_SENSOR_3D_ACCEL | M.MAV_SYS_STATUS_SENSOR_3D_MAG
@@ -80,6 +82,7 @@ class Telemetry:
         self.service = service
         self.streams: dict[str, dict[int, list]] = {}
         self._cache: dict[int, object] = {}
+        self._wire: dict[int, tuple | None] = {}  # wire values of the messages built this poll
         self._last_t_us: int | None = None
         #: Earliest vehicle time any stream is due (-inf: unknown, scan the streams).
         self._next_due_us = -math.inf
@@ -152,6 +155,7 @@ class Telemetry:
         Called every frame; returns at once while no stream is due (most frames).
         """
         self._cache.clear()
+        self._wire.clear()
         if t_us is None:
             return
         if self._last_t_us is not None and t_us < self._last_t_us:  # the vehicle restarted
@@ -178,7 +182,13 @@ class Telemetry:
                 next_due = min(next_due, entry[1])
                 msg = self.build(msg_id)
                 if msg is not None:
-                    link.send(msg)
+                    wire = self._wire.get(msg_id, _UNSET)
+                    if wire is _UNSET:
+                        wire = self._wire[msg_id] = wire_values(msg)
+                    if wire is None:
+                        link.send(msg)
+                    else:
+                        link.send_wire(msg_id, wire, msg)
         self._next_due_us = next_due
 
     # ------------------------------------------------------------------ state helpers

@@ -89,10 +89,22 @@ class SimulatedBattery:
         self.consumed_mah = 0.0
         self.consumed_wh = 0.0
         self._last_time_s: float | None = None
+        # Values read so far; kept only for a store that reports its changes.
+        self._values: dict[str, float] | None = None
+        subscribe = getattr(params, "subscribe", None)
+        if callable(subscribe):
+            self._values = {}
+            subscribe(lambda name, value: self._values.clear())
         self.state = self._evaluate(0.0)
 
     def _p(self, name: str) -> float:
-        return float(self.params[name]) if name in self.params else float(_DEFAULTS[name])
+        values = self._values
+        if values is not None and name in values:
+            return values[name]
+        value = float(self.params[name]) if name in self.params else float(_DEFAULTS[name])
+        if values is not None:
+            values[name] = value
+        return value
 
     def _evaluate(self, shaft_power_w: float) -> BatteryState:
         cells = int(self._p("BAT1_N_CELLS"))

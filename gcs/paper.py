@@ -38,6 +38,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
+from sitl.sitl_main import child_env, python_module
+
 from .connection import Connection, FlightAborted, GcsError, VehicleLost, WaitTimeout
 from .metrics import MetricsError, compute_metrics
 from .missions import MAV_CMD_MMC_FIGURE8, Figure8Spec, check_mission, figure8_items, figure8_spec, figure8_timing
@@ -414,8 +416,7 @@ class SitlProcess:
         self.api_port = int(api_port)
         self.sink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sink.bind((_LOOPBACK, 0))
-        # -P: import the installed package, never a source tree that happens to be the working directory.
-        launcher = list(command) if command is not None else [sys.executable, "-P", "-m", "sitl.sitl_main"]
+        launcher = list(command) if command is not None else python_module("sitl.sitl_main")
         self.argv = launcher + ["-i", str(self.instance), "--speedup", repr(float(speedup)),
                                 "--duration", repr(float(duration_s)), "--api-port", str(self.api_port),
                                 "--gcs-port", str(self.sink.getsockname()[1]), *options]
@@ -423,7 +424,7 @@ class SitlProcess:
         self.group: int | None = None
         log.info("starting SITL instance %d: %s", self.instance, " ".join(self.argv))
         try:
-            self.process = subprocess.Popen(self.argv, stdin=subprocess.DEVNULL, stdout=self._log,
+            self.process = subprocess.Popen(self.argv, stdin=subprocess.DEVNULL, stdout=self._log, env=child_env(),
                                             stderr=subprocess.STDOUT, process_group=0,
                                             preexec_fn=_die_with_parent)
         except OSError as exc:

@@ -17,10 +17,12 @@ from __future__ import annotations
 import argparse
 import ctypes
 import logging
+import os
 import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 from .link import (
     EXIT_ERROR, EXIT_OK, EXIT_PEER_ABORTED, EXIT_USAGE, PeerAborted, nonnegative_float, parse_cpus, parse_home,
@@ -28,7 +30,7 @@ from .link import (
 )
 from .vehicle_main import add_vehicle_options
 
-__all__ = ["autopilot_argv", "build_parser", "main", "vehicle_argv"]
+__all__ = ["autopilot_argv", "build_parser", "child_env", "main", "python_module", "vehicle_argv"]
 
 log = logging.getLogger("mmc-sitl")
 
@@ -70,13 +72,31 @@ def _common(args: argparse.Namespace) -> list[str]:
     return out + (["-v"] if args.verbose else [])
 
 
-def vehicle_argv(args: argparse.Namespace) -> list[str]:
-    """Command line of the vehicle child for the launcher's options.
+def python_module(module: str) -> list[str]:
+    """Command line that runs ``module`` in a child Python (with :func:`child_env`).
 
-    The children start with ``-P``: they import the installed package, never a source tree
-    that happens to be the working directory (it may lack the compiled plant kernel).
+    ``-P``: the child does not put its working directory first on its path, so a source
+    tree that happens to be the working directory (without the compiled kernels) is not
+    imported in place of the launcher's package.
     """
-    argv = [sys.executable, "-P", "-m", "sitl.vehicle_main", "--condition", args.condition, "--wind", args.wind,
+    return [sys.executable, "-P", "-m", module]
+
+
+def child_env() -> dict[str, str]:
+    """This environment, with the folder the launcher's packages came from first on PYTHONPATH.
+
+    A child then runs the same code as its launcher: the installed package, an editable
+    install, or a source tree run without installing.
+    """
+    root = str(Path(__file__).resolve().parent.parent)
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([root, *(p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p)])
+    return env
+
+
+def vehicle_argv(args: argparse.Namespace) -> list[str]:
+    """Command line of the vehicle child for the launcher's options."""
+    argv = [*python_module("sitl.vehicle_main"), "--condition", args.condition, "--wind", args.wind,
             "--seed", str(args.seed), "--sensors", args.sensors, "--home", args.home, "--imu-rate", repr(args.imu_rate),
             "--physics-rate", repr(args.physics_rate), "--truth-rate", repr(args.truth_rate),
             "--speedup", repr(args.speedup)]
@@ -91,7 +111,7 @@ def vehicle_argv(args: argparse.Namespace) -> list[str]:
 
 def autopilot_argv(args: argparse.Namespace) -> list[str]:
     """Command line of the autopilot child for the launcher's options."""
-    argv = [sys.executable, "-P", "-m", "firmware_py.autopilot_main", "--home", args.home,
+    argv = [*python_module("firmware_py.autopilot_main"), "--home", args.home,
             "--autopilot", args.autopilot, "--gcs-port", str(args.gcs_port), "--api-port", str(args.api_port)]
     if args.airframe:
         argv += ["--airframe", args.airframe]
@@ -176,10 +196,12 @@ def main(argv: list[str] | None = None) -> int:
         signal.signal(signum, on_signal)
     children: dict[str, subprocess.Popen] = {}
     try:
-        children["vehicle"] = subprocess.Popen(vehicle_argv(args), process_group=0, preexec_fn=_die_with_parent)
+        env = child_env()
+        children["vehicle"] = subprocess.Popen(vehicle_argv(args), process_group=0, preexec_fn=_die_with_parent,
+                                               env=env)
         group = children["vehicle"].pid
         children["autopilot"] = subprocess.Popen(autopilot_argv(args), process_group=group,
-                                                 preexec_fn=_die_with_parent)
+                                                 preexec_fn=_die_with_parent, env=env)
     except OSError as exc:
         log.error("cannot start the simulation: %s", exc)
         _stop(children, 0.0)

@@ -200,3 +200,19 @@ def test_a_cpu_that_does_not_exist_is_a_clear_error(launcher, program):
     p = launcher.start("program", ["-m", program, "--cpu", "4096", "--start-timeout", "0.5"])
     assert p.wait(20) == EXIT_USAGE
     assert "cannot pin to CPU 4096" in launcher.text("program", "err")
+
+
+def test_children_run_the_launchers_code_whatever_the_working_directory(tmp_path):
+    """A child started with python_module/child_env imports the same sitl package as its launcher."""
+    import sitl
+    from sitl.sitl_main import child_env, python_module
+
+    (tmp_path / "sitl").mkdir()
+    (tmp_path / "sitl" / "__init__.py").write_text("raise ImportError('the working directory was imported')\n")
+    assert python_module("sitl.vehicle_main") == [sys.executable, "-P", "-m", "sitl.vehicle_main"]
+    env = child_env()
+    assert env["PYTHONPATH"].split(os.pathsep)[0] == str(Path(sitl.__file__).resolve().parent.parent)
+    out = subprocess.run([sys.executable, "-P", "-c", "import sitl; print(sitl.__file__)"], cwd=tmp_path, env=env,
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert Path(out.stdout.strip()).resolve() == Path(sitl.__file__).resolve()

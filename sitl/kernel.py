@@ -30,7 +30,7 @@ from .actuators import StepConstants, stage_kinematics
 from .codegen import load_native
 
 __all__ = [
-    "N_CONSTS", "N_STATE", "N_STATE_ROW", "N_TRUTH", "N_VARYING", "NATIVE", "generate_c", "pack_consts",
+    "CMD_OFFSET", "N_CONSTS", "N_STATE", "N_STATE_ROW", "N_VARYING", "NATIVE", "generate_c", "pack_consts",
     "run", "substep", "truth", "truth_outputs", "unpack_consts",
 ]
 
@@ -38,13 +38,13 @@ log = logging.getLogger(__name__)
 
 _N_PARAMS = len(dyn.DynamicsParams.__dataclass_fields__)
 _N_STEP = len(StepConstants._fields)
-_CMD = _N_PARAMS + _N_STEP  # offset of the command in consts
-N_CONSTS = _CMD + 5
+CMD_OFFSET = _N_PARAMS + _N_STEP
+"""Offset of the held command ``(omega1, omega2, chi, ups)`` in a consts row (then ``h``)."""
+N_CONSTS = CMD_OFFSET + 5
 N_STATE = 13 + 4  # integrated state, actuator state
 N_KIN = 10
 N_STATE_ROW = N_STATE + N_KIN
 N_VARYING = 3
-N_TRUTH = 17
 
 
 def pack_consts(params: dyn.DynamicsParams, step: StepConstants, command, h: float) -> list[float]:
@@ -131,8 +131,8 @@ def truth_outputs(p, y, kin, wind, ops=dyn.SCALAR_OPS) -> tuple:
 def unpack_consts(row):
     """``(params, step_constants, command, h)`` of a consts row (or of the columns of a batch, transposed)."""
     p = dyn.DynamicsParams(*row[:_N_PARAMS])
-    sc = StepConstants(*row[_N_PARAMS:_CMD])
-    return p, sc, tuple(row[_CMD:_CMD + 4]), row[_CMD + 4]
+    sc = StepConstants(*row[_N_PARAMS:CMD_OFFSET])
+    return p, sc, tuple(row[CMD_OFFSET:CMD_OFFSET + 4]), row[CMD_OFFSET + 4]
 
 
 def _substep_flat(v, ops):
@@ -153,13 +153,13 @@ _unpacked: dict[bytes, tuple] = {}  # params and step constants of recently seen
 
 def _constants_of(consts, start: int) -> tuple:
     """``(params, step_constants)`` of the consts row at ``start`` (memoised: they rarely change)."""
-    key = bytes(array("d", consts[start:start + _CMD]))
+    key = bytes(array("d", consts[start:start + CMD_OFFSET]))
     hit = _unpacked.get(key)
     if hit is None:
         if len(_unpacked) > 64:
             _unpacked.clear()
-        row = consts[start:start + _CMD]
-        hit = _unpacked[key] = (dyn.DynamicsParams(*row[:_N_PARAMS]), StepConstants(*row[_N_PARAMS:_CMD]))
+        row = consts[start:start + CMD_OFFSET]
+        hit = _unpacked[key] = (dyn.DynamicsParams(*row[:_N_PARAMS]), StepConstants(*row[_N_PARAMS:CMD_OFFSET]))
     return hit
 
 
@@ -176,7 +176,7 @@ def run_python(consts, state, varying, count: int) -> int:
     for v in range(vehicles):
         start = v * N_CONSTS
         p, sc = _constants_of(consts, start)
-        cmd, h = tuple(consts[start + _CMD:start + _CMD + 4]), consts[start + _CMD + 4]
+        cmd, h = tuple(consts[start + CMD_OFFSET:start + CMD_OFFSET + 4]), consts[start + CMD_OFFSET + 4]
         base = v * N_STATE_ROW
         y, act, row = list(state[base:base + 13]), tuple(state[base + 13:base + N_STATE]), None
         for i in range(count):

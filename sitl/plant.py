@@ -31,7 +31,8 @@ from .messages import ActuatorCommand, TruthState
 
 __all__ = ["BatchPlant", "Plant", "PlantError", "euler_from_quaternion"]
 
-_CMD_AT = kernel.N_CONSTS - 5  # the held command's place in a consts row
+_CMD_AT = kernel.CMD_OFFSET
+_KIN_AT = kernel.N_STATE  # the driven coordinates (sitl.dynamics.Kinematics) in a state row
 
 log = logging.getLogger(__name__)
 
@@ -210,9 +211,9 @@ class Plant:
             specific_force_imu_frd_m_s2=out[12:15],
             cog_position_ned_m=(s[0], s[1], s[2]),
             cog_velocity_ned_m_s=(s[3], s[4], s[5]),
-            mass_position_m=(s[17], s[20]),
-            mass_velocity_m_s=(s[18], s[21]),
-            rotor_speed_rad_s=(s[23], s[25]),
+            mass_position_m=(s[_KIN_AT], s[_KIN_AT + 3]),
+            mass_velocity_m_s=(s[_KIN_AT + 1], s[_KIN_AT + 4]),
+            rotor_speed_rad_s=(s[_KIN_AT + 6], s[_KIN_AT + 8]),
             thrust_n=out[15],
             wind_ned_m_s=tuple(self._winds[j:j + 3]),
             on_ground=out[16] > -1e-3,

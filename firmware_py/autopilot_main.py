@@ -364,8 +364,8 @@ def build_services(args: argparse.Namespace, software: FlightSoftware) -> list[L
         links = [LinkConfig("gcs", ("127.0.0.1", GCS_LOCAL_PORT + i), ("127.0.0.1", gcs_port)),
                  LinkConfig("api", ("127.0.0.1", API_LOCAL_PORT + i), ("127.0.0.1", api_port))]
         service = GcsService(software.autopilot, links, instance=i)
+        services.append(TruthForwarder(service, software))  # queues the truth for the service's poll
         services.append(service)
-        services.append(TruthForwarder(service, software))
     return services
 
 
@@ -386,7 +386,7 @@ class TruthForwarder:
         if values is None or values[0] == self._last_us:
             return
         self._last_us = values[0]
-        self.service.broadcast_wire(ID_HIL_STATE_QUATERNION, values)
+        self.service.queue_wire(ID_HIL_STATE_QUATERNION, values)
 
 
 def build_software(args: argparse.Namespace, airframe: Airframe, home) -> FlightSoftware:

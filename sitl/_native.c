@@ -2532,7 +2532,7 @@ static void substep(const double *restrict in, double *restrict out)
 }
 
 #define TRUTH_IN 78
-#define TRUTH_OUT 17
+#define TRUTH_OUT 39
 static void truth(const double *restrict in, double *restrict out)
 {
     const double t0 = in[65] * in[65];
@@ -3330,30 +3330,66 @@ static void truth(const double *restrict in, double *restrict out)
     const double t782 = t781 + t766;
     const int t783 = t782 > t780;
     const double t784 = t783 ? t782 : t780;
+    const double t785 = t69 + t68;
+    const double t786 = 2.0 * t785;
+    const double t787 = atan2(t786, t92);
+    const double t788 = in[57] * in[55];
+    const double t789 = t70 - t788;
+    const double t790 = 2.0 * t789;
+    const int t791 = t790 > 1.0;
+    const int t792 = t790 < -1.0;
+    const double t793 = t792 ? -1.0 : t790;
+    const double t794 = t791 ? 1.0 : t793;
+    const double t795 = asin(t794);
+    const double t796 = t71 + t66;
+    const double t797 = 2.0 * t796;
+    const double t798 = atan2(t797, t74);
     out[0] = t673;
     out[1] = t679;
     out[2] = t685;
     out[3] = t691;
     out[4] = t697;
     out[5] = t703;
-    out[6] = t115;
-    out[7] = t120;
-    out[8] = t125;
-    out[9] = t655;
-    out[10] = t660;
-    out[11] = t665;
-    out[12] = t731;
-    out[13] = t745;
-    out[14] = t759;
-    out[15] = t60;
-    out[16] = t784;
+    out[6] = in[54];
+    out[7] = in[55];
+    out[8] = in[56];
+    out[9] = in[57];
+    out[10] = t787;
+    out[11] = t795;
+    out[12] = t798;
+    out[13] = t115;
+    out[14] = t120;
+    out[15] = t125;
+    out[16] = t655;
+    out[17] = t660;
+    out[18] = t665;
+    out[19] = t731;
+    out[20] = t745;
+    out[21] = t759;
+    out[22] = in[48];
+    out[23] = in[49];
+    out[24] = in[50];
+    out[25] = in[51];
+    out[26] = in[52];
+    out[27] = in[53];
+    out[28] = in[65];
+    out[29] = in[68];
+    out[30] = in[66];
+    out[31] = in[69];
+    out[32] = in[71];
+    out[33] = in[73];
+    out[34] = t60;
+    out[35] = in[75];
+    out[36] = in[76];
+    out[37] = in[77];
+    out[38] = t784;
 }
 #define NC 48
 #define NS 17
 #define NROW 27
 #define NV 3
 
-static const char EQUATIONS_DIGEST[] = "11e6c3b91a71a52749856b2d49d1a92c";
+static const char EQUATIONS_DIGEST[] = "ae109654f1e75f33bc0af7c58e0e35b5";
 
 /* consts, state (writable if asked) and varying from args[0..2]; all released on failure. */
 static int get_buffers(PyObject *const *args, Py_buffer *cb, Py_buffer *sb, Py_buffer *vb, int state_writable)
@@ -3436,13 +3472,17 @@ static PyObject *py_run(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
 }
 
 PyDoc_STRVAR(truth_doc,
-"truth(consts, state, varying, row) -> tuple\n\n"
-"Ground-truth outputs of the first vehicle, with the air velocity of varying row `row`.");
+"truth(consts, state, varying, row, time_s, cls) -> cls instance\n\n"
+"The first vehicle's ground truth, with the air velocity of varying row `row`, as\n"
+"cls(time_s, *fields, on_ground): the fields of TRUTH_GROUPS, tuples or floats.");
+
+static const int GROUP_SIZES[] = {3, 3, 4, 3, 3, 3, 3, 3, 3, 2, 2, 2, 1, 3};
+#define NGROUPS ((int)(sizeof(GROUP_SIZES) / sizeof(GROUP_SIZES[0])))
 
 static PyObject *py_truth(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
 {
-    if (nargs != 4) {
-        PyErr_SetString(PyExc_TypeError, "truth(consts, state, varying, row)");
+    if (nargs != 6) {
+        PyErr_SetString(PyExc_TypeError, "truth(consts, state, varying, row, time_s, cls)");
         return NULL;
     }
     long row = PyLong_AsLong(args[3]);
@@ -3451,28 +3491,45 @@ static PyObject *py_truth(PyObject *self, PyObject *const *args, Py_ssize_t narg
     Py_buffer cb, sb, vb;
     if (get_buffers(args, &cb, &sb, &vb, 0) < 0)
         return NULL;
-    PyObject *result = NULL;
-    if (cb.len < 8 * NC || sb.len < 8 * NROW || row < 0 || vb.len < 8 * NV * (row + 1)) {
-        PyErr_SetString(PyExc_ValueError, "truth: buffer sizes do not match (consts, state, varying, row)");
-    } else {
-        double in[TRUTH_IN], out[TRUTH_OUT];
+    double in[TRUTH_IN], out[TRUTH_OUT];
+    int ok = !(cb.len < 8 * NC || sb.len < 8 * NROW || row < 0 || vb.len < 8 * NV * (row + 1));
+    if (ok) {
         memcpy(in, cb.buf, NC * sizeof(double));
         memcpy(in + NC, sb.buf, NROW * sizeof(double));
         memcpy(in + NC + NROW, (const double *)vb.buf + row * NV, NV * sizeof(double));
-        truth(in, out);
-        result = PyTuple_New(TRUTH_OUT);
-        for (int i = 0; result != NULL && i < TRUTH_OUT; i++) {
-            PyObject *x = PyFloat_FromDouble(out[i]);
-            if (x == NULL) {
-                Py_CLEAR(result);
-                break;
-            }
-            PyTuple_SET_ITEM(result, i, x);
-        }
     }
     PyBuffer_Release(&cb);
     PyBuffer_Release(&sb);
     PyBuffer_Release(&vb);
+    if (!ok) {
+        PyErr_SetString(PyExc_ValueError, "truth: buffer sizes do not match (consts, state, varying, row)");
+        return NULL;
+    }
+    truth(in, out);
+    PyObject *fields[NGROUPS + 2] = {NULL};
+    PyObject *result = NULL;
+    Py_INCREF(args[4]);
+    fields[0] = args[4];
+    int k = 0;
+    for (int g = 0; g < NGROUPS; g++) {
+        int n = GROUP_SIZES[g];
+        PyObject *field = n == 1 ? PyFloat_FromDouble(out[k]) : PyTuple_New(n);
+        if (field == NULL)
+            goto done;
+        fields[g + 1] = field;
+        for (int i = 0; n > 1 && i < n; i++) {
+            PyObject *x = PyFloat_FromDouble(out[k + i]);
+            if (x == NULL)
+                goto done;
+            PyTuple_SET_ITEM(field, i, x);
+        }
+        k += n;
+    }
+    fields[NGROUPS + 1] = PyBool_FromLong(out[k] > -0.001);
+    result = PyObject_Vectorcall(args[5], fields, NGROUPS + 2, NULL);
+done:
+    for (int g = 0; g < NGROUPS + 2; g++)
+        Py_XDECREF(fields[g]);
     return result;
 }
 

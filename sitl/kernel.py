@@ -30,8 +30,8 @@ from .actuators import StepConstants, stage_kinematics
 from .codegen import load_native
 
 __all__ = [
-    "CMD_OFFSET", "N_CONSTS", "N_STATE", "N_STATE_ROW", "N_VARYING", "NATIVE", "generate_c", "pack_consts",
-    "run", "substep", "truth", "truth_outputs", "unpack_consts",
+    "CMD_OFFSET", "N_CONSTS", "N_STATE", "N_STATE_ROW", "N_VARYING", "NATIVE", "TRUTH_GROUPS", "euler_zyx",
+    "generate_c", "pack_consts", "run", "substep", "truth", "truth_fields", "truth_outputs", "unpack_consts",
 ]
 
 log = logging.getLogger(__name__)
@@ -45,6 +45,16 @@ N_STATE = 13 + 4  # integrated state, actuator state
 N_KIN = 10
 N_STATE_ROW = N_STATE + N_KIN
 N_VARYING = 3
+
+TRUTH_GROUPS = (
+    ("position_ned_m", 3), ("velocity_ned_m_s", 3), ("quaternion_wxyz", 4), ("euler_rad", 3),
+    ("angular_velocity_frd_rad_s", 3), ("angular_acceleration_frd_rad_s2", 3), ("specific_force_imu_frd_m_s2", 3),
+    ("cog_position_ned_m", 3), ("cog_velocity_ned_m_s", 3), ("mass_position_m", 2), ("mass_velocity_m_s", 2),
+    ("rotor_speed_rad_s", 2), ("thrust_n", 1), ("wind_ned_m_s", 3),
+)
+"""The fields of :class:`~sitl.messages.TruthState` between ``time_s`` and ``on_ground``, with
+their sizes (1: a float, else a tuple), in the order :func:`truth_fields` returns them."""
+_ON_GROUND_DEPTH_M = -1e-3  # a foot less than 1 mm above the ground counts as standing on it
 
 
 def pack_consts(params: dyn.DynamicsParams, step: StepConstants, command, h: float) -> list[float]:
@@ -127,6 +137,40 @@ def truth_outputs(p, y, kin, wind, ops=dyn.SCALAR_OPS) -> tuple:
     return (*pos, *vel, *omega, *alpha, *sf, mt[14], depth)
 
 
+def euler_zyx(qw, qx, qy, qz, ops=dyn.SCALAR_OPS) -> tuple:
+    """ZYX Euler angles (roll, pitch, yaw) of a body-to-NED quaternion."""
+    roll = ops.atan2(2.0 * (qw * qx + qy * qz), 1.0 - 2.0 * (qx * qx + qy * qy))
+    s = 2.0 * (qw * qy - qz * qx)
+    pitch = ops.asin(ops.where(s > 1.0, 1.0, ops.where(s < -1.0, -1.0, s)))
+    yaw = ops.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
+    return roll, pitch, yaw
+
+
+def truth_fields(p, y, kin, wind, ops=dyn.SCALAR_OPS) -> tuple:
+    """Every number of a :class:`~sitl.messages.TruthState`, flat, in :data:`TRUTH_GROUPS` order.
+
+    The last value is the depth of the lowest foot (``on_ground`` when it exceeds -1 mm).
+    """
+    out = truth_outputs(p, y, kin, wind, ops)
+    return (*out[0:6], y[6], y[7], y[8], y[9], *euler_zyx(y[6], y[7], y[8], y[9], ops), *out[6:15],
+            *y[0:6], kin[0], kin[3], kin[1], kin[4], kin[6], kin[8], out[15], *wind, out[16])
+
+
+def truth_python(consts, state, varying, row: int, time_s: float, cls):
+    """Interpreted :func:`truth`."""
+    j = row * N_VARYING
+    if row < 0 or len(varying) < j + N_VARYING or len(state) < N_STATE_ROW:
+        raise ValueError("truth: buffer sizes do not match (consts, state, varying, row)")
+    p, _ = _constants_of(consts, 0)
+    values = truth_fields(p, state[:13], state[N_STATE:N_STATE_ROW], varying[j:j + N_VARYING])
+    fields, k = [time_s], 0
+    for _, size in TRUTH_GROUPS:
+        fields.append(values[k] if size == 1 else tuple(values[k:k + size]))
+        k += size
+    fields.append(values[k] > _ON_GROUND_DEPTH_M)
+    return cls(*fields)
+
+
 # ---------------------------------------------------------------------- flat-buffer forms
 def unpack_consts(row):
     """``(params, step_constants, command, h)`` of a consts row (or of the columns of a batch, transposed)."""
@@ -145,7 +189,7 @@ def _substep_flat(v, ops):
 def _truth_flat(v, ops):
     p = dyn.DynamicsParams(*v[:_N_PARAMS])
     s = N_CONSTS
-    return truth_outputs(p, v[s:s + 13], v[s + N_STATE:s + N_STATE_ROW], v[s + N_STATE_ROW:], ops)
+    return truth_fields(p, v[s:s + 13], v[s + N_STATE:s + N_STATE_ROW], v[s + N_STATE_ROW:], ops)
 
 
 _unpacked: dict[bytes, tuple] = {}  # params and step constants of recently seen consts rows
@@ -189,13 +233,6 @@ def run_python(consts, state, varying, count: int) -> int:
         if row is not None:
             state[base:base + N_STATE_ROW] = array("d", [*row[0], *row[1], *row[2]])
     return done_min
-
-
-def truth_python(consts, state, varying, row: int) -> tuple:
-    """Interpreted :func:`truth`."""
-    j = row * N_VARYING
-    p, _ = _constants_of(consts, 0)
-    return truth_outputs(p, state[:13], state[N_STATE:N_STATE_ROW], varying[j:j + N_VARYING])
 
 
 # ---------------------------------------------------------------------- code generation
@@ -288,13 +325,17 @@ static PyObject *py_run(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
 }}
 
 PyDoc_STRVAR(truth_doc,
-"truth(consts, state, varying, row) -> tuple\n\n"
-"Ground-truth outputs of the first vehicle, with the air velocity of varying row `row`.");
+"truth(consts, state, varying, row, time_s, cls) -> cls instance\n\n"
+"The first vehicle's ground truth, with the air velocity of varying row `row`, as\n"
+"cls(time_s, *fields, on_ground): the fields of TRUTH_GROUPS, tuples or floats.");
+
+static const int GROUP_SIZES[] = {{{groups}}};
+#define NGROUPS ((int)(sizeof(GROUP_SIZES) / sizeof(GROUP_SIZES[0])))
 
 static PyObject *py_truth(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
 {{
-    if (nargs != 4) {{
-        PyErr_SetString(PyExc_TypeError, "truth(consts, state, varying, row)");
+    if (nargs != 6) {{
+        PyErr_SetString(PyExc_TypeError, "truth(consts, state, varying, row, time_s, cls)");
         return NULL;
     }}
     long row = PyLong_AsLong(args[3]);
@@ -303,28 +344,45 @@ static PyObject *py_truth(PyObject *self, PyObject *const *args, Py_ssize_t narg
     Py_buffer cb, sb, vb;
     if (get_buffers(args, &cb, &sb, &vb, 0) < 0)
         return NULL;
-    PyObject *result = NULL;
-    if (cb.len < 8 * NC || sb.len < 8 * NROW || row < 0 || vb.len < 8 * NV * (row + 1)) {{
-        PyErr_SetString(PyExc_ValueError, "truth: buffer sizes do not match (consts, state, varying, row)");
-    }} else {{
-        double in[TRUTH_IN], out[TRUTH_OUT];
+    double in[TRUTH_IN], out[TRUTH_OUT];
+    int ok = !(cb.len < 8 * NC || sb.len < 8 * NROW || row < 0 || vb.len < 8 * NV * (row + 1));
+    if (ok) {{
         memcpy(in, cb.buf, NC * sizeof(double));
         memcpy(in + NC, sb.buf, NROW * sizeof(double));
         memcpy(in + NC + NROW, (const double *)vb.buf + row * NV, NV * sizeof(double));
-        truth(in, out);
-        result = PyTuple_New(TRUTH_OUT);
-        for (int i = 0; result != NULL && i < TRUTH_OUT; i++) {{
-            PyObject *x = PyFloat_FromDouble(out[i]);
-            if (x == NULL) {{
-                Py_CLEAR(result);
-                break;
-            }}
-            PyTuple_SET_ITEM(result, i, x);
-        }}
     }}
     PyBuffer_Release(&cb);
     PyBuffer_Release(&sb);
     PyBuffer_Release(&vb);
+    if (!ok) {{
+        PyErr_SetString(PyExc_ValueError, "truth: buffer sizes do not match (consts, state, varying, row)");
+        return NULL;
+    }}
+    truth(in, out);
+    PyObject *fields[NGROUPS + 2] = {{NULL}};
+    PyObject *result = NULL;
+    Py_INCREF(args[4]);
+    fields[0] = args[4];
+    int k = 0;
+    for (int g = 0; g < NGROUPS; g++) {{
+        int n = GROUP_SIZES[g];
+        PyObject *field = n == 1 ? PyFloat_FromDouble(out[k]) : PyTuple_New(n);
+        if (field == NULL)
+            goto done;
+        fields[g + 1] = field;
+        for (int i = 0; n > 1 && i < n; i++) {{
+            PyObject *x = PyFloat_FromDouble(out[k + i]);
+            if (x == NULL)
+                goto done;
+            PyTuple_SET_ITEM(field, i, x);
+        }}
+        k += n;
+    }}
+    fields[NGROUPS + 1] = PyBool_FromLong(out[k] > {on_ground});
+    result = PyObject_Vectorcall(args[5], fields, NGROUPS + 2, NULL);
+done:
+    for (int g = 0; g < NGROUPS + 2; g++)
+        Py_XDECREF(fields[g]);
     return result;
 }}
 
@@ -359,7 +417,10 @@ def generate_c() -> str:
     functions = {"substep": (_substep_flat, N_CONSTS + N_STATE + N_VARYING),
                  "truth": (_truth_flat, N_CONSTS + N_STATE_ROW + N_VARYING)}
     body = emit_c(functions, _HEADER, "")
-    template = _TEMPLATE.format(nc=N_CONSTS, ns=N_STATE, nrow=N_STATE_ROW, nv=N_VARYING, digest=digest(body))
+    sizes = dict(nc=N_CONSTS, ns=N_STATE, nrow=N_STATE_ROW, nv=N_VARYING,
+                 groups=", ".join(str(n) for _, n in TRUTH_GROUPS), on_ground=repr(_ON_GROUND_DEPTH_M))
+    # The digest covers the bindings too: a build with other call signatures is refused.
+    template = _TEMPLATE.format(digest=digest(body + _TEMPLATE.format(digest="", **sizes)), **sizes)
     return body + template.lstrip("\n")
 
 
@@ -373,4 +434,5 @@ Returns ``count``, or the first step at which a vehicle's state stopped being fi
 (that vehicle keeps its last finite state)."""
 
 truth = NATIVE.truth if NATIVE is not None else truth_python
-"""``truth(consts, state, varying, row) -> tuple``: :func:`truth_outputs` of the first vehicle."""
+"""``truth(consts, state, varying, row, time_s, cls)``: the first vehicle's ground truth as
+``cls(time_s, *fields, on_ground)``, the fields of :data:`TRUTH_GROUPS` from :func:`truth_fields`."""

@@ -43,11 +43,7 @@ class PlantError(RuntimeError):
 
 def euler_from_quaternion(qw: float, qx: float, qy: float, qz: float) -> tuple[float, float, float]:
     """ZYX Euler angles (roll, pitch, yaw) of a body-to-NED quaternion."""
-    roll = math.atan2(2.0 * (qw * qx + qy * qz), 1.0 - 2.0 * (qx * qx + qy * qy))
-    s = 2.0 * (qw * qy - qz * qx)
-    pitch = math.asin(1.0 if s > 1.0 else -1.0 if s < -1.0 else s)
-    yaw = math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
-    return roll, pitch, yaw
+    return kernel.euler_zyx(qw, qx, qy, qz)
 
 
 def _quaternion_from_yaw(yaw: float) -> tuple[float, float, float, float]:
@@ -157,7 +153,8 @@ class Plant:
                 self.rejected_commands += 1
                 log.warning("plant rejected actuator command (%s); holding the previous one", exc)
             else:
-                self._consts[_CMD_AT:_CMD_AT + 4] = array("d", self._cmd)
+                consts = self._consts
+                consts[_CMD_AT], consts[_CMD_AT + 1], consts[_CMD_AT + 2], consts[_CMD_AT + 3] = self._cmd
         t, h = self.time_s, self.dt_s
         constant = self._wind.constant_ned_m_s
         if constant is None:
@@ -179,8 +176,9 @@ class Plant:
             self._wind_row = max(done - 1, 0)
             raise PlantError(f"plant state diverged at t = {self.time_s:.3f} s")
         self.time_s = t
-        self._wind_row = steps - 1
-        return self.truth
+        self._wind_row = row = steps - 1
+        self._truth = truth = kernel.truth(self._consts, self._state, self._winds, row, t, TruthState)
+        return truth
 
     # ------------------------------------------------------------------ outputs
     @property
@@ -196,28 +194,7 @@ class Plant:
         return self._truth
 
     def _make_truth(self) -> TruthState:
-        s = self._state
-        out = kernel.truth(self._consts, s, self._winds, self._wind_row)
-        j = 3 * self._wind_row
-        qw, qx, qy, qz = s[6], s[7], s[8], s[9]
-        return TruthState(
-            time_s=self.time_s,
-            position_ned_m=out[0:3],
-            velocity_ned_m_s=out[3:6],
-            quaternion_wxyz=(qw, qx, qy, qz),
-            euler_rad=euler_from_quaternion(qw, qx, qy, qz),
-            angular_velocity_frd_rad_s=out[6:9],
-            angular_acceleration_frd_rad_s2=out[9:12],
-            specific_force_imu_frd_m_s2=out[12:15],
-            cog_position_ned_m=(s[0], s[1], s[2]),
-            cog_velocity_ned_m_s=(s[3], s[4], s[5]),
-            mass_position_m=(s[_KIN_AT], s[_KIN_AT + 3]),
-            mass_velocity_m_s=(s[_KIN_AT + 1], s[_KIN_AT + 4]),
-            rotor_speed_rad_s=(s[_KIN_AT + 6], s[_KIN_AT + 8]),
-            thrust_n=out[15],
-            wind_ned_m_s=tuple(self._winds[j:j + 3]),
-            on_ground=out[16] > -1e-3,
-        )
+        return kernel.truth(self._consts, self._state, self._winds, self._wind_row, self.time_s, TruthState)
 
     # ------------------------------------------------------------------ diagnostics
     def diagnostics(self) -> dict:

@@ -171,6 +171,74 @@ def test_streamed_messages_framed_from_wire_values_are_pymavlinks_bytes(flying):
     assert set(DEFAULT_RATES_HZ) <= set(framed)  # every default stream takes the fast path
 
 
+def test_a_polls_broadcasts_share_datagrams_and_replies_go_at_once(flying):
+    from firmware_py.mavlink.link import BUNDLE_BYTES
+
+    v = flying
+    g = v.clients["gcs"]
+    g.drain()
+    link = v.service.link("gcs")
+    sizes = []
+    sendto = link.sock.sendto
+    link.sock = _Spy(link.sock, lambda data, dest: sizes.append(len(data)))
+    try:
+        before = (link.counters.tx_messages, link.counters.tx_datagrams, len(g.received))
+        v.service.queue_wire(*_truth_wire(v))
+        v.run(1.0)
+        messages = link.counters.tx_messages - before[0]
+        datagrams = link.counters.tx_datagrams - before[1]
+        new = g.received[before[2]:]
+        # Every frame of a poll (streams, the queued truth) left together: far fewer datagrams.
+        assert len(new) == messages > 3 * datagrams and datagrams == len(sizes)
+        assert max(sizes) <= BUNDLE_BYTES
+        assert [m.get_type() for m in new].count("HIL_STATE_QUATERNION") == 1
+        seqs = [m.get_seq() for m in new]
+        assert all((b - a) % 256 == 1 for a, b in zip(seqs, seqs[1:]))  # in order, none lost
+        # A burst larger than one datagram is cut at frame boundaries.
+        link.begin_bundle()
+        for _ in range(60):
+            link.send(M.MAVLink_statustext_message(M.MAV_SEVERITY_INFO, b"x" * 50))
+        sizes.clear()
+        link.flush_bundle()
+        assert len(sizes) > 1 and max(sizes) <= BUNDLE_BYTES
+        assert [m.get_type() for m in g.drain()] == ["STATUSTEXT"] * 60
+    finally:
+        link.sock = link.sock.inner
+    assert link.sock.sendto == sendto
+    # A reply to one peer is not held for the poll's end.
+    link.begin_bundle()
+    since = len(g.received)
+    g.command_long(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
+    deadline = time.monotonic() + 2.0
+    while not g.of_type("COMMAND_ACK", since) and time.monotonic() < deadline:
+        for msg, addr, _ in link.receive(time.monotonic()):
+            v.service._handle(link, addr, msg)
+        g.drain()
+    link.flush_bundle()
+    assert g.of_type("COMMAND_ACK", since)
+
+
+class _Spy:
+    """A socket whose sendto reports each datagram first."""
+
+    def __init__(self, inner, on_send):
+        self.inner = inner
+        self._on_send = on_send
+
+    def sendto(self, data, dest):
+        self._on_send(data, dest)
+        return self.inner.sendto(data, dest)
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+
+def _truth_wire(v):
+    from sitl.link import ID_HIL_STATE_QUATERNION, truth_message
+
+    return ID_HIL_STATE_QUATERNION, truth_message(v.sim.plant.truth, v.autopilot.home)[1]
+
+
 def test_telemetry_content_in_flight(flying):
     v = flying
     g = v.clients["gcs"]

@@ -153,3 +153,39 @@ def test_tracer_refuses_what_c_would_compute_differently():
         (x > 0.0) + 1.0
     with pytest.raises(TraceError):
         TRACE_OPS.where(1.0 + x, x, 0.0)
+
+
+def test_truth_groups_are_the_fields_of_truth_state():
+    from dataclasses import fields
+
+    from sitl.messages import TruthState
+
+    names = [f.name for f in fields(TruthState)]
+    assert names[0] == "time_s" and names[-2:] == ["on_ground", "extra"]
+    assert [name for name, _ in kernel.TRUTH_GROUPS] == names[1:-2]
+
+
+@pytest.mark.parametrize("truth", [kernel.truth_python] + ([kernel.NATIVE.truth] if kernel.NATIVE else []))
+def test_truth_state_is_assembled_from_the_outputs_and_the_state(truth):
+    from sitl.messages import TruthState
+    from sitl.plant import euler_from_quaternion
+
+    plant = _plant()
+    log = _fly(plant)
+    s, w = plant._state, plant._winds
+    j = plant._wind_row
+    out = kernel.truth_outputs(plant.params, s[:13], s[kernel.N_STATE:kernel.N_STATE_ROW], w[3 * j:3 * j + 3])
+    k = kernel.N_STATE
+    expected = TruthState(
+        time_s=plant.time_s, position_ned_m=out[0:3], velocity_ned_m_s=out[3:6], quaternion_wxyz=tuple(s[6:10]),
+        euler_rad=euler_from_quaternion(*s[6:10]), angular_velocity_frd_rad_s=out[6:9],
+        angular_acceleration_frd_rad_s2=out[9:12], specific_force_imu_frd_m_s2=out[12:15],
+        cog_position_ned_m=tuple(s[0:3]), cog_velocity_ned_m_s=tuple(s[3:6]), mass_position_m=(s[k], s[k + 3]),
+        mass_velocity_m_s=(s[k + 1], s[k + 4]), rotor_speed_rad_s=(s[k + 6], s[k + 8]), thrust_n=out[15],
+        wind_ned_m_s=tuple(w[3 * j:3 * j + 3]), on_ground=out[16] > -1e-3)
+    got = truth(plant._consts, s, w, j, plant.time_s, TruthState)
+    assert got == expected and log[-1] == expected and got.on_ground
+    assert all(type(v) is tuple for v in (got.position_ned_m, got.euler_rad, got.wind_ned_m_s))
+    assert type(got.thrust_n) is float and type(got.on_ground) is bool
+    with pytest.raises((ValueError, TypeError)):
+        truth(plant._consts, s, w, len(w) // 3, plant.time_s, TruthState)  # no such wind row

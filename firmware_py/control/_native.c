@@ -1078,7 +1078,7 @@ static void step(const double *restrict in, double *restrict out)
 #define NS 12
 #define STEP_INPUTS 36
 
-static const char LAW_DIGEST[] = "c3b9538959e13c8fb82eb344255b1da8";
+static const char LAW_DIGEST[] = "65756009d3e0e1b1592d687db2e77e23";
 
 /* Append obj, a number or a tuple or list of numbers, to x[*n]. */
 static int append_input(PyObject *obj, double *x, int *n)

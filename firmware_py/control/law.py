@@ -542,7 +542,8 @@ def generate_c() -> str:
 
     body = emit_c({"step": (_step_flat, N_CONSTS + N_STATE + N_INPUTS)}, _HEADER, "")
     sizes = f"#define NC {N_CONSTS}\n#define NS {N_STATE}\n#define STEP_INPUTS {N_INPUTS}\n"
-    return body + sizes + _TEMPLATE.format(digest=digest(body))
+    # The digest covers the bindings too: a build with other call signatures is refused.
+    return body + sizes + _TEMPLATE.format(digest=digest(body + sizes + _TEMPLATE.format(digest="")))
 
 
 NATIVE = load_native("firmware_py.control._native", _SOURCE, "law_digest", "the control law")

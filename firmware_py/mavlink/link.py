@@ -25,12 +25,15 @@ from sitl.link import WIRE_MESSAGE_IDS, Packer, pymavlink_message
 from .dialect import mavlink
 from .signing import Signing
 
-__all__ = ["LinkConfig", "LinkCounters", "UdpLink", "MAX_DATAGRAM"]
+__all__ = ["BUNDLE_BYTES", "LinkConfig", "LinkCounters", "UdpLink", "MAX_DATAGRAM"]
 
 log = logging.getLogger(__name__)
 
 #: Largest datagram parsed (bytes); MAVLink over UDP keeps datagrams below the MTU.
 MAX_DATAGRAM = 8192
+#: Largest datagram a bundle is cut into (bytes): below a typical path MTU, as PX4's
+#: MAVLink module batches the frames of one cycle.
+BUNDLE_BYTES = 1400
 
 
 _NOT_WIRE = object()
@@ -110,6 +113,7 @@ class LinkCounters:
     rx_rejected_signing: int = 0
     rx_budget_deferred: int = 0
     tx_messages: int = 0
+    tx_datagrams: int = 0
     tx_errors: int = 0
     by_reason: dict = field(default_factory=dict)
 
@@ -158,12 +162,15 @@ class UdpLink:
         self._rx = mavlink.MAVLink(None)
         self._rx.robust_parsing = True
         self.peers: dict[tuple[str, int], float] = {}
+        self._bundle: list[bytes] | None = None
         self._closed = False
         log.info("MAVLink link %s on udp://%s:%d, first peer %s", self.name, *self.local_address, config.remote)
 
     # ------------------------------------------------------------------ receive
-    def receive(self, now_wall_s: float, max_datagrams: int = 64, max_time_s: float = 0.003):
+    def receive(self, now_wall_s: float, max_datagrams: int = 64, max_time_s: float = 0.003, ready: bool = False):
         """Read what is waiting, within the budget.
+
+        ``ready``: the caller has just polled the socket readable (see :meth:`fileno`).
 
         Returns
         -------
@@ -171,7 +178,7 @@ class UdpLink:
             Decoded messages that passed the signing check, in arrival order.
         """
         out = []
-        if self._closed or not self._readable.poll(0):  # polled every frame: mostly nothing there
+        if self._closed or not (ready or self._readable.poll(0)):  # polled every frame: mostly nothing there
             return out
         deadline = time.perf_counter() + max_time_s
         c = self.counters
@@ -302,13 +309,49 @@ class UdpLink:
         tx.seq = packer.seq
         self._send_frame(buf, None)
 
+    def fileno(self) -> int:
+        """The socket's file descriptor (for polling several links in one system call)."""
+        return self.sock.fileno()
+
+    def begin_bundle(self) -> None:
+        """Hold the frames sent to every destination until :meth:`flush_bundle`.
+
+        Frames addressed to one peer go out at once; the held ones leave in as few
+        datagrams of at most :data:`BUNDLE_BYTES` as they fit in, in order (several
+        MAVLink frames per datagram, which QGroundControl, MAVSDK and pymavlink parse).
+        """
+        if self._bundle is None:
+            self._bundle = []
+
+    def flush_bundle(self) -> None:
+        """Send the frames held since :meth:`begin_bundle` and stop holding."""
+        frames, self._bundle = self._bundle, None
+        if not frames or self._closed:
+            return
+        datagram, size = [], 0
+        for frame in frames:
+            if size + len(frame) > BUNDLE_BYTES and datagram:
+                self._send_datagram(b"".join(datagram), len(datagram), None)
+                datagram, size = [], 0
+            datagram.append(frame)
+            size += len(frame)
+        self._send_datagram(b"".join(datagram), len(datagram), None)
+
     def _send_frame(self, buf: bytes, addr: tuple[str, int] | None) -> None:
+        if addr is None and self._bundle is not None:
+            self._bundle.append(buf)
+            return
+        self._send_datagram(buf, 1, addr)
+
+    def _send_datagram(self, data: bytes, frames: int, addr: tuple[str, int] | None) -> None:
+        c = self.counters
         for dest in ([addr] if addr is not None else self.destinations()):
             try:
-                self.sock.sendto(buf, dest)
-                self.counters.tx_messages += 1
+                self.sock.sendto(data, dest)
+                c.tx_messages += frames
+                c.tx_datagrams += 1
             except OSError as exc:
-                self.counters.tx_errors += 1
+                c.tx_errors += 1
                 log.debug("link %s: send to %s failed: %s", self.name, dest, exc)
 
     def close(self) -> None:

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import logging
 import math
+import select
 import time
 from typing import Callable, Sequence
 
@@ -156,6 +157,12 @@ class GcsService:
         self._next_report_us = 0
         self._next_expiry_s = -math.inf
         self._home = None
+        self._queued: list[tuple[int, tuple]] = []
+        self._readable = select.poll()
+        self._link_of_fd = {}
+        for link in self.links:
+            self._readable.register(link.fileno(), select.POLLIN)
+            self._link_of_fd[link.fileno()] = link
         self._closed = False
         self._dispatch = {
             "HEARTBEAT": self._on_heartbeat,
@@ -245,16 +252,27 @@ class GcsService:
         elif frame is not None:
             self.vehicle_time_us = frame.time_us
         unix = self.unix_clock()
-        for link in self.links:
+        links = self.links
+        for link in links:
             if link.signing is not None:
                 link.signing.tick(unix)
-            for msg, addr, _ in link.receive(now_wall_s, self.max_datagrams_per_poll):
-                self._handle(link, addr, msg)
-        self._vehicle_checks(now_wall_s)
-        self.params.poll()
-        self.missions.poll(now_wall_s)
-        self._heartbeat(now_wall_s)
-        self.telemetry.poll(self.vehicle_time_us if est is not None else None)
+            link.begin_bundle()
+        try:
+            for fd, _ in self._readable.poll(0):  # one system call for every link; mostly nothing there
+                link = self._link_of_fd[fd]
+                for msg, addr, _ in link.receive(now_wall_s, self.max_datagrams_per_poll, ready=True):
+                    self._handle(link, addr, msg)
+            self._vehicle_checks(now_wall_s)
+            self.params.poll()
+            self.missions.poll(now_wall_s)
+            self._heartbeat(now_wall_s)
+            self.telemetry.poll(self.vehicle_time_us if est is not None else None)
+            queued, self._queued = self._queued, []
+            for msg_id, values in queued:
+                self.broadcast_wire(msg_id, values)
+        finally:
+            for link in links:
+                link.flush_bundle()
         if now_wall_s >= self._next_expiry_s:
             self._next_expiry_s = now_wall_s + 1.0
             for link in self.links:
@@ -299,6 +317,10 @@ class GcsService:
         """:meth:`broadcast` of a message given as wire values (:meth:`UdpLink.send_wire`)."""
         for link in self.links:
             link.send_wire(msg_id, values)
+
+    def queue_wire(self, msg_id: int, values: tuple) -> None:
+        """Broadcast a message (wire values) with the next :meth:`poll`, in its datagrams."""
+        self._queued.append((msg_id, values))
 
     def statustext(self, severity: int, text: str, link: UdpLink | None = None, addr=None) -> None:
         """STATUSTEXT (chunked above 50 characters) to one peer, or to everyone."""

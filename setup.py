@@ -14,6 +14,7 @@ _FLAGS = ["-O2", "-ffp-contract=off", "-fno-fast-math"]
 setup(
     ext_modules=[
         Extension("sitl._native", ["sitl/_native.c"], extra_compile_args=_FLAGS, optional=True),
+        Extension("sitl._sensors_native", ["sitl/_sensors_native.c"], extra_compile_args=_FLAGS, optional=True),
         Extension("firmware_py.control._native", ["firmware_py/control/_native.c"], extra_compile_args=_FLAGS,
                   optional=True),
     ]

@@ -157,8 +157,11 @@ def bench_two_process(sim_s: float, autopilot: str, spin_s: float, rss_every_s: 
     return result
 
 
-def bench_inprocess(sim_s: float, autopilot: str) -> float:
-    """Real-time factor of the same flight with vehicle and flight software in this process."""
+def bench_inprocess(sim_s: float, autopilot: str, gcs: bool = True) -> float:
+    """Real-time factor of the same flight with vehicle and flight software in this process.
+
+    ``gcs`` False: without the ground-station links (no sockets at all: the in-process mode
+    of batch work and tests)."""
     from firmware_py.autopilot_main import add_software_options, build_software
     from sitl.airframe import reference_airframe
     from sitl.vehicle_main import InProcessPeer, build_parser, build_vehicle
@@ -168,7 +171,7 @@ def bench_inprocess(sim_s: float, autopilot: str) -> float:
     p = argparse.ArgumentParser()
     add_software_options(p)
     args = p.parse_args(["--autopilot", autopilot, "--script", "takeoff-hover-land", "--script-hover", repr(sim_s),
-                         "--script-give-up", repr(sim_s + 60)])
+                         "--script-give-up", repr(sim_s + 60)] + ([] if gcs else ["--no-gcs"]))
     software = build_software(args, reference_airframe(), sim.home)
     return sim.run(InProcessPeer(software, scale, sim.home), sim_s, 0.0).real_time_factor
 
@@ -248,7 +251,11 @@ def main(argv=None) -> int:
             spread = ", ".join(f"{r['rtf']:.1f}" for r in runs)
             print(f"[{kind}] two-process, {where}: {two['rtf']:.1f}x real time (median of {len(runs)}: {spread}; "
                   f"{two['wall_s'] / two['frames'] * 1e6:.0f} us/frame; resent {two['link']['resent']})")
-        print(f"[{kind}] in-process:  {bench_inprocess(args.sim, kind):.1f}x real time")
+        if kind == "real":
+            print(f"[{kind}] in-process, no sockets (--no-gcs): {bench_inprocess(args.sim, kind, gcs=False):.1f}x "
+                  f"real time; with the ground-station links: {bench_inprocess(args.sim, kind):.1f}x")
+        else:
+            print(f"[{kind}] in-process:  {bench_inprocess(args.sim, kind):.1f}x real time")
     if args.long > 0:
         for kind in kinds:
             run = bench_two_process(args.long, kind, args.spin, rss_every_s=2.0)

@@ -28,8 +28,10 @@ a synchronised clock stamps it).
 
 Random numbers come from :class:`numpy.random.Generator` streams spawned from the seed
 (one for turn-on values, one for the per-frame noise, drawn in blocks, one for the slower
-sensors), and the per-frame path uses plain Python floats: the same seed gives
-bit-identical frames, and adding a sensor does not change the others' noise.
+sensors): the same seed gives bit-identical frames, and adding a sensor does not change
+the others' noise. The arithmetic of the IMU, servo, ESC, magnetometer and pose readings
+is :mod:`sitl.sensor_kernel` (compiled where a C compiler was available at install, with
+bit-identical results); the scheduling, barometer and GNSS are here.
 """
 
 from __future__ import annotations
@@ -37,12 +39,13 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
+from array import array
 from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from sitl import atmosphere
+from sitl import atmosphere, sensor_kernel
 from sitl.airframe import Airframe, reference_airframe
 from sitl.geodesy import Home, ned_to_geodetic
 from sitl.messages import GpsFix, PoseFix, SensorFrame, TruthState
@@ -53,11 +56,13 @@ log = logging.getLogger(__name__)
 
 # normals per IMU frame: gyro 3, gyro walk 3, accel 3, accel walk 3, servo 2, ESC 2, mag 3, baro 2
 # (the mag and baro ones are used only in frames where those sensors are due)
-_FRAME_DRAWS = 21
+_FRAME_DRAWS = sensor_kernel.FRAME_DRAWS
+_BARO_DRAW = 19
 _FRAME_BLOCK_ROWS = 1024
 _EVENT_BLOCK = 4096
 _BARO_ALT_MIN_M = -4900.0  # the barometer saturates outside the modelled troposphere
 _BARO_ALT_MAX_M = 10900.0
+_NEVER_US = 1 << 62
 
 
 def _check_nonnegative(owner: str, obj: object) -> None:
@@ -279,11 +284,6 @@ class SensorSuite:
         NED origin for the GNSS conversion and the altitude AMSL.
     seed : int, optional
         Seed of every random stream; the same seed gives bit-identical frames.
-
-    Attributes
-    ----------
-    frames : int
-        Frames sampled since the last reset.
     """
 
     def __init__(
@@ -310,35 +310,41 @@ class SensorSuite:
         init_rng, frame_rng, event_rng = (np.random.Generator(np.random.PCG64(s)) for s in children)
         self._frame_rng = frame_rng
         self._event_rng = event_rng
-        self._rows: list[list[float]] = []
+        self._block = array("d", bytes(8 * _FRAME_BLOCK_ROWS * _FRAME_DRAWS))
+        self._block_view = np.frombuffer(self._block, dtype=np.float64).reshape(_FRAME_BLOCK_ROWS, _FRAME_DRAWS)
         self._row_i = _FRAME_BLOCK_ROWS
-        self._events: list[float] = []
-        self._event_i = 0
+        self._rows_before = -_FRAME_BLOCK_ROWS  # frames sampled before the current block
+        self._events = array("d", bytes(8 * _EVENT_BLOCK))
+        self._events_view = np.frombuffer(self._events, dtype=np.float64)
+        self._event_i = _EVENT_BLOCK
 
         turn_on = init_rng.standard_normal(16).tolist()
-        self._gyro_bias = tuple(k * c.gyro_bias_std_rad_s * v for v in turn_on[0:3])
-        self._accel_bias = tuple(k * c.accel_bias_std_m_s2 * v for v in turn_on[3:6])
-        self._mag_bias = tuple(k * c.mag_bias_std_gauss * v for v in turn_on[6:9])
+        gyro_bias = tuple(k * c.gyro_bias_std_rad_s * v for v in turn_on[0:3])
+        accel_bias = tuple(k * c.accel_bias_std_m_s2 * v for v in turn_on[3:6])
+        mag_bias = tuple(k * c.mag_bias_std_gauss * v for v in turn_on[6:9])
         self._baro_bias_pa = k * c.baro_bias_std_pa * turn_on[9]
         self._baro_drift_pa = 0.0
         self._turn_on = {
-            "gyro_bias_rad_s": self._gyro_bias,
-            "accel_bias_m_s2": self._accel_bias,
-            "mag_bias_gauss": self._mag_bias,
+            "gyro_bias_rad_s": gyro_bias,
+            "accel_bias_m_s2": accel_bias,
+            "mag_bias_gauss": mag_bias,
             "baro_bias_pa": self._baro_bias_pa,
         }
+        p = c.pose
+        self._state = array("d", [  # laid out as sensor_kernel.STATE_FIELDS
+            *gyro_bias, *accel_bias,
+            k * c.gyro_noise_rad_s_rthz, k * c.gyro_bias_walk_rad_s2_rthz,
+            k * c.accel_noise_m_s2_rthz, k * c.accel_bias_walk_m_s3_rthz,
+            k * c.servo_noise_m, k * c.rotor_speed_noise_rad_s,
+            *c.mag_field_ned_gauss, *mag_bias, k * c.mag_noise_gauss,
+            k * p.position_noise_m if p is not None else 0.0, k * p.attitude_noise_rad if p is not None else 0.0,
+            0.0, 0.0, 0.0,
+        ])
+        self._frame = sensor_kernel.frame
+        self._pose_sample = sensor_kernel.pose_sample
 
-        self._gyro_sigma_density = k * c.gyro_noise_rad_s_rthz
-        self._accel_sigma_density = k * c.accel_noise_m_s2_rthz
-        self._gyro_walk = k * c.gyro_bias_walk_rad_s2_rthz
-        self._accel_walk = k * c.accel_bias_walk_m_s3_rthz
-        self._servo_sigma = k * c.servo_noise_m
-        self._rotor_sigma = k * c.rotor_speed_noise_rad_s
-        self._mag_sigma = k * c.mag_noise_gauss
         self._baro_sigma = k * c.baro_noise_pa
         self._baro_walk = k * c.baro_drift_pa_rts
-        self._dt_cached = -1.0
-        self._scales = (0.0, 0.0, 0.0, 0.0)
         self._last_us: int | None = None
         self._nominal_dt = 1.0 / c.imu_rate_hz
 
@@ -347,7 +353,6 @@ class SensorSuite:
         self._mag_due_us = -1  # negative: due in the first frame
         self._baro_due_us = -1
         self._last_baro_us: int | None = None
-        self._mag = (0.0, 0.0, 0.0)
         self._baro = (atmosphere.SEA_LEVEL_PRESSURE_PA, 0.0, 15.0)
 
         g = c.gnss
@@ -362,32 +367,30 @@ class SensorSuite:
             self._gps_eph = k * g.position_std_h_m
             self._gps_epv = k * g.position_std_v_m
         self._gps_due_us = -1
-        self._has_gnss = g is not None
+        self._gps_next_us = -1 if g is not None else _NEVER_US  # next sampling or delivery
         self._last_gps_us: int | None = None
-        p = c.pose
         if p is not None:
             self._pose_period_us = max(1, round(1e6 / p.rate_hz))
             self._pose_latency_us = 0 if c.perfect else round(p.latency_s * 1e6)
-            self._pose_pos_sigma = k * p.position_noise_m
-            self._pose_att_sigma = k * p.attitude_noise_rad
         self._pose_due_us = -1
-        self._has_pose = p is not None
+        self._pose_next_us = -1 if p is not None else _NEVER_US
         self._gps_queue: deque[tuple[int, GpsFix]] = deque()
         self._pose_queue: deque[tuple[int, PoseFix]] = deque()
-        self.frames = 0
 
     # ------------------------------------------------------------------ random streams
     def _refill_rows(self) -> None:
-        self._rows = self._frame_rng.standard_normal((_FRAME_BLOCK_ROWS, _FRAME_DRAWS)).tolist()
+        self._frame_rng.standard_normal(out=self._block_view)
+        self._rows_before += _FRAME_BLOCK_ROWS
         self._row_i = 0
 
-    def _normals(self, n: int) -> list[float]:
+    def _next_normals(self, n: int) -> int:
+        """Index in ``self._events`` of the next ``n`` normals of the event stream."""
         i = self._event_i
-        if i + n > len(self._events):
-            self._events = self._event_rng.standard_normal(_EVENT_BLOCK).tolist()
+        if i + n > _EVENT_BLOCK:
+            self._event_rng.standard_normal(out=self._events_view)
             i = 0
         self._event_i = i + n
-        return self._events[i : i + n]
+        return i
 
     # ------------------------------------------------------------------ sampling
     def sample(self, truth: TruthState) -> SensorFrame:
@@ -404,114 +407,78 @@ class SensorSuite:
         """
         t_us = round(truth.time_s * 1e6)
         last = self._last_us
-        dt = (t_us - last) * 1e-6 if last is not None else self._nominal_dt
-        if dt <= 0.0:
-            dt = self._nominal_dt
-        if dt != self._dt_cached:
-            rdt = math.sqrt(dt)
-            self._scales = (
-                self._gyro_sigma_density / rdt,
-                self._gyro_walk * rdt,
-                self._accel_sigma_density / rdt,
-                self._accel_walk * rdt,
-            )
-            self._dt_cached = dt
-        gs, gw, acs, aw = self._scales
         self._last_us = t_us
-
+        dt = self._nominal_dt if last is None or t_us <= last else (t_us - last) * 1e-6
         i = self._row_i
         if i >= _FRAME_BLOCK_ROWS:
             self._refill_rows()
             i = 0
-        row = self._rows[i]
         self._row_i = i + 1
-        n0, n1, n2, n3, n4, n5, n6, n7, n8, n9, n10, n11, n12, n13, n14, n15, _, _, _, _, _ = row
-
-        bgx, bgy, bgz = self._gyro_bias
-        bgx += gw * n3
-        bgy += gw * n4
-        bgz += gw * n5
-        self._gyro_bias = (bgx, bgy, bgz)
-        bax, bay, baz = self._accel_bias
-        bax += aw * n9
-        bay += aw * n10
-        baz += aw * n11
-        self._accel_bias = (bax, bay, baz)
-        wx, wy, wz = truth.angular_velocity_frd_rad_s
-        fx, fy, fz = truth.specific_force_imu_frd_m_s2
-        gyro = (wx + bgx + gs * n0, wy + bgy + gs * n1, wz + bgz + gs * n2)
-        accel = (fx + bax + acs * n6, fy + bay + acs * n7, fz + baz + acs * n8)
-        chi, ups = truth.mass_position_m
-        ss = self._servo_sigma
-        servo = (chi + ss * n12, ups + ss * n13)
-        o1, o2 = truth.rotor_speed_rad_s
-        rs = self._rotor_sigma
-        o1 += rs * n14
-        o2 += rs * n15
-        rotor = (o1 if o1 > 0.0 else 0.0, o2 if o2 > 0.0 else 0.0)
 
         mag_updated = t_us >= self._mag_due_us
         if mag_updated:
-            self._sample_mag(truth, t_us, row)
+            self._mag_due_us = _next_due(self._mag_due_us, t_us, self._mag_period_us)
+        gps = self._gps_event(truth, t_us) if t_us >= self._gps_next_us else None
+        pose = self._pose_event(truth, t_us) if t_us >= self._pose_next_us else None
         baro_updated = t_us >= self._baro_due_us
         if baro_updated:
-            self._sample_baro(truth, t_us, row)
+            self._sample_baro(truth, t_us, i)
+        return self._frame(self._state, self._block, i, truth, dt, t_us, mag_updated, baro_updated, self._baro, gps,
+                           pose)
 
-        gps = None
-        if self._has_gnss:
-            if t_us >= self._gps_due_us:
-                self._sample_gps(truth, t_us)
-            q = self._gps_queue
-            while q and q[0][0] <= t_us:
-                gps = q.popleft()[1]
-        pose = None
-        if self._has_pose:
-            if t_us >= self._pose_due_us:
-                self._sample_pose(truth, t_us)
-            q = self._pose_queue
-            while q and q[0][0] <= t_us:
-                pose = q.popleft()[1]
+    @property
+    def frames(self) -> int:
+        """Frames sampled since the last reset."""
+        return self._rows_before + self._row_i
 
-        self.frames += 1
-        pressure, altitude, temperature = self._baro
-        return SensorFrame(
-            t_us, accel, gyro, self._mag, pressure, altitude, temperature, servo, rotor,
-            mag_updated, baro_updated, gps, pose,
-        )
+    def _gps_event(self, truth: TruthState, t_us: int) -> GpsFix | None:
+        """Sample the receiver if due, deliver the latest solution whose latency has passed."""
+        if t_us >= self._gps_due_us:
+            self._sample_gps(truth, t_us)
+        q = self._gps_queue
+        fix = None
+        while q and q[0][0] <= t_us:
+            fix = q.popleft()[1]
+        due = self._gps_due_us
+        self._gps_next_us = q[0][0] if q and q[0][0] < due else due
+        return fix
 
-    @staticmethod
-    def _next_due(due: int, now: int, period: int) -> int:
-        if due < 0:
-            return now + period
-        due += period
-        if due <= now:
-            due += ((now - due) // period + 1) * period
-        return due
+    def _pose_event(self, truth: TruthState, t_us: int) -> PoseFix | None:
+        """Sample the pose if due, deliver the latest whose latency has passed."""
+        q = self._pose_queue
+        due = self._pose_due_us
+        if t_us >= due:
+            due = self._pose_due_us = _next_due(due, t_us, self._pose_period_us)
+            i = self._event_i
+            if i + 6 > _EVENT_BLOCK:
+                i = self._next_normals(6)
+            else:
+                self._event_i = i + 6
+            q.append((t_us + self._pose_latency_us, self._pose_sample(self._state, truth, self._events, i, t_us)))
+        fix = None
+        while q and q[0][0] <= t_us:
+            fix = q.popleft()[1]
+        self._pose_next_us = q[0][0] if q and q[0][0] < due else due
+        return fix
 
-    def _sample_mag(self, truth: TruthState, t_us: int, n: list[float]) -> None:
-        self._mag_due_us = self._next_due(self._mag_due_us, t_us, self._mag_period_us)
-        w, x, y, z = truth.quaternion_wxyz
-        mn, me, md = self.config.mag_field_ned_gauss
-        # R^T m: NED to body with the body->NED quaternion
-        bx = (1 - 2 * (y * y + z * z)) * mn + 2 * (x * y + w * z) * me + 2 * (x * z - w * y) * md
-        by = 2 * (x * y - w * z) * mn + (1 - 2 * (x * x + z * z)) * me + 2 * (y * z + w * x) * md
-        bz = 2 * (x * z + w * y) * mn + 2 * (y * z - w * x) * me + (1 - 2 * (x * x + y * y)) * md
-        s = self._mag_sigma
-        b = self._mag_bias
-        self._mag = (bx + b[0] + s * n[16], by + b[1] + s * n[17], bz + b[2] + s * n[18])
-
-    def _sample_baro(self, truth: TruthState, t_us: int, n: list[float]) -> None:
-        self._baro_due_us = self._next_due(self._baro_due_us, t_us, self._baro_period_us)
-        if self._last_baro_us is not None:
-            self._baro_drift_pa += self._baro_walk * math.sqrt((t_us - self._last_baro_us) * 1e-6) * n[20]
+    def _sample_baro(self, truth: TruthState, t_us: int, row: int) -> None:
+        self._baro_due_us = _next_due(self._baro_due_us, t_us, self._baro_period_us)
+        j = row * _FRAME_DRAWS + _BARO_DRAW
+        last = self._last_baro_us
         self._last_baro_us = t_us
+        if last is not None:
+            self._baro_drift_pa += self._baro_walk * math.sqrt((t_us - last) * 1e-6) * self._block[j + 1]
         alt = self.home.alt_m - truth.position_ned_m[2]
         if alt != alt:
             nan = float("nan")
             self._baro = (nan, nan, nan)
             return
-        alt = min(max(alt, _BARO_ALT_MIN_M), _BARO_ALT_MAX_M)
-        pressure = atmosphere.pressure_pa(alt) + self._baro_bias_pa + self._baro_drift_pa + self._baro_sigma * n[19]
+        if alt < _BARO_ALT_MIN_M:  # as min(max(alt, MIN), MAX), without the builtins' cost
+            alt = _BARO_ALT_MIN_M
+        elif alt > _BARO_ALT_MAX_M:
+            alt = _BARO_ALT_MAX_M
+        noise = self._baro_sigma * self._block[j]
+        pressure = atmosphere.pressure_pa(alt) + self._baro_bias_pa + self._baro_drift_pa + noise
         try:
             altitude = atmosphere.altitude_from_pressure(pressure)
         except ValueError:
@@ -521,8 +488,9 @@ class SensorSuite:
 
     def _sample_gps(self, truth: TruthState, t_us: int) -> None:
         g = self.config.gnss
-        self._gps_due_us = self._next_due(self._gps_due_us, t_us, self._gps_period_us)
-        n = self._normals(9)
+        self._gps_due_us = _next_due(self._gps_due_us, t_us, self._gps_period_us)
+        i = self._next_normals(9)
+        n = self._events[i:i + 9]
         if self._last_gps_us is not None:
             phi = math.exp(-(t_us - self._last_gps_us) * 1e-6 / g.walk_tau_s)
             drive = math.sqrt(max(0.0, 1.0 - phi * phi))
@@ -547,39 +515,16 @@ class SensorSuite:
         )
         self._gps_queue.append((t_us + self._gps_latency_us, fix))
 
-    def _sample_pose(self, truth: TruthState, t_us: int) -> None:
-        self._pose_due_us = self._next_due(self._pose_due_us, t_us, self._pose_period_us)
-        n = self._normals(6)
-        sp = self._pose_pos_sigma
-        sa = 0.5 * self._pose_att_sigma
-        pn, pe, pd = truth.position_ned_m
-        w, x, y, z = truth.quaternion_wxyz
-        # q_meas = q * dq, dq the small body-frame rotation with components sa*2*n
-        a, b, c = sa * n[3], sa * n[4], sa * n[5]
-        d = 1.0 / math.sqrt(1.0 + a * a + b * b + c * c)
-        a *= d
-        b *= d
-        c *= d
-        qw = w * d - x * a - y * b - z * c
-        qx = w * a + x * d + y * c - z * b
-        qy = w * b - x * c + y * d + z * a
-        qz = w * c + x * b - y * a + z * d
-        fix = PoseFix(
-            t_us, (pn + sp * n[0], pe + sp * n[1], pd + sp * n[2]), (qw, qx, qy, qz),
-            sp, self._pose_att_sigma,
-        )
-        self._pose_queue.append((t_us + self._pose_latency_us, fix))
-
     # ------------------------------------------------------------------ introspection
     @property
     def gyro_bias_rad_s(self) -> tuple[float, float, float]:
         """Current true gyro bias (FRD), turn-on value plus random walk."""
-        return self._gyro_bias
+        return tuple(self._state[0:3])
 
     @property
     def accel_bias_m_s2(self) -> tuple[float, float, float]:
         """Current true accelerometer bias (FRD)."""
-        return self._accel_bias
+        return tuple(self._state[3:6])
 
     @property
     def baro_error_pa(self) -> float:
@@ -618,6 +563,16 @@ class SensorSuite:
             "turn_on": _jsonable(self._turn_on),
             "timestamps": "GpsFix/PoseFix time_us is the time of validity; delivery is latency_s later",
         }
+
+
+def _next_due(due: int, now: int, period: int) -> int:
+    """The next due time of a schedule of ``period`` that was due at ``due`` (negative: never yet)."""
+    if due < 0:
+        return now + period
+    due += period
+    if due <= now:
+        due += ((now - due) // period + 1) * period
+    return due
 
 
 def _jsonable(value: object) -> object:

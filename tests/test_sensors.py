@@ -351,6 +351,6 @@ def test_sample_cost_is_microseconds():
         for t in truths:
             suite.sample(t)
         best = min(best, (time.perf_counter() - t0) / len(truths))
-    # measured about 11-13 us per frame (3.4 us of it is building the frozen SensorFrame);
+    # measured about 4-5 us per frame with sitl._sensors_native, 11-14 us interpreted (MMC_NATIVE=0);
     # the bound only catches a regression to small-numpy-array code (about 20x slower)
     assert best < 60e-6

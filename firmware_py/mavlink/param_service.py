@@ -151,6 +151,8 @@ class ParamService:
     # ------------------------------------------------------------------ pacing
     def poll(self) -> None:
         """Send the next few PARAM_VALUEs of every list in progress."""
+        if not self._queues:
+            return
         for key in list(self._queues):
             link, pending = self._queues[key]
             for _ in range(min(LIST_BURST, len(pending))):

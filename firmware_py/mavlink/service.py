@@ -421,7 +421,7 @@ class GcsService:
                 self.link_lost = True
                 log.warning("no ground-station heartbeat for %.1f s (wall clock)", silent)
                 c.report_link_lost()
-        for event in c.pop_events():
+        for event in c.pop_events() if c.events else ():
             if event.text == "mission complete":  # the commander's announcement: the last item is done
                 self.missions.completed()
             self.statustext(_SEVERITY.get(event.severity, mavlink.MAV_SEVERITY_INFO), event.text)
@@ -429,7 +429,7 @@ class GcsService:
     def _heartbeat(self, now_wall_s: float) -> None:
         c = self.autopilot.commander
         est = self.autopilot.estimate
-        key = (c.mode, est is None or est.healthy, len(self.active_failsafes()), self.commands.reboot_request)
+        key = (c.mode, est is None or est.healthy, len(getattr(c, "_failsafes", ())), self.commands.reboot_request)
         t_us = self.vehicle_time_us
         if now_wall_s >= self._next_heartbeat_s or t_us >= self._next_heartbeat_us or key != self._heartbeat_key:
             self._next_heartbeat_s = now_wall_s + 1.0

@@ -38,6 +38,7 @@ import logging
 import math
 import os
 import random
+import re
 import signal
 import socket
 import struct
@@ -96,7 +97,6 @@ FEEDBACK_ACTIVE = 0b1111
 _MODE_ARMED = mavlink2.MAV_MODE_FLAG_SAFETY_ARMED | mavlink2.MAV_MODE_FLAG_HIL_ENABLED
 _MODE_DISARMED = mavlink2.MAV_MODE_FLAG_HIL_ENABLED
 _STANDARD_GRAVITY = 9.80665
-_ZEROS12 = (0.0,) * 12
 _ZEROS28 = (0.0,) * 28
 _UINT16_UNKNOWN = 65535
 _RECV_BUFFER = 2048
@@ -114,6 +114,8 @@ ID_HIL_ACTUATOR_CONTROLS = mavlink2.MAVLINK_MSG_ID_HIL_ACTUATOR_CONTROLS
 #: Wire values: index of ACTUATOR_OUTPUT_STATUS.actuator[0], HIL_ACTUATOR_CONTROLS.controls[0]
 #: and .mode, HEARTBEAT.system_status, STATUSTEXT.text (payload order, see :class:`Packer`).
 _FEEDBACK_ACTUATOR = 2
+_ROTOR_FEEDBACK = _FEEDBACK_ACTUATOR + FB_ROTOR1  # rotors 1 and 2, then chi and upsilon
+_SERVO_FEEDBACK = _FEEDBACK_ACTUATOR + FB_CHI
 _CONTROLS = 2
 _CONTROLS_MODE = 18
 _HEARTBEAT_STATUS = 4
@@ -123,9 +125,7 @@ _STATUSTEXT_TEXT = 1
 #: system, component, 24-bit message id; payload; CRC-16/MCRF4XX over all but the magic and
 #: the message's CRC extra byte; a signature if flagged.
 _MAGIC_V2 = mavlink2.PROTOCOL_MARKER_V2
-_MAGIC_V2_BYTE = bytes((_MAGIC_V2,))
 _MAGIC_V1 = mavlink2.PROTOCOL_MARKER_V1
-_HEADER_V2 = struct.Struct("<BBBBBBHB")
 _HEADER_V2_LEN = mavlink2.HEADER_LEN_V2
 _HEADER_V1_LEN = mavlink2.HEADER_LEN_V1
 _CRC = struct.Struct("<H")
@@ -139,6 +139,50 @@ _LAYOUTS = {msg_id: cls.unpacker for msg_id, cls in mavlink2.mavlink_map.items()
 _CRC_EXTRA = {msg_id: bytes((cls.crc_extra,)) for msg_id, cls in mavlink2.mavlink_map.items()}
 #: The messages :class:`Packer` can frame (the common dialect's).
 WIRE_MESSAGE_IDS = frozenset(_LAYOUTS)
+_TRUNCATED: dict[int, list] = {}
+#: Headers a :class:`Packer` keeps per message id (4 payload lengths' worth of sequence numbers).
+_HEADERS_KEPT = 1024
+_FIELD = re.compile(r"(\d*)([a-zA-Z?])")
+
+
+def _truncated_layouts(layout: struct.Struct) -> list[tuple[struct.Struct | None, tuple | bytes]]:
+    """How to unpack each length ``n`` of a payload cut short (``0 <= n <= layout.size``).
+
+    Entry ``n`` is ``(prefix layout, zero values of the fields after it)`` when the first
+    ``n`` bytes unpack by a layout to the leading values: ``n`` ends a field, or cuts an
+    integer field to 1, 2 or 4 bytes (the cut bytes are zero, so the shorter unsigned
+    integer has its value; HIL_SENSOR.fields_updated usually comes so). Otherwise it is
+    ``(None, zero bytes to pad the payload with)``. Either way the values equal
+    ``layout.unpack(payload + bytes(layout.size - n))``.
+    """
+    size = layout.size
+    zeros = layout.unpack(bytes(size))
+    out: list = [(None, bytes(size - n)) for n in range(size + 1)]
+    fmt, values = "<", 0
+    out[0] = (struct.Struct(fmt), zeros)
+    for count, code in _FIELD.findall(layout.format[1:]):
+        count = int(count or 1)
+        for field in [f"{count}s"] if code == "s" else [code] * count:
+            offset = struct.calcsize(fmt)
+            width = struct.calcsize("<" + field)
+            if code not in "sfd":
+                for cut, short in ((1, "B"), (2, "H"), (4, "I")):
+                    if cut < width:
+                        out[offset + cut] = (struct.Struct(fmt + short), zeros[values + 1:])
+            fmt += field
+            values += 1
+            out[offset + width] = (struct.Struct(fmt), zeros[values:])
+    if struct.calcsize(fmt) != size:
+        raise ValueError(f"payload layout {layout.format!r} not understood")
+    return out
+
+
+def _truncated(msg_id: int) -> list:
+    """:func:`_truncated_layouts` of a message, built once."""
+    out = _TRUNCATED.get(msg_id)
+    if out is None:
+        out = _TRUNCATED[msg_id] = _truncated_layouts(_LAYOUTS[msg_id])
+    return out
 
 
 def _crc16_python(data: bytes, crc: int) -> int:
@@ -151,6 +195,16 @@ def _crc16_python(data: bytes, crc: int) -> int:
 
 #: CRC-16/MCRF4XX of ``(data, initial value)``: fastcrc's, as pymavlink uses it.
 _crc16 = mavcrc.mcrf4xx or _crc16_python
+
+
+def _crc_steps(byte: int) -> list[int]:
+    """The CRC of one more byte: ``crc >> 8 ^ steps[crc & 0xFF]`` is ``_crc16(bytes((byte,)), crc)``."""
+    out = []
+    for low in range(256):
+        tmp = low ^ byte
+        tmp = (tmp ^ tmp << 4) & 0xFF
+        out.append(tmp << 8 ^ tmp << 3 ^ tmp >> 4)
+    return out
 
 
 def sim_port(instance: int) -> int:
@@ -169,6 +223,14 @@ def system_id(instance: int) -> int:
 def _f32(values: Iterable[float]) -> list[float]:
     """Round to float32 as the wire does (overflow becomes +-inf, as a C cast does)."""
     return array("f", values).tolist()
+
+
+#: Float32 rounding of a fixed number of floats in two C calls (``unpack(pack(...))``); ``pack``
+#: raises OverflowError where the C cast gives +-inf, and then :func:`_f32` takes over.
+_F4 = struct.Struct("<4f")
+_F7 = struct.Struct("<7f")
+_F9 = struct.Struct("<9f")
+_F16 = struct.Struct("<16f")
 
 
 def _to_int(value: float, scale: float, low: int, high: int, invalid: int) -> int:
@@ -220,23 +282,40 @@ def frame_messages(frame: SensorFrame) -> list[tuple[int, tuple]]:
     list of (int, tuple)
         [HIL_GPS], [ATT_POS_MOCAP], ACTUATOR_OUTPUT_STATUS, HIL_SENSOR.
     """
-    ax, ay, az = frame.accel_frd_m_s2
-    gx, gy, gz = frame.gyro_frd_rad_s
-    mx, my, mz = frame.mag_frd_gauss
-    chi, ups = frame.servo_position_m
-    o1, o2 = frame.rotor_speed_rad_s
-    v = _f32((ax, ay, az, gx, gy, gz, mx, my, mz, frame.baro_pressure_pa / 100.0, frame.baro_altitude_m,
-              frame.temperature_c, o1, o2, chi, ups))
-    updated = FIELDS_IMU | (FIELDS_MAG if frame.mag_updated else 0) | (FIELDS_BARO if frame.baro_updated else 0)
+    v = _frame_f32(frame)
     t = frame.time_us
+    updated = FIELDS_IMU | (FIELDS_MAG if frame.mag_updated else 0) | (FIELDS_BARO if frame.baro_updated else 0)
+    sensor = (ID_HIL_SENSOR, (t, *v[0:10], 0.0, v[10], v[11], updated, 0))
+    feedback = (ID_ACTUATOR_OUTPUT_STATUS, (t, FEEDBACK_ACTIVE) + v[12:16] + _ZEROS28)
+    if frame.gps is None and frame.pose is None:
+        return [feedback, sensor]
     out = []
     if frame.gps is not None:
         out.append(_gps_message(frame.gps))
     if frame.pose is not None:
         out.append(_pose_message(frame.pose))
-    out.append((ID_ACTUATOR_OUTPUT_STATUS, (t, FEEDBACK_ACTIVE, *v[12:16], *_ZEROS28)))
-    out.append((ID_HIL_SENSOR, (t, *v[0:10], 0.0, v[10], v[11], updated, 0)))
+    out += (feedback, sensor)
     return out
+
+
+def _frame_f32(frame: SensorFrame) -> tuple:
+    """The 16 float fields of a frame as the wire rounds them.
+
+    Order: accelerometer, gyroscope, magnetometer (x y z each), pressure (hPa), pressure
+    altitude, temperature, rotor speeds 1 and 2, servo positions chi and upsilon.
+    """
+    ax, ay, az = frame.accel_frd_m_s2
+    gx, gy, gz = frame.gyro_frd_rad_s
+    mx, my, mz = frame.mag_frd_gauss
+    chi, ups = frame.servo_position_m
+    o1, o2 = frame.rotor_speed_rad_s
+    pressure_hpa = frame.baro_pressure_pa / 100.0
+    try:
+        return _F16.unpack(_F16.pack(ax, ay, az, gx, gy, gz, mx, my, mz, pressure_hpa, frame.baro_altitude_m,
+                                     frame.temperature_c, o1, o2, chi, ups))
+    except OverflowError:
+        return tuple(_f32((ax, ay, az, gx, gy, gz, mx, my, mz, pressure_hpa, frame.baro_altitude_m,
+                           frame.temperature_c, o1, o2, chi, ups)))
 
 
 def _gps_message(fix: GpsFix) -> tuple[int, tuple]:
@@ -261,13 +340,27 @@ def _gps_message(fix: GpsFix) -> tuple[int, tuple]:
     )
 
 
-def _pose_message(pose: PoseFix) -> tuple[int, tuple]:
+def _pose_f32(pose: PoseFix) -> tuple:
+    """Quaternion (w x y z), position (n e d) and the two variances of a pose as the wire rounds them."""
+    qw, qx, qy, qz = pose.quaternion_wxyz
     pn, pe, pd = pose.position_ned_m
-    v = _f32((*pose.quaternion_wxyz, pn, pe, pd, pose.position_std_m ** 2, pose.attitude_std_rad ** 2))
+    pos_var, att_var = pose.position_std_m ** 2, pose.attitude_std_rad ** 2
+    try:
+        return _F9.unpack(_F9.pack(qw, qx, qy, qz, pn, pe, pd, pos_var, att_var))
+    except OverflowError:
+        return tuple(_f32((qw, qx, qy, qz, pn, pe, pd, pos_var, att_var)))
+
+
+def _pose_message(pose: PoseFix) -> tuple[int, tuple]:
+    v = _pose_f32(pose)
     pv, av = v[7], v[8]
     # Upper triangle of the 6x6 pose covariance (x y z roll pitch yaw), row-major.
     cov = (pv, 0.0, 0.0, 0.0, 0.0, 0.0, pv, 0.0, 0.0, 0.0, 0.0, pv, 0.0, 0.0, 0.0, av, 0.0, 0.0, av, 0.0, av)
     return ID_ATT_POS_MOCAP, (pose.time_us, *v[0:7], *cov)
+
+
+def _pose_variance_std(variance: float) -> float:
+    return math.sqrt(variance) if variance >= 0 else math.nan
 
 
 def _gps_from_message(values: tuple) -> GpsFix:
@@ -278,10 +371,8 @@ def _gps_from_message(values: tuple) -> GpsFix:
 
 
 def _pose_from_message(values: tuple) -> PoseFix:
-    t, qw, qx, qy, qz, x, y, z = values[:8]
-    pos_var, att_var = values[8], values[8 + 15]
-    return PoseFix(t, (x, y, z), (qw, qx, qy, qz), math.sqrt(pos_var) if pos_var >= 0 else math.nan,
-                   math.sqrt(att_var) if att_var >= 0 else math.nan)
+    return PoseFix(values[0], values[5:8], values[1:5], _pose_variance_std(values[8]),
+                   _pose_variance_std(values[8 + 15]))
 
 
 def frame_from_messages(sensor: tuple, feedback: tuple, gps: tuple | None = None,
@@ -299,44 +390,73 @@ def frame_from_messages(sensor: tuple, feedback: tuple, gps: tuple | None = None
     pose : tuple, optional
         ATT_POS_MOCAP.
     """
-    t, ax, ay, az, gx, gy, gz, mx, my, mz, pressure, _diff, alt, temperature, updated, _id = sensor
-    act = feedback[_FEEDBACK_ACTUATOR:]
+    updated = sensor[14]
     return SensorFrame(
-        t, (ax, ay, az), (gx, gy, gz), (mx, my, mz), pressure * 100.0, alt, temperature,
-        (act[FB_CHI], act[FB_UPSILON]), (act[FB_ROTOR1], act[FB_ROTOR2]), bool(updated & FIELDS_MAG),
-        bool(updated & FIELDS_BARO), _gps_from_message(gps) if gps is not None else None,
-        _pose_from_message(pose) if pose is not None else None,
+        sensor[0], sensor[1:4], sensor[4:7], sensor[7:10], sensor[10] * 100.0, sensor[12], sensor[13],
+        feedback[_SERVO_FEEDBACK:_SERVO_FEEDBACK + 2], feedback[_ROTOR_FEEDBACK:_ROTOR_FEEDBACK + 2],
+        bool(updated & FIELDS_MAG), bool(updated & FIELDS_BARO),
+        _gps_from_message(gps) if gps is not None else None, _pose_from_message(pose) if pose is not None else None,
     )
 
 
 def quantise_frame(frame: SensorFrame) -> SensorFrame:
-    """The frame exactly as the autopilot rebuilds it from the wire."""
-    msgs = frame_messages(frame)
-    parts = dict(msgs[:-2])
-    return frame_from_messages(msgs[-1][1], msgs[-2][1], parts.get(ID_HIL_GPS), parts.get(ID_ATT_POS_MOCAP))
+    """The frame exactly as the autopilot rebuilds it from the wire.
+
+    Equal to :func:`frame_from_messages` of the :func:`frame_messages`, computed directly:
+    one float32 rounding of all float fields, no wire tuples.
+    """
+    v = _frame_f32(frame)
+    gps, pose = frame.gps, frame.pose
+    if pose is not None:
+        p = _pose_f32(pose)
+        pose = PoseFix(pose.time_us, p[4:7], p[0:4], _pose_variance_std(p[7]), _pose_variance_std(p[8]))
+    return SensorFrame(
+        frame.time_us, v[0:3], v[3:6], v[6:9], v[9] * 100.0, v[10], v[11], v[14:16], v[12:14],
+        bool(frame.mag_updated), bool(frame.baro_updated),
+        _gps_from_message(_gps_message(gps)[1]) if gps is not None else None, pose,
+    )
 
 
 def command_message(command: ActuatorCommand, time_usec: int, scale: ActuatorScale) -> tuple[int, tuple]:
     """HIL_ACTUATOR_CONTROLS answering the frame of ``time_usec`` (normalised channels)."""
+    return ID_HIL_ACTUATOR_CONTROLS, ((time_usec, _LOCKSTEP) + _controls_f32(command, scale)
+                                      + (_CONTROLS_ARMED if command.armed else _CONTROLS_DISARMED))
+
+
+_LOCKSTEP = mavlink2.HIL_ACTUATOR_CONTROLS_FLAGS_LOCKSTEP
+#: HIL_ACTUATOR_CONTROLS.controls[4:16] and .mode, armed and disarmed.
+_CONTROLS_ARMED = (0.0,) * 12 + (_MODE_ARMED,)
+_CONTROLS_DISARMED = (0.0,) * 12 + (_MODE_DISARMED,)
+
+
+def _controls_f32(command: ActuatorCommand, scale: ActuatorScale) -> tuple:
+    """The four normalised channels of a command as the wire rounds them."""
     o1, o2 = command.rotor_speed_rad_s
     chi, ups = command.mass_position_m
-    c = _f32((o1 / scale.rotor_max_rad_s, o2 / scale.rotor_max_rad_s, chi / scale.mass_travel_m,
-              ups / scale.mass_travel_m))
-    mode = _MODE_ARMED if command.armed else _MODE_DISARMED
-    return ID_HIL_ACTUATOR_CONTROLS, (time_usec, mavlink2.HIL_ACTUATOR_CONTROLS_FLAGS_LOCKSTEP, *c, *_ZEROS12, mode)
+    rmax, travel = scale.rotor_max_rad_s, scale.mass_travel_m
+    c1, c2, c3, c4 = o1 / rmax, o2 / rmax, chi / travel, ups / travel
+    try:
+        return _F4.unpack(_F4.pack(c1, c2, c3, c4))
+    except OverflowError:
+        return tuple(_f32((c1, c2, c3, c4)))
 
 
 def command_from_message(values: tuple, scale: ActuatorScale) -> ActuatorCommand:
     """The :class:`ActuatorCommand` of HIL_ACTUATOR_CONTROLS wire values (SI units)."""
-    c = values[_CONTROLS:_CONTROLS + 4]
     rmax, travel = scale.rotor_max_rad_s, scale.mass_travel_m
-    return ActuatorCommand((c[CH_ROTOR1] * rmax, c[CH_ROTOR2] * rmax), (c[CH_CHI] * travel, c[CH_UPSILON] * travel),
+    return ActuatorCommand((values[_CONTROLS + CH_ROTOR1] * rmax, values[_CONTROLS + CH_ROTOR2] * rmax),
+                           (values[_CONTROLS + CH_CHI] * travel, values[_CONTROLS + CH_UPSILON] * travel),
                            bool(values[_CONTROLS_MODE] & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED))
 
 
 def quantise_command(command: ActuatorCommand, scale: ActuatorScale) -> ActuatorCommand:
-    """The command exactly as the vehicle rebuilds it from the wire."""
-    return command_from_message(command_message(command, 0, scale)[1], scale)
+    """The command exactly as the vehicle rebuilds it from the wire.
+
+    Equal to :func:`command_from_message` of the :func:`command_message`, computed directly.
+    """
+    c1, c2, c3, c4 = _controls_f32(command, scale)
+    rmax, travel = scale.rotor_max_rad_s, scale.mass_travel_m
+    return ActuatorCommand((c1 * rmax, c2 * rmax), (c3 * travel, c4 * travel), bool(command.armed))
 
 
 @dataclass(frozen=True, slots=True)
@@ -357,7 +477,12 @@ def truth_message(truth: TruthState, home: Home) -> tuple[int, tuple]:
     wn, we, wd = truth.wind_ned_m_s
     airspeed = _to_int(math.sqrt((vn - wn) ** 2 + (ve - we) ** 2 + (vd - wd) ** 2), 100.0, 0, 65534, 0)
     fx, fy, fz = truth.specific_force_imu_frd_m_s2
-    v = _f32((*truth.quaternion_wxyz, *truth.angular_velocity_frd_rad_s))
+    qw, qx, qy, qz = truth.quaternion_wxyz
+    p, q, r = truth.angular_velocity_frd_rad_s
+    try:
+        v = _F7.unpack(_F7.pack(qw, qx, qy, qz, p, q, r))
+    except OverflowError:
+        v = _f32((qw, qx, qy, qz, p, q, r))
     mg = 1000.0 / _STANDARD_GRAVITY
     return ID_HIL_STATE_QUATERNION, (
         round(truth.time_s * 1e6), *v,
@@ -442,6 +567,10 @@ class Packer:
     unsigned, with the payload's trailing zero bytes cut as MAVLink 2 prescribes: byte
     for byte what pymavlink packs for the same message and sequence number.
 
+    Per message id, payload length and sequence number it keeps the header bytes and
+    their CRC, so that a message costs one ``pack`` of its payload, one CRC over the
+    payload alone and a table step for the CRC extra byte.
+
     Parameters
     ----------
     system : int
@@ -449,19 +578,51 @@ class Packer:
     """
 
     def __init__(self, system: int, component: int) -> None:
-        self.system = system
-        self.component = component
+        for name, value in (("system", system), ("component", component)):
+            if not 0 <= value <= 255:
+                raise ValueError(f"{name} id must be within [0, 255], got {value!r}")
+        self._system = system
+        self._component = component
         self.seq = 0
+        #: Per message id: (layout, CRC steps of its extra byte, {payload length << 8 |
+        #: sequence number: (header bytes, CRC of the header without the magic byte)}).
+        self._encodings: dict[int, tuple] = {}
+
+    @property
+    def system(self) -> int:
+        """System id of the sender."""
+        return self._system
+
+    @property
+    def component(self) -> int:
+        """Component id of the sender."""
+        return self._component
+
+    def _encoding(self, msg_id: int) -> tuple:
+        enc = self._encodings[msg_id] = (_LAYOUTS[msg_id], _crc_steps(_CRC_EXTRA[msg_id][0]), {})
+        return enc
+
+    def _header(self, msg_id: int, key: int) -> tuple[bytes, int]:
+        headers = self._encodings[msg_id][2]
+        if len(headers) >= _HEADERS_KEPT:
+            headers.clear()  # a message of many lengths (text): keep the memory bounded
+        head = bytes((_MAGIC_V2, key >> 8, 0, 0, key & 0xFF, self._system, self._component, msg_id & 0xFF,
+                      (msg_id >> 8) & 0xFF, msg_id >> 16))
+        out = headers[key] = (head, _crc16(head[1:], 0xFFFF))
+        return out
 
     def pack(self, messages: Iterable[tuple[int, tuple]]) -> bytes:
         """Pack messages into one datagram, one sequence number each."""
         parts = []
-        seq = self.seq
+        seq = self.seq & 0xFF
+        encodings = self._encodings
         for msg_id, values in messages:
-            payload = _LAYOUTS[msg_id].pack(*values).rstrip(b"\0") or b"\0"
-            head = _HEADER_V2.pack(len(payload), 0, 0, seq, self.system, self.component, msg_id & 0xFFFF, msg_id >> 16)
-            body = head + payload
-            parts += (_MAGIC_V2_BYTE, body, _CRC.pack(_crc16(body + _CRC_EXTRA[msg_id], 0xFFFF)))
+            layout, extra_steps, headers = encodings.get(msg_id) or self._encoding(msg_id)
+            payload = layout.pack(*values).rstrip(b"\0") or b"\0"
+            key = len(payload) << 8 | seq
+            head, crc = headers.get(key) or self._header(msg_id, key)
+            crc = _crc16(payload, crc)
+            parts += (head, payload, _CRC.pack(crc >> 8 ^ extra_steps[crc & 0xFF]))
             seq = (seq + 1) & 0xFF
         self.seq = seq
         return b"".join(parts)
@@ -693,6 +854,12 @@ class DatagramParser:
     a valid frame from another system or component is ``wrong_system``. Signatures are
     not checked (the sim link does not sign).
 
+    A datagram of unsigned MAVLink 2 frames that are all valid, from the peer and taken
+    on this end (what the peer sends every frame) takes a fast path: one lookup of the
+    header's system, component and message id per frame, the CRC, and an unpack of the
+    payload as it came. Anything else is parsed again from its start by the checks above,
+    so every result and counter is theirs.
+
     Parameters
     ----------
     system : int
@@ -705,18 +872,71 @@ class DatagramParser:
     """
 
     def __init__(self, system: int, component: int, accepted: Iterable[int], stats: LinkStats) -> None:
-        self.system = system
-        self.component = component
-        self.accepted = frozenset(accepted)
-        unknown = self.accepted - _LAYOUTS.keys()
+        self._system = system
+        self._component = component
+        self._accepted = frozenset(accepted)
+        unknown = self._accepted - _LAYOUTS.keys()
         if unknown:
             raise ValueError(f"message ids {sorted(unknown)} are not in the MAVLink dialect")
         self.stats = stats
+        #: Header bytes 5-9 (system, component, message id) of a frame the fast path takes:
+        #: (message id, layout, CRC extra byte, how to unpack each of the 256 payload lengths:
+        #: :func:`_truncated_layouts`, then the layout itself for payloads longer than it).
+        self._fast: dict[bytes, tuple] = {}
+        if 0 <= system <= 255 and 0 <= component <= 255:
+            for msg_id in self._accepted:
+                layout = _LAYOUTS[msg_id]
+                truncated = _truncated(msg_id)
+                key = bytes((system, component, msg_id & 0xFF, (msg_id >> 8) & 0xFF, msg_id >> 16))
+                self._fast[key] = (msg_id, layout, _CRC_EXTRA[msg_id],
+                                   truncated + [(layout, ())] * (256 - len(truncated)))
+
+    @property
+    def system(self) -> int:
+        """System id the peer must use."""
+        return self._system
+
+    @property
+    def component(self) -> int:
+        """Component id the peer must use."""
+        return self._component
+
+    @property
+    def accepted(self) -> frozenset[int]:
+        """Message ids taken on this end."""
+        return self._accepted
 
     def parse(self, data: bytes) -> list[tuple[int, tuple]]:
         """The valid, accepted messages of one datagram as ``(message id, wire values)``, in order."""
+        if data.__class__ is not bytes:
+            data = bytes(data)
+        fast = self._fast
+        out = []
+        end = len(data)
+        pos = 0
+        while pos < end:
+            entry = fast.get(data[pos + 5:pos + 10])
+            if entry is None or data[pos] != _MAGIC_V2 or data[pos + 2]:
+                return self._parse(data)
+            start = pos + _HEADER_V2_LEN
+            crc_at = start + data[pos + 1]
+            pos = crc_at + _CRC_LEN
+            if pos > end:
+                return self._parse(data)
+            msg_id, layout, extra, truncated = entry
+            if _crc16(data[start - 9:crc_at] + extra, 0xFFFF) != data[crc_at] | data[crc_at + 1] << 8:
+                return self._parse(data)
+            prefix, rest = truncated[crc_at - start]
+            if prefix is None:
+                out.append((msg_id, layout.unpack(data[start:crc_at] + rest)))
+            else:
+                out.append((msg_id, prefix.unpack_from(data, start) + rest))
+        return out
+
+    def _parse(self, data: bytes) -> list[tuple[int, tuple]]:
+        """:meth:`parse` by the general checks, counting every bad input."""
         stats = self.stats
-        accepted = self.accepted
+        accepted = self._accepted
         out = []
         end = len(data)
         pos = 0
@@ -741,7 +961,7 @@ class DatagramParser:
                     stats.unexpected_message += 1
                 elif _crc16(data[pos + 1:crc_at] + extra, 0xFFFF) != data[crc_at] | data[crc_at + 1] << 8:
                     malformed = True
-                elif data[pos + 5] != self.system or data[pos + 6] != self.component:
+                elif data[pos + 5] != self._system or data[pos + 6] != self._component:
                     stats.wrong_system += 1
                 elif msg_id not in accepted:
                     stats.unexpected_message += 1
@@ -819,8 +1039,6 @@ class UdpEndpoint:
         self.sock.setblocking(True)
         self.address = self.sock.getsockname()
         self._timeout_ms = 0  # the SO_RCVTIMEO set; 0 (block forever) is never set
-        self._buf = bytearray(_RECV_BUFFER)
-        self._view = memoryview(self._buf)
 
     def send(self, data: bytes, address: tuple[str, int]) -> None:
         """Send one datagram (or drop it, when loss injection is on)."""
@@ -837,17 +1055,17 @@ class UdpEndpoint:
     def _try_recv(self, flags: int = socket.MSG_DONTWAIT):
         """One datagram: at once (``MSG_DONTWAIT``) or within ``SO_RCVTIMEO`` (flags 0), else None."""
         try:
-            n, address = self.sock.recvfrom_into(self._buf, 0, flags)
+            data, address = self.sock.recvfrom(_RECV_BUFFER, flags)  # bytes at once: cheaper than recvfrom_into
         except (BlockingIOError, InterruptedError):
             return None
         except OSError as exc:  # e.g. an ICMP error reported on the socket
             log.debug("sim link: receive error ignored: %s", exc)
             return None
         self.stats.datagrams_in += 1
-        if n >= _RECV_BUFFER:
+        if len(data) >= _RECV_BUFFER:
             self.stats.malformed += 1  # oversized: truncated by the kernel
             return None
-        return bytes(self._view[:n]), address
+        return data, address
 
     def receive(self, timeout_s: float):
         """One datagram as ``(bytes, address)``, or None after ``timeout_s`` wall-clock seconds.

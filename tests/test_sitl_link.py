@@ -10,11 +10,14 @@ guard (at most 30 s for a whole flight, a few seconds otherwise).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
+import math
 import os
 import random
 import signal
 import socket
+import struct
 import subprocess
 import sys
 import time
@@ -26,7 +29,9 @@ import pytest
 
 from proc_util import kill_groups
 from pymavlink.dialects.v20 import common as mavlink2
+from pymavlink.generator import mavcrc
 
+import sitl.link as link_module
 from firmware_py.autopilot_main import add_software_options, build_software
 from firmware_py.hil_link import FlightSoftware
 from sitl.airframe import reference_airframe
@@ -378,6 +383,208 @@ def test_parser_counts_every_kind_of_bad_input():
     assert [values[0] for _, values in parser.parse(b"\x00\x13" + good)] == [4000] and stats.malformed == 5
     with pytest.raises(ValueError, match="not in the MAVLink dialect"):
         DatagramParser(1, AUTOPILOT_COMPONENT, (999999,), stats)
+
+
+def _sim_link_datagrams(n: int, seed: int = 9):
+    """``n`` frames of what the two ends of the sim link send, from both presets with GNSS, as datagrams."""
+    rng = random.Random(seed)
+    home = Home()
+    vehicle, autopilot = Packer(1, VEHICLE_COMPONENT), Packer(1, AUTOPILOT_COMPONENT)
+    for preset_name in ("gps", "mocap_gps"):
+        plant = Plant(on_ground=False, position_ned_m=(1.0, -2.0, -3.0))
+        sensors = SensorSuite(preset_name, seed=seed)
+        hover = plant.airframe.hover_rotor_speed_rad_s
+        for k in range(n):
+            truth = plant.truth
+            frame = sensors.sample(truth)
+            msgs = frame_messages(frame)
+            if k % 5 == 0:
+                msgs.insert(0, truth_message(truth, home))
+            command = ActuatorCommand((hover + rng.uniform(-9, 9), hover), (rng.uniform(-0.1, 0.1), 0.0),
+                                      armed=k % 7 != 3)
+            answer = [command_message(command, frame.time_us, SCALE)]
+            if k % 11 == 0:
+                answer += notice_messages(AUTOPILOT_COMPONENT, k % 2 == 0, f"end {k}")
+            yield vehicle.pack(msgs), autopilot.pack(answer)
+            plant.step(command, 0.004)
+
+
+class _CountingParser(DatagramParser):
+    """A parser that counts the datagrams its fast path handed to the general checks."""
+
+    general = 0
+
+    def _parse(self, data):
+        self.general += 1
+        return super()._parse(data)
+
+
+def test_parser_fast_path_gives_what_the_general_checks_give():
+    rng = random.Random(12)
+    frames_in = (ID_HIL_SENSOR, ID_HIL_GPS, ID_ATT_POS_MOCAP, ID_ACTUATOR_OUTPUT_STATUS, ID_HIL_STATE_QUATERNION,
+                 ID_HEARTBEAT, ID_STATUSTEXT)
+    answers_in = (ID_HIL_ACTUATOR_CONTROLS, ID_HEARTBEAT, ID_STATUSTEXT)
+    fast_stats, general_stats = LinkStats(), LinkStats()
+    ends = [(_CountingParser(1, VEHICLE_COMPONENT, frames_in, fast_stats),
+             DatagramParser(1, VEHICLE_COMPONENT, frames_in, general_stats)),
+            (_CountingParser(1, AUTOPILOT_COMPONENT, answers_in, fast_stats),
+             DatagramParser(1, AUTOPILOT_COMPONENT, answers_in, general_stats))]
+    signer = mavlink2.MAVLink(None, 1, VEHICLE_COMPONENT)
+    signer.signing.secret_key = bytes(range(32))
+    signer.signing.sign_outgoing = True
+    signed = pymavlink_message(*heartbeat_message(VEHICLE_COMPONENT, mavlink2.MAV_STATE_STANDBY)).pack(signer)
+    others = [signed, _pymavlink_pack(2, VEHICLE_COMPONENT, [heartbeat_message(0, 3)]),
+              _pymavlink_pack(1, AUTOPILOT_COMPONENT + 1, [heartbeat_message(0, 3)]),
+              _pymavlink_pack(1, VEHICLE_COMPONENT, [mavlink2.MAVLink_attitude_message(0, 0, 0, 0, 0, 0, 0)]),
+              mavlink2.MAVLink_heartbeat_message(2, 0, 0, 0, 0, 3).pack(mavlink2.MAVLink(None, 1, 1),
+                                                                       force_mavlink1=True)]
+    valid = mangled = 0
+    for datagrams in _sim_link_datagrams(150):
+        for (fast, general), data in zip(ends, datagrams):
+            before = fast.general
+            assert fast.parse(data) == general._parse(data) != []
+            assert fast.general == before  # the datagrams of the sim link all take the fast path
+            valid += 1
+            for _ in range(3):
+                bad = bytearray(data)
+                mangle = rng.randrange(8)
+                if mangle == 0:
+                    bad = bad[:rng.randrange(len(bad))]
+                elif mangle == 1:
+                    bad[rng.randrange(len(bad))] ^= 1 << rng.randrange(8)
+                elif mangle == 2:
+                    bad[rng.randrange(len(bad))] = rng.choice((0xFD, 0xFE, 0x00, 0x01, 0x02, 0xFF))
+                elif mangle == 3:
+                    bad = bytes(rng.randrange(256) for _ in range(rng.randrange(1, 12))) + bad
+                elif mangle == 4:
+                    bad += bytes(rng.randrange(256) for _ in range(rng.randrange(1, 12)))
+                elif mangle == 5:
+                    at = rng.choice([i for i, b in enumerate(bad) if b == 0xFD]) + rng.choice((1, 2, 5, 6, 7, 8, 9))
+                    if at < len(bad):
+                        bad[at] = rng.randrange(256)  # a length, flags or id byte of some frame
+                else:
+                    cut = rng.randrange(len(bad))
+                    bad = bad[:cut] + rng.choice(others) + bad[cut:]
+                bad = bytes(bad)
+                assert fast.parse(bad) == general._parse(bad), bad.hex()
+                mangled += 1
+    assert fast_stats == general_stats
+    assert min(fast_stats.malformed, fast_stats.not_mavlink2, fast_stats.wrong_system,
+               fast_stats.unexpected_message) > 0
+    assert valid == 600 and mangled == 1800
+    # Any bytes-like datagram parses as its bytes.
+    data = next(_sim_link_datagrams(1))[0]
+    fast = ends[0][0]
+    assert fast.parse(bytearray(data)) == fast.parse(memoryview(data)) == fast.parse(data) != []
+
+
+def _raw_frame(system: int, component: int, msg_id: int, payload: bytes, seq: int = 0) -> bytes:
+    """A MAVLink 2 frame of any payload bytes, its CRC by pymavlink."""
+    head = bytes((len(payload), 0, 0, seq, system, component, msg_id & 0xFF, msg_id >> 8 & 0xFF, msg_id >> 16))
+    crc = mavcrc.x25crc(head + payload)
+    crc.accumulate(bytes((mavlink2.mavlink_map[msg_id].crc_extra,)))
+    return b"\xfd" + head + payload + struct.pack("<H", crc.crc)
+
+
+def test_parser_fast_path_takes_payloads_of_every_length():
+    rng = random.Random(3)
+    accepted = (ID_HIL_SENSOR, ID_ACTUATOR_OUTPUT_STATUS, ID_HIL_ACTUATOR_CONTROLS, ID_STATUSTEXT)
+    fast, general = _CountingParser(1, 1, accepted, LinkStats()), DatagramParser(1, 1, accepted, LinkStats())
+    for msg_id in accepted:
+        size = mavlink2.mavlink_map[msg_id].unpacker.size
+        for n in range(size + 6):  # cut anywhere, full, and longer (fields of a newer dialect)
+            payload = bytes(rng.randrange(256) for _ in range(n))
+            data = _raw_frame(1, 1, msg_id, payload, n) + _raw_frame(1, 1, ID_HIL_SENSOR, payload[:20])
+            assert _bits(fast.parse(data)) == _bits(general._parse(data)) and len(general._parse(data)) == 2
+    assert fast.general == 0 and fast.stats == general.stats == LinkStats()
+
+
+def test_truncated_payloads_unpack_as_zero_padded_ones():
+    rng = random.Random(2)
+    for msg_id, cls in mavlink2.mavlink_map.items():
+        layout = cls.unpacker
+        payload = bytes(rng.randrange(256) for _ in range(layout.size))
+        for n, (prefix, rest) in enumerate(link_module._truncated(msg_id)):
+            expected = _bits(layout.unpack(payload[:n] + bytes(layout.size - n)))
+            if prefix is None:
+                assert _bits(layout.unpack(payload[:n] + rest)) == expected
+            else:
+                assert prefix.size == n and _bits(prefix.unpack(payload[:n]) + rest) == expected
+        unpacked = sum(prefix is not None for prefix, _ in link_module._truncated(msg_id))
+        assert unpacked >= len(layout.unpack(bytes(layout.size))) + 1  # at least every end of a field
+    # HIL_SENSOR.fields_updated cut to 1 or 2 bytes (the usual lengths on the link) unpacks directly.
+    assert all(link_module._truncated(ID_HIL_SENSOR)[n][0] is not None for n in (61, 62))
+
+
+def test_packer_cuts_trailing_zeros_as_pymavlink_when_they_change():
+    rng = random.Random(6)
+    packer = Packer(7, AUTOPILOT_COMPONENT)
+    choices = (0.0, -0.0, 1.5, 1e-45, math.inf, math.nan)
+    for k in range(400):
+        active = rng.choice((0, 1, 0b1111))
+        actuators = [rng.choice(choices) for _ in range(rng.choice((0, 1, 4, 32)))]
+        feedback = (ID_ACTUATOR_OUTPUT_STATUS, (rng.choice((0, 1, 4000 * k)), active,
+                                                *actuators, *[0.0] * (32 - len(actuators))))
+        heartbeat = (ID_HEARTBEAT, tuple(rng.choice((0, 0, 1, 255)) for _ in range(6)))
+        text = (ID_STATUSTEXT, (rng.choice((0, 6)), rng.choice((b"", b"a", b"x" * 50, b"a\0b")), 0,
+                                rng.choice((0, 3))))
+        messages = rng.sample([feedback, heartbeat, text], rng.randrange(1, 4))
+        seq = packer.seq
+        assert packer.pack(messages) == _pymavlink_pack(7, AUTOPILOT_COMPONENT, messages, seq)
+    for k in range(1500):  # texts of every length: the kept headers stay bounded
+        messages = [(ID_STATUSTEXT, (6, b"t" * (k % 51), 0, 0))]
+        seq = packer.seq
+        assert packer.pack(messages) == _pymavlink_pack(7, AUTOPILOT_COMPONENT, messages, seq)
+    assert len(packer._encodings[ID_STATUSTEXT][2]) <= link_module._HEADERS_KEPT
+    with pytest.raises(ValueError, match="system id"):
+        Packer(256, 1)
+    with pytest.raises(AttributeError):
+        packer.system = 3  # the header bytes are built per sender
+
+
+def _bits(value):
+    """``value`` with every float replaced by its bit pattern (NaN == NaN, 0.0 != -0.0)."""
+    if isinstance(value, float):
+        return struct.pack("<d", value)
+    if isinstance(value, (tuple, list)):
+        return tuple(_bits(v) for v in value)
+    if dataclasses.is_dataclass(value):
+        return type(value).__name__, tuple(_bits(getattr(value, f.name)) for f in dataclasses.fields(value))
+    return value
+
+
+def _edge_frames():
+    """Frames with values at the edges of float32: overflow, NaN, -0.0, subnormal, zero feedback."""
+    base = next(f for f in _frames("mocap_gps", 300) if f.gps is not None and f.pose is not None)
+    yield base
+    yield dataclasses.replace(base, accel_frd_m_s2=(1e39, -1e39, math.nan), gyro_frd_rad_s=(-0.0, 1e-46, 3.4e38),
+                              servo_position_m=(0.0, 0.0), rotor_speed_rad_s=(0.0, -0.0), baro_pressure_pa=1e45,
+                              mag_updated=False, baro_updated=False, gps=None)
+    yield dataclasses.replace(base, pose=dataclasses.replace(base.pose, position_std_m=1e30, attitude_std_rad=math.nan,
+                                                             position_ned_m=(1e39, -0.0, math.inf)),
+                              temperature_c=math.inf)
+    yield dataclasses.replace(base, gps=None, pose=None, mag_updated=0, baro_updated=1)
+
+
+def test_quantise_functions_equal_encode_then_decode():
+    parser = DatagramParser(1, VEHICLE_COMPONENT, (ID_HIL_SENSOR, ID_ACTUATOR_OUTPUT_STATUS, ID_HIL_GPS,
+                                                   ID_ATT_POS_MOCAP), LinkStats())
+    packer = Packer(1, VEHICLE_COMPONENT)
+    frames = [*_frames("gps", 100), *_frames("mocap_gps", 100), *_edge_frames()]
+    for frame in frames:
+        msgs = dict(parser.parse(packer.pack(frame_messages(frame))))
+        wire = frame_from_messages(msgs[ID_HIL_SENSOR], msgs[ID_ACTUATOR_OUTPUT_STATUS], msgs.get(ID_HIL_GPS),
+                                   msgs.get(ID_ATT_POS_MOCAP))
+        assert _bits(quantise_frame(frame)) == _bits(wire)
+    answers = DatagramParser(1, AUTOPILOT_COMPONENT, (ID_HIL_ACTUATOR_CONTROLS,), LinkStats())
+    rng = random.Random(8)
+    values = (0.0, -0.0, 1e-300, 1e300, -1e300, math.inf, math.nan, 140.0, 0.05)
+    for k in range(300):
+        command = ActuatorCommand((rng.choice(values), rng.uniform(-300, 300)),
+                                  (rng.uniform(-0.2, 0.2), rng.choice(values)), armed=rng.choice((True, False, 0, 1)))
+        (_, wire), = answers.parse(Packer(1, AUTOPILOT_COMPONENT).pack([command_message(command, k, SCALE)]))
+        assert _bits(quantise_command(command, SCALE)) == _bits(command_from_message(wire, SCALE))
+        assert wire[0] == k and len(wire) == 19
 
 
 def test_endpoint_receive_waits_within_its_timeout_and_never_blocks_on_zero():

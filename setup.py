@@ -1,9 +1,11 @@
 """Build of the optional compiled kernels; everything else is declared in pyproject.toml.
 
-``sitl/_native.c`` (the plant) and ``firmware_py/control/_native.c`` (the control law) are
-generated from their Python equations (``python -m sitl.codegen``, ``python -m
-firmware_py.control.law``). Without a C compiler the build skips them and both run
-interpreted.
+Each kernel's C is generated from its Python equations and committed: ``sitl/_native.c``
+(the plant, ``python -m sitl.codegen``), ``sitl/_sensors_native.c`` (the sensor suite,
+``python -m sitl.sensor_kernel``), ``firmware_py/control/_native.c`` (the control law,
+``python -m firmware_py.control.law``) and ``firmware_py/estimation/_native.c`` (the
+estimator, ``python -m firmware_py.estimation.kernel``). Without a C compiler the build
+skips them and all run interpreted.
 """
 
 from setuptools import Extension, setup
@@ -16,6 +18,8 @@ setup(
         Extension("sitl._native", ["sitl/_native.c"], extra_compile_args=_FLAGS, optional=True),
         Extension("sitl._sensors_native", ["sitl/_sensors_native.c"], extra_compile_args=_FLAGS, optional=True),
         Extension("firmware_py.control._native", ["firmware_py/control/_native.c"], extra_compile_args=_FLAGS,
+                  optional=True),
+        Extension("firmware_py.estimation._native", ["firmware_py/estimation/_native.c"], extra_compile_args=_FLAGS,
                   optional=True),
     ]
 )

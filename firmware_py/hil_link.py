@@ -65,17 +65,30 @@ class FlightSoftware:
     def __init__(self, autopilot: AutopilotLike, services: Iterable[LinkService] = ()) -> None:
         self.autopilot = autopilot
         self.services: list[LinkService] = list(services)
-        #: Latest ground truth from the vehicle (HIL_STATE_QUATERNION), for logs only.
-        self.truth: HilTruth | None = None
-        #: The wire values of the HIL_STATE_QUATERNION it came in (forwarded to the ground
-        #: station in SITL; :func:`sitl.link.pymavlink_message` makes a message of them).
+        #: The wire values of the vehicle's latest HIL_STATE_QUATERNION (forwarded to the
+        #: ground station in SITL; :func:`sitl.link.pymavlink_message` makes a message of them).
         self.truth_message: tuple | None = None
+        self._truth: HilTruth | None = None
+        self._truth_home: Home | None = None
         #: Set by :meth:`request_finish`: the reason the run ends, else None.
         self.finish_reason: str | None = None
         self.finish_ok = True
         self.frames = 0
         self._frame: SensorFrame | None = None
         self._command: ActuatorCommand | None = None
+
+    @property
+    def truth(self) -> HilTruth | None:
+        """Latest ground truth from the vehicle, for logs only (decoded on first use)."""
+        if self._truth is None and self.truth_message is not None:
+            self._truth = truth_from_message(self.truth_message, self._truth_home)
+        return self._truth
+
+    def receive_truth(self, values: tuple, home: Home) -> None:
+        """Take the wire values of a HIL_STATE_QUATERNION (positions decoded about ``home``)."""
+        self.truth_message = values
+        self._truth_home = home
+        self._truth = None
 
     @property
     def finished(self) -> bool:
@@ -281,8 +294,7 @@ class AutopilotLink:
         frame = frame_from_messages(sensor, feedback, gps, pose)
         software = self.software
         if truth is not None:
-            software.truth = truth_from_message(truth, self.home)
-            software.truth_message = truth
+            software.receive_truth(truth, self.home)
         if self.frames == 0:
             log.info("vehicle streaming: first frame at t = %.3f s", t * 1e-6)
         command = software.control(frame)

@@ -32,7 +32,7 @@ from .link import (
     EXIT_ERROR, EXIT_OK, EXIT_PEER_ABORTED, EXIT_PEER_TIMEOUT, EXIT_USAGE, ActuatorScale, LinkError, LinkTimeout,
     PeerAborted, StopRequested, VehicleLink, add_link_options, command_from_message, frame_messages,
     install_stop_handlers, nonnegative_float, parse_home, pin_cpus, positive_float, quantise_command, quantise_frame,
-    sim_port, system_id, truth_from_message, truth_message, write_stats,
+    sim_port, system_id, truth_message, write_stats,
 )
 from .messages import ActuatorCommand, SensorFrame, TruthState
 from .plant import Plant, PlantError
@@ -149,8 +149,7 @@ class InProcessPeer:
         """Step the flight software on the frame, return (its command, whether it ended the run)."""
         software = self.software
         if truth_msg is not None:
-            software.truth = truth_from_message(truth_msg[1], self.home)
-            software.truth_message = truth_msg[1]  # forwarded to the ground station, as behind the link
+            software.receive_truth(truth_msg[1], self.home)  # forwarded to the ground station, as behind the link
         finished = software.finished  # as behind the link: a request from frame k ends the run at k + 1
         command = quantise_command(software.step(quantise_frame(frame)), self.scale)
         if finished and not software.finish_ok:

@@ -792,6 +792,10 @@ def test_real_autopilot_same_trajectory_in_both_modes(procs, tmp_path):
     log = TrajectoryLog(tmp_path / "real-inproc.traj")
     sim.run(InProcessPeer(software, scale, sim.home), 6.0, 0.0, log)
     log.close()
+    truth = software.truth  # decoded from the last HIL_STATE_QUATERNION on first use
+    assert truth is not None and software.truth is truth
+    assert abs(truth.time_us * 1e-6 - sim.plant.time_s) < 0.03
+    assert truth.position_ned_m[2] == pytest.approx(sim.plant.truth.position_ned_m[2], abs=0.05)
     assert two.trajectory[:, 22].max() == 1.0  # it armed within the 6 s
     assert _same_bits(read_trajectory(tmp_path / "real-inproc.traj"), two.trajectory)
 

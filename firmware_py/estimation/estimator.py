@@ -33,6 +33,13 @@ Design (docs/sensors-estimation.md has the measurements):
   measurements stay rejected for ``EKF_RST_TOUT`` is reset to them. ``healthy`` is false while
   the IMU, position or height measurements are missing (or all rejected) for longer than the
   timeouts, or pose attitudes keep being rejected.
+
+The arithmetic runs in :mod:`firmware_py.estimation.kernel` on one flat state buffer
+(attitude, gyro bias, output and delayed states, biases): a frame without measurements is one
+call; the measurements' common paths (attitude corrections, the history, the delayed
+stepping, the fusions) are one call each. The kernel is compiled where the build had a C
+compiler and is bit-identical to its interpreted form; this class keeps the validation,
+scheduling, gating decisions, resets, counters and logging.
 """
 
 from __future__ import annotations
@@ -40,10 +47,13 @@ from __future__ import annotations
 import heapq
 import logging
 import math
+from array import array
 from collections import deque
 from typing import Mapping
 
+from firmware_py.estimation import kernel
 from firmware_py.estimation.kalman import Cov3, Cov4
+from firmware_py.estimation.kernel import ACC_PREV, B, BG, F_NED, GYRO_PREV, OFFSET, Q, RATE, XD, XO
 from firmware_py.estimation.params import PARAMS
 from firmware_py.estimation.quaternion import (
     quat_conjugate, quat_from_euler, quat_multiply, quat_rotate, quat_to_rotvec,
@@ -56,14 +66,12 @@ __all__ = ["Estimator", "from_truth"]
 
 log = logging.getLogger(__name__)
 
-_ACC_LIMIT = 400.0  # m/s^2: beyond any IMU range, garbage
-_GYRO_LIMIT = 70.0  # rad/s
 _MAG_LIMIT = 10.0  # gauss
 _POS_LIMIT = 1.0e6  # m
 _VEL_LIMIT = 300.0  # m/s
 _ALT_MIN_M, _ALT_MAX_M = -2000.0, 50000.0
 # Negated limits as constants (a range check then costs no negation per sample).
-_ACC_MIN, _GYRO_MIN, _MAG_MIN, _POS_MIN = -_ACC_LIMIT, -_GYRO_LIMIT, -_MAG_LIMIT, -_POS_LIMIT
+_MAG_MIN, _POS_MIN = -_MAG_LIMIT, -_POS_LIMIT
 _HISTORY = 512  # attitude history entries (2 s at 250 Hz)
 _GAP_US = 50_000  # an IMU interval longer than this is counted as a gap
 _POSE_MODE_US = 500_000  # attitude is pose-aided while a pose attitude was fused this recently
@@ -75,8 +83,6 @@ _INIT_POS_VAR = 100.0
 _INIT_VEL_SD = 2.0
 _INIT_BIAS_SD = 0.3
 _INIT_OFFSET_SD = 0.5
-_TWO_PI = 2.0 * math.pi
-_atan2, _asin = math.atan2, math.asin
 _MODE_NAMES = ("gravity", "velocity", "pose")
 
 _COUNTERS = (
@@ -152,7 +158,7 @@ class Estimator:
         us = 1e6
         self._g = p["EKF_GRAVITY"]
         self._lever = (p["EKF_IMU_POS_X"], p["EKF_IMU_POS_Y"], p["EKF_IMU_POS_Z"])
-        self._has_lever = any(v != 0.0 for v in self._lever)
+        self._k = kernel.pack_consts(self._g, self._lever)
         self._q_acc = p["EKF_ACC_NOISE"] ** 2
         self._q_bias = p["EKF_ABIAS_NOISE"] ** 2
         self._q_offset = p["EKF_BARO_DRIFT"] ** 2
@@ -189,21 +195,16 @@ class Estimator:
         self._last_us: int | None = None
         self._start_us = 0
         self._last_imu_ok_us = 0
-        self._gyro_prev = (0.0, 0.0, 0.0)
-        self._acc_prev = (0.0, 0.0, 0.0)
-        self._f_ned = (0.0, 0.0, -self._g)
-        self._rate = (0.0, 0.0, 0.0)
+        # attitude, gyro bias, output position and velocity, NED acceleration bias, ... (kernel.STATE_FIELDS)
+        self._s = s = kernel.initial_state(self._g)
         self._mode = 0
         self._slow = 0
         # attitude
         if ini is not None:
             w, x, y, z = ini.quaternion_wxyz
             n = 1.0 / math.sqrt(w * w + x * x + y * y + z * z)
-            self._q = (w * n, x * n, y * n, z * n)
-            self._bg = tuple(ini.gyro_bias_rad_s)
-        else:
-            self._q = (1.0, 0.0, 0.0, 0.0)
-            self._bg = (0.0, 0.0, 0.0)
+            s[Q:Q + 4] = array("d", (w * n, x * n, y * n, z * n))
+            s[BG:BG + 3] = array("d", ini.gyro_bias_rad_s)
         self._aligned = ini is not None
         self._align_us: int | None = None
         self._att_by_pose = False
@@ -223,9 +224,11 @@ class Estimator:
             vn, ve, vd = ini.velocity_ned_m_s
         else:
             pn = pe = pd = vn = ve = vd = 0.0
-        self._xd = [pn, vn, pe, ve, pd, vd]
-        self._xo = [pn, vn, pe, ve, pd, vd]
-        self._b = [0.0, 0.0, 0.0]
+        s[XD:XD + 6] = s[XO:XO + 6] = array("d", (pn, vn, pe, ve, pd, vd))
+        view = memoryview(s)
+        self._xd = view[XD:XD + 6]  # the delayed and output states and the NED acceleration bias, in the buffer
+        self._xo = view[XO:XO + 6]
+        self._b = view[B:B + 3]
         self._offset = 0.0
         self._offset_set = False
         self._td_us = 0
@@ -299,102 +302,33 @@ class Estimator:
         last = self._last_us
         try:
             t_us = frame.time_us
-            ax, ay, az = frame.accel_frd_m_s2
-            gx, gy, gz = frame.gyro_frd_rad_s
-            ok = (
-                _ACC_MIN < ax < _ACC_LIMIT and _ACC_MIN < ay < _ACC_LIMIT and _ACC_MIN < az < _ACC_LIMIT
-                and _GYRO_MIN < gx < _GYRO_LIMIT and _GYRO_MIN < gy < _GYRO_LIMIT and _GYRO_MIN < gz < _GYRO_LIMIT
-                and isinstance(t_us, int) and (last is None or t_us > last)
-            )
-        except (TypeError, ValueError, AttributeError):
-            ok = False
-        if not ok:
+            accel = frame.accel_frd_m_s2
+            gyro = frame.gyro_frd_rad_s
+        except AttributeError:
             return self._reject_frame(frame)
-        if last is None:
-            return self._first_frame(frame, t_us, (ax, ay, az), (gx, gy, gz))
+        if not (isinstance(t_us, int) and (last is None or t_us > last)):
+            return self._reject_frame(frame)
+        if last is None or not self._aligned:
+            sample = kernel.imu_sample(accel, gyro)
+            if sample is None:
+                return self._reject_frame(frame)
+            if last is None:
+                return self._first_frame(frame, t_us, sample[:3], sample[3:])
+            self._align(sample[:3], frame.mag_frd_gauss if frame.mag_updated else None, t_us)
+        dt_us = t_us - last
+        dt = dt_us * 1e-6
+        # ---- attitude propagation, NED specific force, output prediction (one kernel call, which also
+        # range-checks the samples); the step is buffered for the delayed filter
+        step = kernel.step(self._k, self._s, dt, accel, gyro)
+        if step is None:
+            return self._reject_frame(frame)
+        an, ae, ad, out = step
         self._last_us = t_us
         self._last_imu_ok_us = t_us
-        if not self._aligned:
-            self._align((ax, ay, az), frame.mag_frd_gauss if frame.mag_updated else None, t_us)
-        dt_us = t_us - last
         if dt_us > _GAP_US:
             c["time_gaps"] += 1
-        dt = dt_us * 1e-6
-
-        # ---- attitude propagation with the trapezoidal body rate
-        bgx, bgy, bgz = self._bg
-        wx = gx - bgx
-        wy = gy - bgy
-        wz = gz - bgz
-        px, py, pz = self._gyro_prev
-        self._gyro_prev = (gx, gy, gz)
-        k = 0.25 * dt
-        hx = (wx + px - bgx) * k  # half the rotation vector of the step
-        hy = (wy + py - bgy) * k
-        hz = (wz + pz - bgz) * k
-        h2 = hx * hx + hy * hy + hz * hz
-        dw = 1.0 - 0.5 * h2
-        ds = 1.0 - h2 / 6.0
-        hx *= ds
-        hy *= ds
-        hz *= ds
-        qw, qx, qy, qz = self._q
-        qw, qx, qy, qz = (
-            qw * dw - qx * hx - qy * hy - qz * hz,
-            qw * hx + qx * dw + qy * hz - qz * hy,
-            qw * hy - qx * hz + qy * dw + qz * hx,
-            qw * hz + qx * hy - qy * hx + qz * dw,
-        )
-        n = 1.5 - 0.5 * (qw * qw + qx * qx + qy * qy + qz * qz)
-        qw *= n
-        qx *= n
-        qy *= n
-        qz *= n
-        self._q = q = (qw, qx, qy, qz)
-        self._rate = (wx, wy, wz)
         if self._pose_seen:
-            self._hist.append((t_us, q, self._corr))
-
-        # ---- specific force of the frame centre, in NED
-        if self._has_lever:
-            rx, ry, rz = self._lever
-            wr = wx * rx + wy * ry + wz * rz
-            w2 = wx * wx + wy * wy + wz * wz
-            ax -= wx * wr - rx * w2
-            ay -= wy * wr - ry * w2
-            az -= wz * wr - rz * w2
-        xx = qx * qx
-        yy = qy * qy
-        zz = qz * qz
-        xy = qx * qy
-        xz = qx * qz
-        yz = qy * qz
-        wxq = qw * qx
-        wyq = qw * qy
-        wzq = qw * qz
-        fn = (1.0 - 2.0 * (yy + zz)) * ax + 2.0 * (xy - wzq) * ay + 2.0 * (xz + wyq) * az
-        fe = 2.0 * (xy + wzq) * ax + (1.0 - 2.0 * (xx + zz)) * ay + 2.0 * (yz - wxq) * az
-        fd = 2.0 * (xz - wyq) * ax + 2.0 * (yz + wxq) * ay + (1.0 - 2.0 * (xx + yy)) * az
-        self._f_ned = (fn, fe, fd)
-        an0, ae0, ad0 = self._acc_prev
-        ad = fd + self._g
-        self._acc_prev = (fn, fe, ad)
-        an = 0.5 * (fn + an0)
-        ae = 0.5 * (fe + ae0)
-        ad = 0.5 * (ad + ad0)
-
-        # ---- output prediction; the step is buffered for the delayed filter
-        pn, vn, pe, ve, pd, vd = self._xo
-        bn, be, bd = self._b
-        un = an - bn
-        ue = ae - be
-        ud = ad - bd
-        h = 0.5 * dt
-        self._xo = [
-            pn + (vn + h * un) * dt, vn + un * dt,
-            pe + (ve + h * ue) * dt, ve + ue * dt,
-            pd + (vd + h * ud) * dt, vd + ud * dt,
-        ]
+            self._hist.append((t_us, out[3], self._corr))
         inputs = self._inputs
         inputs.append((last, t_us, dt, an, ae, ad, self._moved))
 
@@ -408,21 +342,26 @@ class Estimator:
         else:
             mode = 0
         self._mode = mode
+        changed = False  # whether the state changed after the prediction (then the output is computed again)
         if frame.mag_updated and mode != 2 and t_us - self._last_mag_try_us >= _MAG_MIN_INTERVAL_US:
             self._last_mag_try_us = t_us
             self._mag(frame.mag_frd_gauss, t_us)
+            changed = True
         if frame.baro_updated:
             self._queue_baro(frame.baro_altitude_m, t_us)
         if frame.pose is not None:
             self._pose(frame.pose, t_us)
+            changed = True
         if frame.gps is not None:
             self._queue_gps(frame.gps, t_us)
         # the delayed filter advances (in one go) when a measurement is due at the horizon
         meas = self._meas
         if (meas and meas[0][0] <= t_us - self._delay_us) or len(inputs) > _MAX_PENDING:
             self._run_delayed(t_us)
+            changed = True
         if mode == 0:
             self._gravity_tilt(dt)
+            changed = True
 
         try:
             m0, m1 = frame.servo_position_m
@@ -433,7 +372,7 @@ class Estimator:
                 self._rotor = (r0, r1)
         except (TypeError, ValueError):
             pass
-        return self._output(t_us)
+        return self._output(t_us, kernel.output_step(self._s) if changed else out)
 
     # ------------------------------------------------------------------ frame helpers
     def _reject_frame(self, frame: object) -> EstimatorState:
@@ -466,13 +405,13 @@ class Estimator:
         self._last_us = self._start_us = self._last_imu_ok_us = self._td_us = t_us
         self._last_h_ok_us = self._last_v_ok_us = self._last_mag_ok_us = t_us
         self._ph.time_us = self._pv.time_us = t_us
-        self._gyro_prev = gyro
+        s = self._s
+        s[GYRO_PREV:GYRO_PREV + 3] = array("d", gyro)
         if not self._aligned:
             self._align(acc, frame.mag_frd_gauss if frame.mag_updated else None, t_us)
-        q = self._q
-        fn, fe, fd = quat_rotate(q, acc)
-        self._f_ned = (fn, fe, fd)
-        self._acc_prev = (fn, fe, fd + self._g)
+        fn, fe, fd = quat_rotate(self._q, acc)
+        s[F_NED:F_NED + 3] = array("d", (fn, fe, fd))
+        s[ACC_PREV:ACC_PREV + 3] = array("d", (fn, fe, fd + self._g))
         if frame.baro_updated:
             self._queue_baro(frame.baro_altitude_m, t_us)
         if frame.pose is not None:
@@ -480,7 +419,7 @@ class Estimator:
         if frame.gps is not None:
             self._queue_gps(frame.gps, t_us)
         self._run_delayed(t_us)
-        return self._output(t_us)
+        return self._output(t_us, kernel.output_step(s))
 
     def _align(self, acc: tuple, mag: object, t_us: int) -> None:
         ax, ay, az = acc
@@ -500,25 +439,24 @@ class Estimator:
                  math.degrees(roll), math.degrees(pitch), math.degrees(yaw))
 
     # ------------------------------------------------------------------ attitude aiding
+    @property
+    def _q(self) -> tuple[float, float, float, float]:
+        """The attitude (body to NED), from the state buffer."""
+        s = self._s
+        return s[Q], s[Q + 1], s[Q + 2], s[Q + 3]
+
+    @_q.setter
+    def _q(self, q: tuple) -> None:
+        self._s[Q:Q + 4] = array("d", q)
+
     def _rotate_world(self, ex: float, ey: float, ez: float) -> None:
         """Apply a small world-frame rotation (rad) to the attitude and record it."""
-        hx = 0.5 * ex
-        hy = 0.5 * ey
-        hz = 0.5 * ez
-        qw, qx, qy, qz = self._q
-        w = qw - hx * qx - hy * qy - hz * qz
-        x = qx + hx * qw + hy * qz - hz * qy
-        y = qy - hx * qz + hy * qw + hz * qx
-        z = qz + hx * qy - hy * qx + hz * qw
-        n = 1.0 / math.sqrt(w * w + x * x + y * y + z * z)
-        self._q = (w * n, x * n, y * n, z * n)
-        qw, qx, qy, qz = self._corr
-        w = qw - hx * qx - hy * qy - hz * qz
-        x = qx + hx * qw + hy * qz - hz * qy
-        y = qy - hx * qz + hy * qw + hz * qx
-        z = qz + hx * qy - hy * qx + hz * qw
-        n = 1.5 - 0.5 * (w * w + x * x + y * y + z * z)  # first-order renormalisation (the step is small)
-        self._corr = (w * n, x * n, y * n, z * n)
+        self._corr = kernel.rotate_step(self._s, ex, ey, ez, 0.0, 0.0, 0.0, 0.0, 0.0, *self._corr)
+
+    def _rotate_world_with_bias(self, rx: float, ry: float, rz: float, k: float, ex: float, ey: float,
+                                ez: float) -> None:
+        """:meth:`_rotate_world` by ``r``, then the integral action: gyro bias -= k R^T e."""
+        self._corr = kernel.rotate_step(self._s, rx, ry, rz, k, ex, ey, ez, 1.0, *self._corr)
 
     def _rotate_world_exact(self, err: tuple) -> None:
         angle = math.sqrt(err[0] ** 2 + err[1] ** 2 + err[2] ** 2)
@@ -528,16 +466,6 @@ class Estimator:
         dq = (math.cos(0.5 * angle), err[0] * s, err[1] * s, err[2] * s)
         self._q = _normalized(quat_multiply(dq, self._q))
         self._corr = _normalized(quat_multiply(dq, self._corr))
-
-    def _bias_from_world(self, k: float, ex: float, ey: float, ez: float) -> None:
-        """Integral action: gyro bias -= k R^T e."""
-        w, x, y, z = self._q
-        gx, gy, gz = self._bg
-        self._bg = (
-            gx - k * ((1.0 - 2.0 * (y * y + z * z)) * ex + 2.0 * (x * y + w * z) * ey + 2.0 * (x * z - w * y) * ez),
-            gy - k * (2.0 * (x * y - w * z) * ex + (1.0 - 2.0 * (x * x + z * z)) * ey + 2.0 * (y * z + w * x) * ez),
-            gz - k * (2.0 * (x * z + w * y) * ex + 2.0 * (y * z - w * x) * ey + (1.0 - 2.0 * (x * x + y * y)) * ez),
-        )
 
     def _note_att_error(self, e2: float, dt: float) -> None:
         """Low-pass (1 s) the squared attitude innovation, for the convergence check."""
@@ -558,18 +486,21 @@ class Estimator:
             return
         if not self._aligned:
             return
-        qw, qx, qy, qz = self._q
-        mn = (1.0 - 2.0 * (qy * qy + qz * qz)) * mx + 2.0 * (qx * qy - qw * qz) * my + 2.0 * (qx * qz + qw * qy) * mz
-        me = 2.0 * (qx * qy + qw * qz) * mx + (1.0 - 2.0 * (qx * qx + qz * qz)) * my + 2.0 * (qy * qz - qw * qx) * mz
-        if mn * mn + me * me < 1e-6:
+        last = self._last_mag_us
+        dt = 0.0
+        if last is not None:
+            dt = (t_us - last) * 1e-6
+            if dt > 0.5:
+                dt = 0.5
+        p = self.params
+        r = kernel.mag_step(self._s, mx, my, mz, self._decl, self._mag_gate, 0.0 if last is None else 1.0, dt,
+                            p["EKF_ATT_TAU_MAG"], p["EKF_GB_KI_MAG"], *self._corr)
+        status = r[4]
+        if status == 0.0:
             self.counters["mag_invalid"] += 1
             return
-        err = self._decl - math.atan2(me, mn)
-        if err > math.pi:
-            err -= _TWO_PI
-        elif err < -math.pi:
-            err += _TWO_PI
-        if err > self._mag_gate or err < -self._mag_gate:
+        if status == 1.0:
+            err = r[5]
             self.counters["mag_gated"] += 1
             if t_us - self._last_mag_ok_us < self._rst_us:
                 return
@@ -578,26 +509,16 @@ class Estimator:
             self._rotate_world(0.0, 0.0, err)
             self._last_mag_ok_us = self._last_mag_us = t_us
             return
-        last = self._last_mag_us
         self._last_mag_us = self._last_mag_ok_us = t_us
-        if last is None:
-            return
-        dt = (t_us - last) * 1e-6
-        if dt > 0.5:
-            dt = 0.5
-        p = self.params
-        self._rotate_world(0.0, 0.0, err * dt / (p["EKF_ATT_TAU_MAG"] + dt))
-        # gyro bias -= ki dt R^T (0, 0, err): the third row of R
-        k = p["EKF_GB_KI_MAG"] * dt * err
-        gx, gy, gz = self._bg
-        self._bg = (gx - k * 2.0 * (qx * qz - qw * qy), gy - k * 2.0 * (qy * qz + qw * qx),
-                    gz - k * (1.0 - 2.0 * (qx * qx + qy * qy)))
+        if last is not None:
+            self._corr = r[:4]
 
     def _tilt_from_bias(self, t_us: int) -> None:
         """Move the horizontal NED acceleration bias into the tilt (GNSS-aided levelling)."""
         last = self._last_tilt_us
         self._last_tilt_us = t_us
-        fd = self._f_ned[2]
+        s = self._s
+        fd = s[F_NED + 2]
         if self._mode == 2 or last is None or fd > -2.0:
             return
         dt = (t_us - last) * 1e-6
@@ -605,21 +526,23 @@ class Estimator:
             dt = 0.5
         p = self.params
         k = dt / (p["EKF_TILT_TAU"] + dt)
-        bn, be, bd = self._b
+        bn = s[B]
+        be = s[B + 1]
         ex = be / fd  # b = f x theta with f = (0, 0, fd)
         ey = -bn / fd
-        self._rotate_world(k * ex, k * ey, 0.0)
-        self._bias_from_world(p["EKF_GB_KI_TILT"] * dt, ex, ey, 0.0)
-        self._b = [bn - k * bn, be - k * be, bd]
+        self._rotate_world_with_bias(k * ex, k * ey, 0.0, p["EKF_GB_KI_TILT"] * dt, ex, ey, 0.0)
+        s[B] = bn - k * bn
+        s[B + 1] = be - k * be
         mn, me = self._moved
         self._moved = (mn + k * bn, me + k * be)
         self._note_att_error(ex * ex + ey * ey, dt)
 
     def _gravity_tilt(self, dt: float) -> None:
         """Fallback levelling to the gravity vector, only while no position aiding exists."""
-        fn, fe, fd = self._f_ned
+        s = self._s
+        fn, fe, fd = s[F_NED:F_NED + 3]
         p = self.params
-        wx, wy, wz = self._rate
+        wx, wy, wz = s[RATE:RATE + 3]
         if fd > -1.0 or wx * wx + wy * wy + wz * wz > 0.25:
             return
         if abs(math.sqrt(fn * fn + fe * fe + fd * fd) - self._g) > p["EKF_GRAV_GATE"]:
@@ -627,34 +550,11 @@ class Estimator:
         k = dt / p["EKF_GRAV_TAU"]
         ex = fe / fd
         ey = -fn / fd
-        self._rotate_world(k * ex, k * ey, 0.0)
-        self._bias_from_world(p["EKF_GB_KI_TILT"] * dt, ex, ey, 0.0)
+        self._rotate_world_with_bias(k * ex, k * ey, 0.0, p["EKF_GB_KI_TILT"] * dt, ex, ey, 0.0)
 
     def _history_attitude(self, t_us: int) -> tuple | None:
-        """The current best estimate of the attitude at an earlier instant.
-
-        The history holds each frame's attitude with the product ``C`` of the world-frame
-        corrections made up to then; corrections made since apply as ``C_now C_then^-1``.
-        """
-        hist = self._hist
-        if not hist or t_us < hist[0][0]:
-            return None
-        i = len(hist) - 1
-        while i > 0 and hist[i][0] > t_us:
-            i -= 1
-        t0, q0, c0 = hist[i]
-        if t0 < t_us and i + 1 < len(hist):
-            t1, q1, c1 = hist[i + 1]
-            if c1 is not c0:
-                q1 = _left_correct(c0, c1, q1)
-            s = (t_us - t0) / (t1 - t0)
-            aw, ax, ay, az = q0
-            bw, bx, by, bz = q1
-            if aw * bw + ax * bx + ay * by + az * bz < 0.0:
-                bw, bx, by, bz = -bw, -bx, -by, -bz
-            q0 = _normalized((aw + s * (bw - aw), ax + s * (bx - ax), ay + s * (by - ay), az + s * (bz - az)))
-        corr = self._corr
-        return q0 if c0 is corr else _left_correct(corr, c0, q0)
+        """The current best estimate of the attitude at an earlier instant (:func:`kernel.history_attitude`)."""
+        return kernel.history_attitude(self._hist, t_us, self._corr)
 
     def _pose(self, pose: PoseFix, t_us: int) -> None:
         c = self.counters
@@ -678,8 +578,7 @@ class Estimator:
         if t_m is None:
             c["pose_stale"] += 1
             return
-        n = 1.0 / math.sqrt(n2)
-        self._pose_attitude((w * n, x * n, y * n, z * n), t_m, t_us)
+        self._pose_attitude(w, x, y, z, t_m, t_us)
         if not (isinstance(sd, (int, float)) and 0.0 <= sd < 1e3):
             sd = 0.0
         floor = self._ev_p_min
@@ -708,15 +607,15 @@ class Estimator:
         self._pose_acc = None
         self._push(round(t_sum / n), "pose", (sn / n, se / n, sd_sum / n, sd / math.sqrt(n)))
 
-    def _pose_attitude(self, qm: tuple, t_m: int, t_us: int) -> None:
-        q_then = self._history_attitude(t_m)
-        if q_then is None and self._att_by_pose:
-            self.counters["pose_stale"] += 1
-            return
-        self._last_pose_try_us = t_m
+    def _pose_attitude(self, w: float, x: float, y: float, z: float, t_m: int, t_us: int) -> None:
+        """Correct the attitude with a pose's (valid, not normalised) attitude of validity time ``t_m``."""
         if not self._att_by_pose:
             # the first pose: take its attitude outright
-            err = quat_to_rotvec(quat_multiply(qm, quat_conjugate(q_then if q_then is not None else self._q)))
+            n = 1.0 / math.sqrt(w * w + x * x + y * y + z * z)
+            q_then = self._history_attitude(t_m)
+            self._last_pose_try_us = t_m
+            err = quat_to_rotvec(quat_multiply((w * n, x * n, y * n, z * n),
+                                               quat_conjugate(q_then if q_then is not None else self._q)))
             self._rotate_world_exact(err)
             self._att_by_pose = self._aligned = True
             if self._align_us is None:
@@ -724,32 +623,37 @@ class Estimator:
             self._last_pose_att_us = t_m
             log.info("estimator: attitude aligned to the external pose")
             return
-        # world-frame error qm * q_then^-1; twice its vector part is the rotation vector to O(angle^3)
-        aw, ax, ay, az = qm
-        bw, bx, by, bz = q_then
-        dw = aw * bw + ax * bx + ay * by + az * bz
-        sign = 2.0 if dw >= 0.0 else -2.0
-        ex = sign * (-aw * bx + ax * bw - ay * bz + az * by)
-        ey = sign * (-aw * by + ax * bz + ay * bw - az * bx)
-        ez = sign * (-aw * bz - ax * by + ay * bx + az * bw)
-        e2 = ex * ex + ey * ey + ez * ez
         last_ok = self._last_pose_att_us
-        if e2 > self._att_gate2:
+        dt = 0.0 if last_ok is None else (t_m - last_ok) * 1e-6
+        if dt < 0.0:
+            dt = 0.0
+        elif dt > 0.5:
+            dt = 0.5
+        p = self.params
+        # the world-frame error q_pose * q_then^-1 (twice its vector part, q_then the estimate of t_m from
+        # the history), gated, corrects attitude and gyro bias
+        r = kernel.pose_step(self._s, self._hist, t_m, w, x, y, z, self._att_gate2, dt / (p["EKF_ATT_TAU_EV"] + dt),
+                             p["EKF_GB_KI_EV"] * dt, self._corr, self._att_err2, dt)
+        if r is None:
+            self.counters["pose_stale"] += 1
+            return
+        self._last_pose_try_us = t_m
+        if not r[4]:
             self.counters["pose_att_gated"] += 1
             if last_ok is not None and t_m - last_ok < self._rst_us:
                 return
+            e2 = r[5]
             log.warning("estimator: attitude reset to the external pose (error %.1f deg)", math.degrees(math.sqrt(e2)))
             self.counters["resets"] += 1
-            self._rotate_world_exact(quat_to_rotvec(quat_multiply(qm, quat_conjugate(q_then))))
+            n = 1.0 / math.sqrt(w * w + x * x + y * y + z * z)
+            q_then = self._history_attitude(t_m)
+            self._rotate_world_exact(quat_to_rotvec(quat_multiply((w * n, x * n, y * n, z * n),
+                                                                  quat_conjugate(q_then))))
             self._last_pose_att_us = t_m
             return
-        dt = 0.0 if last_ok is None else min(max((t_m - last_ok) * 1e-6, 0.0), 0.5)
+        self._corr = r[:4]
         self._last_pose_att_us = t_m
-        p = self.params
-        k = dt / (p["EKF_ATT_TAU_EV"] + dt)
-        self._rotate_world(k * ex, k * ey, k * ez)
-        self._bias_from_world(p["EKF_GB_KI_EV"] * dt, ex, ey, ez)
-        self._note_att_error(e2, dt)
+        self._att_err2 = r[6]
 
     # ------------------------------------------------------------------ position measurements
     def _validity(self, stamp: object, t_us: int, default_delay_us: int) -> int | None:
@@ -824,40 +728,22 @@ class Estimator:
         horizon = t_us - self._delay_us
         inputs = self._inputs
         meas = self._meas
-        popleft = inputs.popleft
-        xd = self._xd
-        pn, vn, pe, ve, pd, vd = xd
-        bn, be, bd = self._b
-        moved_now = self._moved
+        s = self._s
+        while True:
+            # the buffered steps up to the horizon or to the next measurement's step, in one call
+            t1 = kernel.advance(s, inputs, horizon, meas[0][0] if meas else None, self._moved)
+            if t1 is not None:
+                self._td_us = t1
+            if not (inputs and inputs[0][1] <= horizon and meas and meas[0][0] < inputs[0][1]):
+                break
+            # measurements inside the next step: fused at its start, with its input
+            t0, t1, dt, an, ae, ad, moved = inputs[0]
+            self._td_us = t0
+            while meas and meas[0][0] < t1:
+                t_m, _, kind, payload = heapq.heappop(meas)
+                mn, me = self._moved
+                self._fuse(kind, payload, t_m, t0, an - (mn - moved[0]), ae - (me - moved[1]), ad, t_us)
         t1 = self._td_us
-        while inputs and inputs[0][1] <= horizon:
-            t0, t1, dt, an, ae, ad, moved = popleft()
-            if meas and meas[0][0] < t1:
-                xd[:] = (pn, vn, pe, ve, pd, vd)
-                self._td_us = t0
-                while meas and meas[0][0] < t1:
-                    t_m, _, kind, payload = heapq.heappop(meas)
-                    mn, me = self._moved
-                    self._fuse(kind, payload, t_m, t0, an - (mn - moved[0]), ae - (me - moved[1]), ad, t_us)
-                pn, vn, pe, ve, pd, vd = xd
-                bn, be, bd = self._b
-                moved_now = self._moved
-            if moved is not moved_now:
-                # a step computed before a tilt correction carries the error that correction's bias change removed
-                an -= moved_now[0] - moved[0]
-                ae -= moved_now[1] - moved[1]
-            un = an - bn
-            ue = ae - be
-            ud = ad - bd
-            h = 0.5 * dt
-            pn += (vn + h * un) * dt
-            vn += un * dt
-            pe += (ve + h * ue) * dt
-            ve += ue * dt
-            pd += (vd + h * ud) * dt
-            vd += ud * dt
-        xd[:] = (pn, vn, pe, ve, pd, vd)
-        self._td_us = t1
         while meas and meas[0][0] <= t1:
             t_m, _, kind, payload = heapq.heappop(meas)
             self._fuse(kind, payload, t_m, t1, 0.0, 0.0, 0.0, t_us)
@@ -884,36 +770,22 @@ class Estimator:
             self._fuse_v_pos(d, sd, t_m, tau, ad, "pose", None)
         self._tilt_from_bias(t_us)
 
-    def _correct_h(self, k: tuple, yn: float, ye: float) -> None:
-        """Add ``k y`` to the north/east delayed states and ``F(T) k y`` to the outputs."""
-        k0, k1, k2 = k
-        big_t = (self._last_us - self._td_us) * 1e-6
-        c1 = k1 + k2 * -big_t
-        c0 = k0 + k1 * big_t - 0.5 * k2 * big_t * big_t
-        xd = self._xd
-        xo = self._xo
-        b = self._b
-        xd[0] += k0 * yn
-        xd[1] += k1 * yn
-        xd[2] += k0 * ye
-        xd[3] += k1 * ye
-        b[0] += k2 * yn
-        b[1] += k2 * ye
-        xo[0] += c0 * yn
-        xo[1] += c1 * yn
-        xo[2] += c0 * ye
-        xo[3] += c1 * ye
+    @property
+    def _offset(self) -> float:
+        """The barometer offset (m), from the state buffer."""
+        return self._s[OFFSET]
 
-    def _correct_v(self, k: tuple, y: float) -> None:
-        """Vertical counterpart of :meth:`_correct_h` (with the barometer offset)."""
-        k0, k1, k2, k3 = k
-        big_t = (self._last_us - self._td_us) * 1e-6
-        self._xd[4] += k0 * y
-        self._xd[5] += k1 * y
-        self._b[2] += k2 * y
-        self._offset += k3 * y
-        self._xo[4] += (k0 + k1 * big_t - 0.5 * k2 * big_t * big_t) * y
-        self._xo[5] += (k1 - k2 * big_t) * y
+    @_offset.setter
+    def _offset(self, value: float) -> None:
+        self._s[OFFSET] = value
+
+    def _interval(self, cov: Cov3 | Cov4) -> float:
+        """The covariance's propagation interval to the delayed state (s); its time moves there if later."""
+        td = self._td_us
+        d = (td - cov.time_us) * 1e-6
+        if d > 0.0:
+            cov.time_us = td
+        return d
 
     def _shift(self, i: int, dp: float, dv: float) -> None:
         """Reset-type change of position/velocity (state index ``i``), delayed and output alike."""
@@ -925,26 +797,22 @@ class Estimator:
 
     def _fuse_h_pos(self, zn: float, ze: float, sd: float, t_m: int, tau: float, an: float, ae: float,
                     source: str, vel: tuple | None) -> None:
-        xd = self._xd
-        b = self._b
-        h2 = 0.5 * tau * tau
-        yn = zn - (xd[0] + xd[1] * tau + h2 * (an - b[0]))
-        ye = ze - (xd[2] + xd[3] * tau + h2 * (ae - b[1]))
         ph = self._ph
-        ph.propagate_to(self._td_us)
-        phv, s = ph.gain(1.0, tau, -h2, sd * sd)
-        y2 = yn * yn + ye * ye
-        if not self._h_init:
-            self._reset_h(yn, ye, sd, vel, tau)
-            self._last_h_ok_us = t_m
-            return
-        if y2 > self._gate2[source] * s:
+        r = kernel.h_pos_step(self._s, *ph.u, self._interval(ph), ph.q_acc, ph.q_bias, zn, ze, sd, tau, an, ae,
+                              self._gate2[source], 1.0 if self._h_init else 0.0, (self._last_us - self._td_us) * 1e-6)
+        ph.u = r[:6]
+        if not r[6]:
+            yn = r[7]
+            ye = r[8]
+            if not self._h_init:
+                self._reset_h(yn, ye, sd, vel, tau)
+                self._last_h_ok_us = t_m
+                return
             self.counters[source + "_gated"] += 1
             if t_m - self._last_h_ok_us > self._rst_us:
                 self._reset_h(yn, ye, sd, vel, tau)
                 self._last_h_ok_us = t_m
             return
-        self._correct_h(ph.apply(phv, s), yn, ye)
         self._last_h_ok_us = t_m
         self._gnss_floor = sd if source == "gps" else 0.0
         if self._last_aid_us is None or t_m > self._last_aid_us:
@@ -968,39 +836,35 @@ class Estimator:
         self._h_init = True
 
     def _fuse_h_vel(self, zn: float, ze: float, t_m: int, tau: float, an: float, ae: float) -> None:
-        xd = self._xd
-        b = self._b
-        yn = zn - (xd[1] + tau * (an - b[0]))
-        ye = ze - (xd[3] + tau * (ae - b[1]))
         ph = self._ph
-        phv, s = ph.gain(0.0, 1.0, -tau, self._gps_v_var)
-        if yn * yn + ye * ye > self._gate2["gps"] * s:
+        r = kernel.h_vel_step(self._s, *ph.u, zn, ze, self._gps_v_var, tau, an, ae, self._gate2["gps"],
+                              (self._last_us - self._td_us) * 1e-6)
+        ph.u = r[:6]
+        if not r[6]:
             self.counters["gps_gated"] += 1
             return
-        self._correct_h(ph.apply(phv, s), yn, ye)
         if self._last_aid_us is None or t_m > self._last_aid_us:
             self._last_aid_us = t_m
 
     def _fuse_v_pos(self, zd: float, sd: float, t_m: int, tau: float, ad: float, source: str,
                     vel: float | None) -> None:
-        xd = self._xd
-        h2 = 0.5 * tau * tau
-        y = zd - (xd[4] + xd[5] * tau + h2 * (ad - self._b[2]))
         pv = self._pv
-        pv.propagate_to(self._td_us)
-        phv, s = pv.gain(1.0, tau, -h2, 0.0, sd * sd)
-        if self._v_init and y * y > self._gate2[source] * s:
+        r = kernel.v_pos_step(self._s, *pv.u, self._interval(pv), pv.q_acc, pv.q_bias, pv.q_offset, zd, sd, tau, ad,
+                              self._gate2[source], 1.0 if self._v_init else 0.0, (self._last_us - self._td_us) * 1e-6)
+        pv.u = r[:10]
+        if r[10]:
+            self._last_v_ok_us = t_m
+            return
+        y = r[11]
+        if self._v_init:
             self.counters[source + "_gated"] += 1
             if t_m - self._last_v_ok_us <= self._rst_us:
                 return
-        elif self._v_init:
-            self._correct_v(pv.apply(phv, s), y)
-            self._last_v_ok_us = t_m
-            return
         # first fix, or rejected for EKF_RST_TOUT: reset to the measurement
         if self._v_init:
             self.counters["resets"] += 1
             log.warning("estimator: vertical position reset by %.2f m", y)
+        xd = self._xd
         dv = 0.0
         if vel is not None:
             dv = vel - xd[5]
@@ -1017,46 +881,40 @@ class Estimator:
             self._offset_set = True
 
     def _fuse_v_vel(self, zd: float, tau: float, ad: float) -> None:
-        y = zd - (self._xd[5] + tau * (ad - self._b[2]))
         pv = self._pv
-        phv, s = pv.gain(0.0, 1.0, -tau, 0.0, self._gps_v_var)
-        if y * y > self._gate2["gps"] * s:
+        r = kernel.v_vel_step(self._s, *pv.u, zd, self._gps_v_var, tau, ad, self._gate2["gps"],
+                              (self._last_us - self._td_us) * 1e-6)
+        pv.u = r[:10]
+        if not r[10]:
             self.counters["gps_gated"] += 1
-            return
-        self._correct_v(pv.apply(phv, s), y)
 
     def _fuse_baro(self, sample: tuple, t_m: int, tau: float, ad: float) -> None:
         alt, n = sample
         self._last_baro_alt = alt
         if not self._v_init:
             return
-        xd = self._xd
-        h2 = 0.5 * tau * tau
-        pd = xd[4] + xd[5] * tau + h2 * (ad - self._b[2])
-        y = alt - (self.home.alt_m - pd + self._offset)
         pv = self._pv
-        pv.propagate_to(self._td_us)
+        r = kernel.baro_step(self._s, *pv.u, self._interval(pv), pv.q_acc, pv.q_bias, pv.q_offset, alt,
+                             self.home.alt_m, self._baro_var / n, tau, ad, self._baro_gate2,
+                             1.0 if self._offset_set else 0.0, (self._last_us - self._td_us) * 1e-6)
+        pv.u = r[:10]
         if not self._offset_set:
-            self._offset += y
+            self._offset += r[11]
             pv.reset_state(3, self._baro_var + pv.variance(0))
             self._offset_set = True
             self._last_v_ok_us = max(self._last_v_ok_us, t_m)
             return
-        phv, s = pv.gain(-1.0, -tau, h2, 1.0, self._baro_var / n)
-        if y * y > self._baro_gate2 * s:
+        if not r[10]:
             self.counters["baro_gated"] += 1
             return
-        self._correct_v(pv.apply(phv, s), y)
         if t_m > self._last_v_ok_us:
             self._last_v_ok_us = t_m
 
     # ------------------------------------------------------------------ output
-    def _output(self, t_us: int) -> EstimatorState:
-        pn, vn, pe, ve, pd, vd = self._xo
-        q = self._q
-        qw, qx, qy, qz = q
-        bx, by, bz = self._bg
-        if (pn + vn + pe + ve + pd + vd + qw + qx + qy + qz + bx + by + bz) * 0.0 != 0.0:
+    def _output(self, t_us: int, out: tuple) -> EstimatorState:
+        """The estimate, from ``out`` (:func:`kernel.output_step`'s result for the current state)."""
+        finite, pos, vel, q, euler, rate, bg = out
+        if not finite:
             return self._recover_nan(t_us)
         tout = self._tout_us
         healthy = t_us - self._last_h_ok_us <= tout and t_us - self._last_v_ok_us <= tout
@@ -1074,15 +932,9 @@ class Estimator:
         if self._slow >= _SLOW_EVERY:
             self._slow = 0
             self._refresh(t_us)
-        s = 2.0 * (qw * qy - qz * qx)
-        euler = (
-            _atan2(2.0 * (qw * qx + qy * qz), 1.0 - 2.0 * (qx * qx + qy * qy)),
-            _asin(1.0 if s > 1.0 else (-1.0 if s < -1.0 else s)),
-            _atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz)),
-        )
         self._state = state = EstimatorState(
-            t_us, (pn, pe, pd), (vn, ve, vd), q, euler, self._rate, self._mass, self._rotor,
-            self._bg, self._abias, self._std, self._converged and healthy, healthy,
+            t_us, pos, vel, q, euler, rate, self._mass, self._rotor, bg, self._abias, self._std,
+            self._converged and healthy, healthy,
         )
         return state
 
@@ -1091,8 +943,7 @@ class Estimator:
         std = math.sqrt(max(self._ph.position_variance_at(t_us), 0.0))
         # a GNSS error is time-correlated: averaging fixes cannot take the error below their own accuracy
         self._std = std if std > self._gnss_floor else self._gnss_floor
-        w, x, y, z = self._q
-        self._abias = quat_rotate((w, -x, -y, -z), self._b)
+        self._abias = kernel.accel_bias_step(self._s)
         if self._converged or not (self._healthy and self._aligned and self._h_init and self._v_init):
             return
         p = self.params
@@ -1123,23 +974,6 @@ def _ok3(v: object, limit: float) -> bool:
     except (TypeError, ValueError):
         return False
 
-
-
-def _left_correct(c_new: tuple, c_old: tuple, q: tuple) -> tuple[float, float, float, float]:
-    """``c_new * c_old^-1 * q``: an attitude carried forward by the corrections made since ``c_old``."""
-    aw, ax, ay, az = c_new
-    bw, bx, by, bz = c_old  # conjugated below
-    dw = aw * bw + ax * bx + ay * by + az * bz
-    dx = -aw * bx + ax * bw - ay * bz + az * by
-    dy = -aw * by + ax * bz + ay * bw - az * bx
-    dz = -aw * bz - ax * by + ay * bx + az * bw
-    qw, qx, qy, qz = q
-    return (
-        dw * qw - dx * qx - dy * qy - dz * qz,
-        dw * qx + dx * qw + dy * qz - dz * qy,
-        dw * qy - dx * qz + dy * qw + dz * qx,
-        dw * qz + dx * qy - dy * qx + dz * qw,
-    )
 
 
 def _normalized(q: tuple) -> tuple[float, float, float, float]:

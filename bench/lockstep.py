@@ -43,6 +43,7 @@ from sitl.messages import ActuatorCommand, SensorFrame  # noqa: E402
 
 PY = sys.executable
 FRAME_S = 0.004
+SPLIT_SPIN_S = 0.002  # the busy-poll of the split placement: longer than a frame's round trip
 
 
 def _free_port() -> int:
@@ -119,24 +120,28 @@ def _rss_kb(pid: int) -> int | None:
 
 
 def bench_two_process(sim_s: float, autopilot: str, spin_s: float, rss_every_s: float | None = None,
-                      cpu: str | None = None) -> dict:
+                      cpu: str | tuple[str, str] | None = None) -> dict:
     """Run a two-process flight of ``sim_s`` vehicle seconds; RTF and (optionally) RSS samples.
 
-    ``cpu``: the ``--cpu`` of both programs (None: the scheduler places them).
+    ``cpu``: the ``--cpu`` of both programs, or ``(vehicle's, autopilot's)`` (as ``mmc-sitl
+    --split-cpus``); None: the scheduler places them.
     """
     sensors = "mocap" if autopilot == "standin" else "gps"
     port = _free_port()
+    cpus = (cpu, cpu) if cpu is None or isinstance(cpu, str) else cpu
     with tempfile.TemporaryDirectory() as tmp:
         vstats = Path(tmp) / "v.json"
-        common = ["--spin", repr(spin_s), "--peer-timeout", "5"] + (["--cpu", cpu] if cpu is not None else [])
+        common = ["--spin", repr(spin_s), "--peer-timeout", "5"]
         vehicle = subprocess.Popen(
             [PY, "-m", "sitl.vehicle_main", "--sensors", sensors, "--speedup", "0", "--duration", repr(sim_s),
-             "--port", str(port), "--stats-json", str(vstats), *common],
+             "--port", str(port), "--stats-json", str(vstats), *common]
+            + (["--cpu", cpus[0]] if cpus[0] is not None else []),
             cwd=ROOT, start_new_session=True, stderr=subprocess.DEVNULL)
         pilot = subprocess.Popen(
             [PY, "-m", "firmware_py.autopilot_main", "--autopilot", autopilot, "--script", "takeoff-hover-land",
              "--script-hover", repr(sim_s), "--script-give-up", repr(sim_s + 60), "--vehicle-port", str(port),
-             *common], cwd=ROOT, start_new_session=True, stderr=subprocess.DEVNULL)
+             *common] + (["--cpu", cpus[1]] if cpus[1] is not None else []),
+            cwd=ROOT, start_new_session=True, stderr=subprocess.DEVNULL)
         samples = []
         try:
             next_sample = time.monotonic()
@@ -235,6 +240,8 @@ def main(argv=None) -> int:
     print(f"lockstep benchmark: 1 kHz physics, 250 Hz frames, speedup 0, spin {args.spin * 1e6:.0f} us; "
           f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
     placements = ((None, "any CPU"), (args.cpu, f"CPU {args.cpu}"))
+    allowed = sorted(os.sched_getaffinity(0))
+    split = (str(allowed[0]), str(allowed[1])) if len(allowed) >= 2 else None
     for spin in sorted({0.0, args.spin, 0.0005}):
         for cpu, where in placements:
             floor = bench_floor(2000, spin, cpu)
@@ -244,8 +251,12 @@ def main(argv=None) -> int:
         vehicle_us, pilot_us = bench_parts(1000, kind)
         print(f"[{kind}] vehicle alone {vehicle_us:.0f} us/frame, autopilot step {pilot_us:.0f} us/frame "
               f"-> serial compute bound {FRAME_S * 1e6 / (vehicle_us + pilot_us):.1f}x")
-        for cpu, where in placements:
-            runs = sorted((bench_two_process(args.sim, kind, args.spin, cpu=cpu) for _ in range(args.repeat)),
+        runs_of = [(cpu, args.spin, where) for cpu, where in placements]
+        if split is not None:
+            runs_of.append((split, SPLIT_SPIN_S, f"vehicle on CPU {split[0]}, autopilot on CPU {split[1]}, "
+                                                 f"spin {SPLIT_SPIN_S * 1e3:g} ms (mmc-sitl --split-cpus)"))
+        for cpu, spin, where in runs_of:
+            runs = sorted((bench_two_process(args.sim, kind, spin, cpu=cpu) for _ in range(args.repeat)),
                           key=lambda r: r["rtf"])
             two = runs[len(runs) // 2]
             spread = ", ".join(f"{r['rtf']:.1f}" for r in runs)

@@ -91,10 +91,11 @@ class SimulatedBattery:
         self._last_time_s: float | None = None
         # Values read so far; kept only for a store that reports its changes.
         self._values: dict[str, float] | None = None
+        self._pack_values: tuple | None = None
         subscribe = getattr(params, "subscribe", None)
         if callable(subscribe):
             self._values = {}
-            subscribe(lambda name, value: self._values.clear())
+            subscribe(self._forget)
         self.state = self._evaluate(0.0)
 
     def _p(self, name: str) -> float:
@@ -106,14 +107,27 @@ class SimulatedBattery:
             values[name] = value
         return value
 
+    def _forget(self, name: str, value: float) -> None:
+        """A parameter changed: drop every cached value."""
+        self._values.clear()
+        self._pack_values = None
+
+    def _pack(self) -> tuple:
+        """The pack's parameters (cached while the store reports no change)."""
+        cached = self._pack_values
+        if cached is None:
+            cached = (int(self._p("BAT1_N_CELLS")), self._p("BAT1_CAPACITY"), self._p("BAT1_V_CHARGED"),
+                      self._p("BAT1_V_EMPTY"), self._p("BAT1_R_INTERNAL"), self._p("SIM_BAT_EFF"),
+                      self._p("SIM_BAT_AVIONICS"))
+            if self._values is not None:
+                self._pack_values = cached
+        return cached
+
     def _evaluate(self, shaft_power_w: float) -> BatteryState:
-        cells = int(self._p("BAT1_N_CELLS"))
-        capacity = self._p("BAT1_CAPACITY")
-        v_full, v_empty = self._p("BAT1_V_CHARGED"), self._p("BAT1_V_EMPTY")
-        resistance = self._p("BAT1_R_INTERNAL")
+        cells, capacity, v_full, v_empty, resistance, efficiency, avionics = self._pack()
         remaining = min(max(1.0 - self.consumed_mah / capacity, 0.0), 1.0)
         v_oc = cells * (v_empty + (v_full - v_empty) * remaining)
-        power = shaft_power_w / self._p("SIM_BAT_EFF") + self._p("SIM_BAT_AVIONICS")
+        power = shaft_power_w / efficiency + avionics
         if resistance > 0.0:
             disc = v_oc * v_oc - 4.0 * resistance * power
             # Beyond the pack's maximum power the current saturates at V_oc / 2R.

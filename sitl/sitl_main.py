@@ -58,16 +58,36 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--cpu", type=parse_cpus,
                         help="pin both programs to these CPUs, e.g. 0 (a CPU of its own for each of several "
                              "simulations running side by side; default: the scheduler places them)")
+    parser.add_argument("--split-cpus", type=_cpu_pair, metavar="V,A",
+                        help="pin the vehicle to CPU V and the autopilot to CPU A (with --spin 0.002 the fastest "
+                             "lockstep at --speedup 0 on a machine with two free cores: neither waits for a "
+                             "wake-up)")
     parser.add_argument("--log", help="trajectory log file of the vehicle")
     parser.add_argument("--inprocess", action="store_true", help="run vehicle and autopilot in this process")
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging in both programs")
     return parser
 
 
-def _common(args: argparse.Namespace) -> list[str]:
+def _cpu_pair(text: str) -> tuple[int, int]:
+    """``V,A``: two different CPU numbers (``--split-cpus``)."""
+    parts = text.split(",")
+    try:
+        pair = tuple(int(p) for p in parts)
+    except ValueError:
+        pair = ()
+    if len(pair) != 2 or min(pair) < 0 or pair[0] == pair[1]:
+        raise argparse.ArgumentTypeError(f"expected two different CPU numbers V,A, got {text!r}")
+    return pair
+
+
+def _common(args: argparse.Namespace, program: int) -> list[str]:
+    """Options both children take; ``program`` 0 is the vehicle, 1 the autopilot (for ``--split-cpus``)."""
     out = ["-i", str(args.instance), "--peer-timeout", repr(args.peer_timeout),
            "--start-timeout", repr(args.start_timeout), "--spin", repr(args.spin)]
-    if args.cpu is not None:
+    split = getattr(args, "split_cpus", None)
+    if split is not None:
+        out += ["--cpu", str(split[program])]
+    elif args.cpu is not None:
         out += ["--cpu", ",".join(map(str, sorted(args.cpu)))]
     return out + (["-v"] if args.verbose else [])
 
@@ -106,7 +126,7 @@ def vehicle_argv(args: argparse.Namespace) -> list[str]:
         argv += ["--duration", repr(args.duration)]
     if args.log:
         argv += ["--log", args.log]
-    return argv + _common(args)
+    return argv + _common(args, 0)
 
 
 def autopilot_argv(args: argparse.Namespace) -> list[str]:
@@ -124,7 +144,7 @@ def autopilot_argv(args: argparse.Namespace) -> list[str]:
     if args.script:
         argv += ["--script", args.script, "--script-alt", repr(args.script_alt),
                  "--script-hover", repr(args.script_hover), "--script-give-up", repr(args.script_give_up)]
-    return argv + _common(args)
+    return argv + _common(args, 1)
 
 
 def _die_with_parent() -> None:
@@ -175,6 +195,11 @@ def main(argv: list[str] | None = None) -> int:
     try:
         sysid = system_id(args.instance)
         parse_home(args.home)
+        if args.split_cpus is not None and (args.cpu is not None or args.inprocess):
+            raise ValueError("--split-cpus places the two programs: it goes with neither --cpu nor --inprocess")
+        if args.split_cpus is not None and not set(args.split_cpus) <= os.sched_getaffinity(0):
+            raise ValueError(f"--split-cpus {args.split_cpus[0]},{args.split_cpus[1]}: CPUs allowed here are "
+                             f"{sorted(os.sched_getaffinity(0))}")
     except ValueError as exc:
         log.error("%s", exc)
         return EXIT_USAGE

@@ -171,6 +171,54 @@ def test_streamed_messages_framed_from_wire_values_are_pymavlinks_bytes(flying):
     assert set(DEFAULT_RATES_HZ) <= set(framed)  # every default stream takes the fast path
 
 
+def test_streams_built_as_wire_values_hold_the_named_fields(flying):
+    from firmware_py.mavlink.link import wire_values
+    from sitl.link import pymavlink_message
+
+    v = flying
+    v.run(0.5)
+    t = v.service.telemetry
+    est, ref, cmd = v.autopilot.estimate, v.autopilot.reference, v.autopilot.command
+    boot = int(v.service.vehicle_time_us // 1000)
+    n, e, d = est.position_ned_m
+    lat, lon, alt = ned_to_geodetic(v.autopilot.home, n, e, d)
+    home = v.autopilot.commander.home_ned_m
+    expected = {
+        M.MAVLINK_MSG_ID_ATTITUDE: M.MAVLink_attitude_message(
+            time_boot_ms=boot, roll=est.euler_rad[0], pitch=est.euler_rad[1], yaw=est.euler_rad[2],
+            rollspeed=est.angular_velocity_frd_rad_s[0], pitchspeed=est.angular_velocity_frd_rad_s[1],
+            yawspeed=est.angular_velocity_frd_rad_s[2]),
+        M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: M.MAVLink_attitude_quaternion_message(
+            time_boot_ms=boot, q1=est.quaternion_wxyz[0], q2=est.quaternion_wxyz[1], q3=est.quaternion_wxyz[2],
+            q4=est.quaternion_wxyz[3], rollspeed=est.angular_velocity_frd_rad_s[0],
+            pitchspeed=est.angular_velocity_frd_rad_s[1], yawspeed=est.angular_velocity_frd_rad_s[2],
+            repr_offset_q=[0.0] * 4),
+        M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: M.MAVLink_global_position_int_message(
+            time_boot_ms=boot, lat=round(lat * 1e7), lon=round(lon * 1e7), alt=round(alt * 1000.0),
+            relative_alt=round((home[2] - d) * 1000.0), vx=round(est.velocity_ned_m_s[0] * 100.0),
+            vy=round(est.velocity_ned_m_s[1] * 100.0), vz=round(est.velocity_ned_m_s[2] * 100.0),
+            hdg=round(math.degrees(est.euler_rad[2]) % 360.0 * 100.0)),
+        M.MAVLINK_MSG_ID_LOCAL_POSITION_NED: M.MAVLink_local_position_ned_message(
+            time_boot_ms=boot, x=n, y=e, z=d, vx=est.velocity_ned_m_s[0], vy=est.velocity_ned_m_s[1],
+            vz=est.velocity_ned_m_s[2]),
+        M.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED: M.MAVLink_position_target_local_ned_message(
+            time_boot_ms=boot, coordinate_frame=M.MAV_FRAME_LOCAL_NED, type_mask=0, x=ref.position[0],
+            y=ref.position[1], z=ref.position[2], vx=ref.velocity[0], vy=ref.velocity[1], vz=ref.velocity[2],
+            afx=ref.acceleration[0], afy=ref.acceleration[1], afz=ref.acceleration[2], yaw=ref.yaw,
+            yaw_rate=ref.yaw_rate),
+        M.MAVLINK_MSG_ID_ACTUATOR_OUTPUT_STATUS: M.MAVLink_actuator_output_status_message(
+            time_usec=int(v.service.vehicle_time_us), active=0xFF,
+            actuator=[*cmd.rotor_speed_rad_s, *cmd.mass_position_m, *est.rotor_speed_rad_s, *est.mass_position_m]
+            + [0.0] * 24),
+    }
+    assert set(t.wire_builders) == set(expected)
+    for msg_id, msg in expected.items():
+        wire = t.wire_builders[msg_id]()
+        assert wire == tuple(wire_values(msg)), msg.get_type()
+        assert pymavlink_message(msg_id, wire).to_dict() == msg.to_dict()
+        assert t.build(msg_id).to_dict() == msg.to_dict()  # the pymavlink builder is the same message
+
+
 def test_a_polls_broadcasts_share_datagrams_and_replies_go_at_once(flying):
     from firmware_py.mavlink.link import BUNDLE_BYTES
 

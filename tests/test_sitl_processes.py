@@ -180,19 +180,42 @@ def test_a_busy_sim_port_is_a_clear_error(launcher):
     assert "cannot bind udp 127.0.0.1" in launcher.text("vehicle", "err")
 
 
-def test_cpu_option_pins_both_children(launcher):
-    cpu = min(os.sched_getaffinity(0))
-    n = _free_instance()
+def _placement_of_children(launcher, *placement: str) -> list:
+    """Start a stand-in SITL with ``placement`` options; the CPUs of (vehicle, autopilot) once in lockstep."""
     p = launcher.start("sitl", ["-m", "sitl.sitl_main", "--sensors", "mocap", "--autopilot", "standin",
-                                "--speedup", "1", "-i", str(n), "--cpu", str(cpu)])
+                                "--speedup", "1", "-i", str(_free_instance()), *placement])
     pids = launcher.banner_pids("sitl")
     deadline = time.monotonic() + 20
     while "lockstep started" not in launcher.text("sitl", "err"):
         assert time.monotonic() < deadline and p.poll() is None, launcher.text("sitl", "err")
         time.sleep(0.02)
-    assert [os.sched_getaffinity(pid) for pid in pids] == [{cpu}, {cpu}]
+    cpus = [os.sched_getaffinity(pid) for pid in pids]
     os.kill(p.pid, signal.SIGTERM)
     assert p.wait(5) == 0
+    return cpus
+
+
+def test_cpu_option_pins_both_children(launcher):
+    cpu = min(os.sched_getaffinity(0))
+    assert _placement_of_children(launcher, "--cpu", str(cpu)) == [{cpu}, {cpu}]
+
+
+@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="needs two CPUs")
+def test_split_cpus_gives_each_program_its_own_cpu(launcher):
+    v, a = sorted(os.sched_getaffinity(0))[:2]
+    assert _placement_of_children(launcher, "--split-cpus", f"{v},{a}", "--spin", "0.001") == [{v}, {a}]
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--split-cpus", "0,0"], "two different CPU numbers"),
+    (["--split-cpus", "0"], "two different CPU numbers"),
+    (["--split-cpus", "0,4096"], "CPUs allowed here are"),
+    (["--split-cpus", "0,1", "--cpu", "0"], "goes with neither --cpu nor --inprocess"),
+])
+def test_bad_split_cpus_is_a_clear_error(launcher, args, message):
+    p = launcher.start("sitl", ["-m", "sitl.sitl_main", *args])
+    assert p.wait(20) == EXIT_USAGE
+    assert message in launcher.text("sitl", "err")
 
 
 @pytest.mark.parametrize("program", ["sitl.vehicle_main", "firmware_py.autopilot_main"])

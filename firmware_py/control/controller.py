@@ -173,7 +173,7 @@ class Controller:
 
     def reset(self) -> None:
         """Zero the integrals and the feed-forward history (e.g. on arming or a mode switch)."""
-        self._state = law.initial_state()
+        self._state[:] = law.INITIAL_STATE  # in place: called every step while the rotors are off
         self.status.flags = 0
 
     # -- the control step ---------------------------------------------------------------

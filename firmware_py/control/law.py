@@ -139,9 +139,13 @@ N_INPUTS = len(INPUT_FIELDS)
 N_RESULTS = len(RESULT_FIELDS)
 
 
+INITIAL_STATE = array("d", LawState(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, NO_COLLECTIVE))
+"""The reset state (see :func:`initial_state`); copy it, never write to it."""
+
+
 def initial_state() -> array:
     """A reset ``state`` buffer: zero integrals, no history, no collective yet."""
-    return array("d", LawState(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, NO_COLLECTIVE))
+    return array("d", INITIAL_STATE)
 
 
 def pack_consts(alloc: AllocationConstants, law: LawConstants) -> array:

@@ -72,6 +72,7 @@ class MissionService:
         self._seen_leg: int | None = None
         self._reached_len = 0
         self._was_mission = False
+        self._polled_key: tuple | None = None
         self._sent_current: tuple | None = None
         self.results: dict[int, int] = {}
         self.speed_override: float | None = None
@@ -329,9 +330,17 @@ class MissionService:
         if c.mission:
             self._reached(c.mission[-1].index)
 
+    def _progress_key(self) -> tuple:
+        """What the reports of :meth:`poll` depend on, besides an upload in progress."""
+        c = self.commander
+        return (c.mode, c.mission_leg, len(c.reached), id(c.mission), id(c.reached), self.current, len(self.items),
+                len(self._reported))
+
     def poll(self, now_wall_s: float) -> None:
         """Upload retries and timeouts; MISSION_ITEM_REACHED and MISSION_CURRENT on change."""
         up = self.upload
+        if up is None and self._progress_key() == self._polled_key:
+            return  # nothing changed since the last poll (most frames)
         if up is not None and now_wall_s - up.last_request_s > RETRY_S:
             if up.tries >= RETRIES:
                 self._abort(mavlink.MAV_MISSION_OPERATION_CANCELLED, "the client stopped sending items")
@@ -365,6 +374,7 @@ class MissionService:
             self.current = self.current_seq_after_stop()
         self._was_mission = in_mission
         self.send_current()
+        self._polled_key = self._progress_key()
 
     def current_seq_after_stop(self) -> int:
         """Where a resumed mission would continue: the leg the commander stopped in."""

@@ -22,6 +22,7 @@ import time
 from firmware_py.commander import Mode
 from firmware_py.navigation.trajectory import Land
 from sitl.geodesy import ned_to_geodetic
+from sitl.link import pymavlink_message
 
 from .dialect import mavlink
 from .link import wire_values
@@ -54,7 +55,7 @@ CAPABILITIES = (M.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | M.MAV_PROTOCOL_CAPABILITY_M
 #: flight_sw_version: 0.1.0, release (major << 24 | minor << 16 | patch << 8 | type 255).
 FLIGHT_SW_VERSION = (0 << 24) | (1 << 16) | (0 << 8) | 255
 _MIN_INTERVAL_US = 1000
-_UNSET = object()
+_ZEROS24 = (0.0,) * 24
 _UINT16_MAX = 65535
 
 _SENSORS = (M.MAV_SYS_STATUS_SENSOR_3D_GYRO | M.MAV_SYS_STATUS_SENSOR_3D_ACCEL | M.MAV_SYS_STATUS_SENSOR_3D_MAG
@@ -82,7 +83,7 @@ class Telemetry:
         self.service = service
         self.streams: dict[str, dict[int, list]] = {}
         self._cache: dict[int, object] = {}
-        self._wire: dict[int, tuple | None] = {}  # wire values of the messages built this poll
+        self._wire: dict[int, tuple] = {}  # (wire values or None, message or None) of those built this poll
         self._last_t_us: int | None = None
         #: Earliest vehicle time any stream is due (-inf: unknown, scan the streams).
         self._next_due_us = -math.inf
@@ -105,6 +106,16 @@ class Telemetry:
             M.MAVLINK_MSG_ID_AUTOPILOT_VERSION: self.autopilot_version,
             M.MAVLINK_MSG_ID_CURRENT_MODE: self.current_mode,
             M.MAVLINK_MSG_ID_SYSTEM_TIME: self.system_time,
+        }
+        #: The streams at 10-20 Hz, built straight as wire values (:class:`sitl.link.Packer`
+        #: order): no pymavlink object on the way to an unsigned link.
+        self.wire_builders = {
+            M.MAVLINK_MSG_ID_ATTITUDE: self._attitude_wire,
+            M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: self._attitude_quaternion_wire,
+            M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: self._global_position_int_wire,
+            M.MAVLINK_MSG_ID_LOCAL_POSITION_NED: self._local_position_ned_wire,
+            M.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED: self._position_target_local_ned_wire,
+            M.MAVLINK_MSG_ID_ACTUATOR_OUTPUT_STATUS: self._actuator_output_status_wire,
         }
 
     # ------------------------------------------------------------------ schedule
@@ -180,16 +191,23 @@ class Telemetry:
                     if entry[1] <= t_us:
                         entry[1] = t_us + entry[0]
                 next_due = min(next_due, entry[1])
-                msg = self.build(msg_id)
-                if msg is not None:
-                    wire = self._wire.get(msg_id, _UNSET)
-                    if wire is _UNSET:
-                        wire = self._wire[msg_id] = wire_values(msg)
-                    if wire is None:
-                        link.send(msg)
-                    else:
-                        link.send_wire(msg_id, wire, msg)
+                built = self._wire.get(msg_id)
+                if built is None:
+                    built = self._wire[msg_id] = self._frame_values(msg_id)
+                wire, msg = built
+                if wire is not None:
+                    link.send_wire(msg_id, wire, msg)
+                elif msg is not None:
+                    link.send(msg)
         self._next_due_us = next_due
+
+    def _frame_values(self, msg_id: int) -> tuple:
+        """``(wire values, message)`` of ``msg_id`` now: either may be None (both: unavailable)."""
+        wire_builder = self.wire_builders.get(msg_id)
+        if wire_builder is not None:
+            return wire_builder(), None
+        msg = self.build(msg_id)
+        return (wire_values(msg) if msg is not None else None), msg
 
     # ------------------------------------------------------------------ state helpers
     @property
@@ -271,24 +289,37 @@ class Telemetry:
 
     def attitude(self):
         """ATTITUDE (Euler angles, body rates)."""
+        return self._message(M.MAVLINK_MSG_ID_ATTITUDE)
+
+    def _message(self, msg_id: int):
+        wire = self.wire_builders[msg_id]()
+        return pymavlink_message(msg_id, wire) if wire is not None else None
+
+    def _attitude_wire(self):
         est = self._ap.estimate
         if est is None:
             return None
         r, p, y = est.euler_rad
         wx, wy, wz = est.angular_velocity_frd_rad_s
-        return M.MAVLink_attitude_message(self._time_boot_ms(), r, p, y, wx, wy, wz)
+        return (self._time_boot_ms(), r, p, y, wx, wy, wz)
 
     def attitude_quaternion(self):
         """ATTITUDE_QUATERNION (body to NED, scalar first)."""
+        return self._message(M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION)
+
+    def _attitude_quaternion_wire(self):
         est = self._ap.estimate
         if est is None:
             return None
         qw, qx, qy, qz = est.quaternion_wxyz
         wx, wy, wz = est.angular_velocity_frd_rad_s
-        return M.MAVLink_attitude_quaternion_message(self._time_boot_ms(), qw, qx, qy, qz, wx, wy, wz, [0.0] * 4)
+        return (self._time_boot_ms(), qw, qx, qy, qz, wx, wy, wz, 0.0, 0.0, 0.0, 0.0)
 
     def global_position_int(self):
         """GLOBAL_POSITION_INT from the estimate about the NED origin."""
+        return self._message(M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT)
+
+    def _global_position_int_wire(self):
         est = self._ap.estimate
         if est is None:
             return None
@@ -298,19 +329,21 @@ class Telemetry:
         rel = (home[2] - d) if home is not None else -d
         vn, ve, vd = est.velocity_ned_m_s
         hdg = math.degrees(est.euler_rad[2]) % 360.0
-        return M.MAVLink_global_position_int_message(
-            self._time_boot_ms(), _clamp_int(lat * 1e7, -900000000, 900000000),
-            _clamp_int(lon * 1e7, -1800000000, 1800000000), _clamp_int(alt * 1000.0, -2**31, 2**31 - 1),
-            _clamp_int(rel * 1000.0, -2**31, 2**31 - 1), _clamp_int(vn * 100.0, -32768, 32767),
-            _clamp_int(ve * 100.0, -32768, 32767), _clamp_int(vd * 100.0, -32768, 32767),
-            _clamp_int(hdg * 100.0, 0, 35999))
+        return (self._time_boot_ms(), _clamp_int(lat * 1e7, -900000000, 900000000),
+                _clamp_int(lon * 1e7, -1800000000, 1800000000), _clamp_int(alt * 1000.0, -2**31, 2**31 - 1),
+                _clamp_int(rel * 1000.0, -2**31, 2**31 - 1), _clamp_int(vn * 100.0, -32768, 32767),
+                _clamp_int(ve * 100.0, -32768, 32767), _clamp_int(vd * 100.0, -32768, 32767),
+                _clamp_int(hdg * 100.0, 0, 35999))
 
     def local_position_ned(self):
         """LOCAL_POSITION_NED about the NED origin."""
+        return self._message(M.MAVLINK_MSG_ID_LOCAL_POSITION_NED)
+
+    def _local_position_ned_wire(self):
         est = self._ap.estimate
         if est is None:
             return None
-        return M.MAVLink_local_position_ned_message(self._time_boot_ms(), *est.position_ned_m, *est.velocity_ned_m_s)
+        return (self._time_boot_ms(), *est.position_ned_m, *est.velocity_ned_m_s)
 
     def gps_raw_int(self):
         """GPS_RAW_INT of the latest GNSS fix the autopilot received (None without GNSS)."""
@@ -381,25 +414,27 @@ class Telemetry:
 
     def position_target_local_ned(self):
         """POSITION_TARGET_LOCAL_NED: the reference being flown."""
+        return self._message(M.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED)
+
+    def _position_target_local_ned_wire(self):
         ref = self._ap.reference
         if ref is None:
             return None
-        return M.MAVLink_position_target_local_ned_message(
-            self._time_boot_ms(), M.MAV_FRAME_LOCAL_NED, 0, *ref.position, *ref.velocity, *ref.acceleration,
-            ref.yaw, ref.yaw_rate)
+        # Wire order: the floats, then type_mask (uint16) and coordinate_frame (uint8).
+        return (self._time_boot_ms(), *ref.position, *ref.velocity, *ref.acceleration, ref.yaw, ref.yaw_rate, 0,
+                M.MAV_FRAME_LOCAL_NED)
 
     def actuator_output_status(self):
         """ACTUATOR_OUTPUT_STATUS: commanded then measured Omega_1, Omega_2, chi, upsilon."""
+        return self._message(M.MAVLINK_MSG_ID_ACTUATOR_OUTPUT_STATUS)
+
+    def _actuator_output_status_wire(self):
         ap = self._ap
         cmd = ap.command
         est = ap.estimate
-        values = [0.0] * 32
-        values[0:2] = cmd.rotor_speed_rad_s if cmd.armed else (0.0, 0.0)
-        values[2:4] = cmd.mass_position_m
-        if est is not None:
-            values[4:6] = est.rotor_speed_rad_s
-            values[6:8] = est.mass_position_m
-        return M.MAVLink_actuator_output_status_message(int(self.service.vehicle_time_us), 0xFF, values)
+        rotors = cmd.rotor_speed_rad_s if cmd.armed else (0.0, 0.0)
+        measured = (*est.rotor_speed_rad_s, *est.mass_position_m) if est is not None else (0.0, 0.0, 0.0, 0.0)
+        return (int(self.service.vehicle_time_us), 0xFF, *rotors, *cmd.mass_position_m, *measured, *_ZEROS24)
 
     def servo_output_raw(self):
         """SERVO_OUTPUT_RAW: the actuator commands as PWM."""

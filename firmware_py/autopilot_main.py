@@ -15,6 +15,7 @@ link while the real stack is unavailable.
 from __future__ import annotations
 
 import argparse
+import ctypes
 import enum
 import logging
 import math
@@ -411,6 +412,18 @@ def build_software(args: argparse.Namespace, airframe: Airframe, home) -> Flight
     return software
 
 
+def release_free_memory() -> None:
+    """Give the heap freed since start-up (imports, the LQR design) back to the system.
+
+    glibc's ``malloc_trim``: about 2 MB of the autopilot's resident set, against its
+    150 MB budget (issue 4). Elsewhere a no-op.
+    """
+    try:
+        ctypes.CDLL(None).malloc_trim(0)
+    except (OSError, AttributeError):
+        pass
+
+
 def build_parser() -> argparse.ArgumentParser:
     """Command line of ``mmc-autopilot``."""
     parser = argparse.ArgumentParser(prog="mmc-autopilot", description=__doc__.split("\n\n")[0].replace("``", ""))
@@ -446,6 +459,7 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as exc:  # the stack is built by other modules: report whatever stops it
         log.error("cannot build the flight software (%s: %s)", type(exc).__name__, exc)
         return EXIT_ERROR
+    release_free_memory()
     links = [s for s in software.services if not isinstance(s, tuple(SCRIPTS.values()))]
     if not links:
         log.info("no ground-station link services registered")

@@ -575,14 +575,19 @@ class Packer:
     ----------
     system : int
     component : int
+    cache_headers : bool
+        Keep the headers (up to 1024 per message id). Off for a sender of many kinds of
+        message, each sent seldom (a ground-station link): there the cache would fill
+        for an hour and save little.
     """
 
-    def __init__(self, system: int, component: int) -> None:
+    def __init__(self, system: int, component: int, cache_headers: bool = True) -> None:
         for name, value in (("system", system), ("component", component)):
             if not 0 <= value <= 255:
                 raise ValueError(f"{name} id must be within [0, 255], got {value!r}")
         self._system = system
         self._component = component
+        self._cache_headers = cache_headers
         self.seq = 0
         #: Per message id: (layout, CRC steps of its extra byte, {payload length << 8 |
         #: sequence number: (header bytes, CRC of the header without the magic byte)}).
@@ -608,7 +613,9 @@ class Packer:
             headers.clear()  # a message of many lengths (text): keep the memory bounded
         head = bytes((_MAGIC_V2, key >> 8, 0, 0, key & 0xFF, self._system, self._component, msg_id & 0xFF,
                       (msg_id >> 8) & 0xFF, msg_id >> 16))
-        out = headers[key] = (head, _crc16(head[1:], 0xFFFF))
+        out = (head, _crc16(head[1:], 0xFFFF))
+        if self._cache_headers:
+            headers[key] = out
         return out
 
     def pack(self, messages: Iterable[tuple[int, tuple]]) -> bytes:

@@ -536,6 +536,12 @@ def test_packer_cuts_trailing_zeros_as_pymavlink_when_they_change():
         seq = packer.seq
         assert packer.pack(messages) == _pymavlink_pack(7, AUTOPILOT_COMPONENT, messages, seq)
     assert len(packer._encodings[ID_STATUSTEXT][2]) <= link_module._HEADERS_KEPT
+    uncached = Packer(7, AUTOPILOT_COMPONENT, cache_headers=False)  # as a ground-station link packs
+    for k in range(300):
+        messages = [(ID_STATUSTEXT, (6, b"t" * (k % 51), 0, 0)), heartbeat]
+        seq = uncached.seq
+        assert uncached.pack(messages) == _pymavlink_pack(7, AUTOPILOT_COMPONENT, messages, seq)
+    assert not any(headers for _, _, headers in uncached._encodings.values())
     with pytest.raises(ValueError, match="system id"):
         Packer(256, 1)
     with pytest.raises(AttributeError):

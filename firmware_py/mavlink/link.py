@@ -158,7 +158,7 @@ class UdpLink:
         self._readable = select.poll()
         self._readable.register(self.sock, select.POLLIN)
         self._tx = mavlink.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
-        self._packer = Packer(system_id, component_id)
+        self._packer = Packer(system_id, component_id, cache_headers=False)
         self._rx = mavlink.MAVLink(None)
         self._rx.robust_parsing = True
         self.peers: dict[tuple[str, int], float] = {}

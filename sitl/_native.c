@@ -26,6 +26,21 @@ static int get_doubles(PyObject *obj, Py_buffer *view, int writable, Py_ssize_t 
     return 0;
 }
 
+/* A tuple of the n doubles x (a new reference), or NULL with an exception set. */
+static inline PyObject *double_tuple(const double *x, int n)
+{
+    PyObject *t = PyTuple_New(n);
+    for (int i = 0; t != NULL && i < n; i++) {
+        PyObject *v = PyFloat_FromDouble(x[i]);
+        if (v == NULL) {
+            Py_CLEAR(t);
+            break;
+        }
+        PyTuple_SET_ITEM(t, i, v);
+    }
+    return t;
+}
+
 #define SUBSTEP_IN 68
 #define SUBSTEP_OUT 27
 static void substep(const double *restrict in, double *restrict out)
@@ -3389,7 +3404,7 @@ static void truth(const double *restrict in, double *restrict out)
 #define NROW 27
 #define NV 3
 
-static const char EQUATIONS_DIGEST[] = "ae109654f1e75f33bc0af7c58e0e35b5";
+static const char EQUATIONS_DIGEST[] = "cdf1d2035fe102ebba0ff970faf0590b";
 
 /* consts, state (writable if asked) and varying from args[0..2]; all released on failure. */
 static int get_buffers(PyObject *const *args, Py_buffer *cb, Py_buffer *sb, Py_buffer *vb, int state_writable)
@@ -3513,16 +3528,8 @@ static PyObject *py_truth(PyObject *self, PyObject *const *args, Py_ssize_t narg
     int k = 0;
     for (int g = 0; g < NGROUPS; g++) {
         int n = GROUP_SIZES[g];
-        PyObject *field = n == 1 ? PyFloat_FromDouble(out[k]) : PyTuple_New(n);
-        if (field == NULL)
+        if ((fields[g + 1] = n == 1 ? PyFloat_FromDouble(out[k]) : double_tuple(out + k, n)) == NULL)
             goto done;
-        fields[g + 1] = field;
-        for (int i = 0; n > 1 && i < n; i++) {
-            PyObject *x = PyFloat_FromDouble(out[k + i]);
-            if (x == NULL)
-                goto done;
-            PyTuple_SET_ITEM(field, i, x);
-        }
         k += n;
     }
     fields[NGROUPS + 1] = PyBool_FromLong(out[k] > -0.001);

@@ -26,6 +26,21 @@ static int get_doubles(PyObject *obj, Py_buffer *view, int writable, Py_ssize_t 
     return 0;
 }
 
+/* A tuple of the n doubles x (a new reference), or NULL with an exception set. */
+static inline PyObject *double_tuple(const double *x, int n)
+{
+    PyObject *t = PyTuple_New(n);
+    for (int i = 0; t != NULL && i < n; i++) {
+        PyObject *v = PyFloat_FromDouble(x[i]);
+        if (v == NULL) {
+            Py_CLEAR(t);
+            break;
+        }
+        PyTuple_SET_ITEM(t, i, v);
+    }
+    return t;
+}
+
 #define IMU_IN 51
 #define IMU_OUT 16
 static void imu(const double *restrict in, double *restrict out)
@@ -229,7 +244,7 @@ static void pose(const double *restrict in, double *restrict out)
 #define NPOSEFIELDS 5
 #define POSE_SIGMA 19
 
-static const char SENSORS_DIGEST[] = "dfe2f2baee342db25dbfc8e81aea7eee";
+static const char SENSORS_DIGEST[] = "3f10720d17a86e11d60f61eb2a9f24cd";
 
 static PyObject *names[6];  /* truth attributes, interned at import */
 static const char *const name_text[6] = {
@@ -335,21 +350,6 @@ static int get_truth(PyObject *truth, int k, double *x)
     return rc;
 }
 
-/* A tuple of the n doubles x (a new reference), or NULL. */
-static PyObject *tuple_of(const double *x, int n)
-{
-    PyObject *t = PyTuple_New(n);
-    for (int i = 0; t != NULL && i < n; i++) {
-        PyObject *v = PyFloat_FromDouble(x[i]);
-        if (v == NULL) {
-            Py_CLEAR(t);
-            break;
-        }
-        PyTuple_SET_ITEM(t, i, v);
-    }
-    return t;
-}
-
 PyDoc_STRVAR(bind_doc,
 "bind(frame_cls, frame_direct, pose_cls, pose_direct) -> (bool, bool)\n\n"
 "Make frame() return frame_cls instances and pose_sample() pose_cls ones, classes with the\n"
@@ -437,9 +437,9 @@ static PyObject *py_frame(PyObject *self, PyObject *const *args, Py_ssize_t narg
         mag(mag_in, state + HELD_MAG);
     }
     PyObject *values[NFIELDS] = {
-        Py_NewRef(args[5]), tuple_of(imu_out + 6, 3), tuple_of(imu_out + 9, 3), tuple_of(state + HELD_MAG, 3),
+        Py_NewRef(args[5]), double_tuple(imu_out + 6, 3), double_tuple(imu_out + 9, 3), double_tuple(state + HELD_MAG, 3),
         Py_NewRef(PyTuple_GET_ITEM(baro, 0)), Py_NewRef(PyTuple_GET_ITEM(baro, 1)),
-        Py_NewRef(PyTuple_GET_ITEM(baro, 2)), tuple_of(imu_out + 12, 2), tuple_of(imu_out + 14, 2),
+        Py_NewRef(PyTuple_GET_ITEM(baro, 2)), double_tuple(imu_out + 12, 2), double_tuple(imu_out + 14, 2),
         Py_NewRef(args[6]), Py_NewRef(args[7]), Py_NewRef(args[9]), Py_NewRef(args[10]),
     };
     PyBuffer_Release(&sb);
@@ -487,7 +487,7 @@ static PyObject *py_pose(PyObject *self, PyObject *const *args, Py_ssize_t nargs
     }
     pose(in, out);
     PyObject *values[NPOSEFIELDS] = {
-        Py_NewRef(args[4]), tuple_of(out, 3), tuple_of(out + 3, 4), PyFloat_FromDouble(in[POSE_SIGMA]),
+        Py_NewRef(args[4]), double_tuple(out, 3), double_tuple(out + 3, 4), PyFloat_FromDouble(in[POSE_SIGMA]),
         PyFloat_FromDouble(in[POSE_SIGMA + 1]),
     };
     return build_record(&pose_record, values);

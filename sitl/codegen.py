@@ -314,6 +314,21 @@ static int get_doubles(PyObject *obj, Py_buffer *view, int writable, Py_ssize_t 
     }
     return 0;
 }
+
+/* A tuple of the n doubles x (a new reference), or NULL with an exception set. */
+static inline PyObject *double_tuple(const double *x, int n)
+{
+    PyObject *t = PyTuple_New(n);
+    for (int i = 0; t != NULL && i < n; i++) {
+        PyObject *v = PyFloat_FromDouble(x[i]);
+        if (v == NULL) {
+            Py_CLEAR(t);
+            break;
+        }
+        PyTuple_SET_ITEM(t, i, v);
+    }
+    return t;
+}
 """
 
 
@@ -328,8 +343,9 @@ def emit_c(functions: dict[str, tuple[Callable, int]], header: str, template: st
         Comment text for the top of the file.
     template : str
         C text that follows the functions (the Python bindings). ``NAME_IN`` and
-        ``NAME_OUT`` are defined as the functions' sizes, and ``get_doubles(obj, view,
-        writable, n, what)`` acquires a buffer of ``n`` doubles (any number if ``n < 0``).
+        ``NAME_OUT`` are defined as the functions' sizes, ``get_doubles(obj, view,
+        writable, n, what)`` acquires a buffer of ``n`` doubles (any number if ``n < 0``)
+        and ``double_tuple(x, n)`` makes a tuple of ``n`` doubles.
     """
     parts = ["/* " + "\n * ".join(header.strip().splitlines()) + " */",
              "#define PY_SSIZE_T_CLEAN", "#include <Python.h>", "#include <math.h>", "#include <string.h>", "",

@@ -366,16 +366,8 @@ static PyObject *py_truth(PyObject *self, PyObject *const *args, Py_ssize_t narg
     int k = 0;
     for (int g = 0; g < NGROUPS; g++) {{
         int n = GROUP_SIZES[g];
-        PyObject *field = n == 1 ? PyFloat_FromDouble(out[k]) : PyTuple_New(n);
-        if (field == NULL)
+        if ((fields[g + 1] = n == 1 ? PyFloat_FromDouble(out[k]) : double_tuple(out + k, n)) == NULL)
             goto done;
-        fields[g + 1] = field;
-        for (int i = 0; n > 1 && i < n; i++) {{
-            PyObject *x = PyFloat_FromDouble(out[k + i]);
-            if (x == NULL)
-                goto done;
-            PyTuple_SET_ITEM(field, i, x);
-        }}
         k += n;
     }}
     fields[NGROUPS + 1] = PyBool_FromLong(out[k] > {on_ground});

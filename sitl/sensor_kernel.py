@@ -321,21 +321,6 @@ static int get_truth(PyObject *truth, int k, double *x)
     return rc;
 }}
 
-/* A tuple of the n doubles x (a new reference), or NULL. */
-static PyObject *tuple_of(const double *x, int n)
-{{
-    PyObject *t = PyTuple_New(n);
-    for (int i = 0; t != NULL && i < n; i++) {{
-        PyObject *v = PyFloat_FromDouble(x[i]);
-        if (v == NULL) {{
-            Py_CLEAR(t);
-            break;
-        }}
-        PyTuple_SET_ITEM(t, i, v);
-    }}
-    return t;
-}}
-
 PyDoc_STRVAR(bind_doc,
 "bind(frame_cls, frame_direct, pose_cls, pose_direct) -> (bool, bool)\n\n"
 "Make frame() return frame_cls instances and pose_sample() pose_cls ones, classes with the\n"
@@ -423,9 +408,9 @@ static PyObject *py_frame(PyObject *self, PyObject *const *args, Py_ssize_t narg
         mag(mag_in, state + HELD_MAG);
     }}
     PyObject *values[NFIELDS] = {{
-        Py_NewRef(args[5]), tuple_of(imu_out + 6, 3), tuple_of(imu_out + 9, 3), tuple_of(state + HELD_MAG, 3),
+        Py_NewRef(args[5]), double_tuple(imu_out + 6, 3), double_tuple(imu_out + 9, 3), double_tuple(state + HELD_MAG, 3),
         Py_NewRef(PyTuple_GET_ITEM(baro, 0)), Py_NewRef(PyTuple_GET_ITEM(baro, 1)),
-        Py_NewRef(PyTuple_GET_ITEM(baro, 2)), tuple_of(imu_out + 12, 2), tuple_of(imu_out + 14, 2),
+        Py_NewRef(PyTuple_GET_ITEM(baro, 2)), double_tuple(imu_out + 12, 2), double_tuple(imu_out + 14, 2),
         Py_NewRef(args[6]), Py_NewRef(args[7]), Py_NewRef(args[9]), Py_NewRef(args[10]),
     }};
     PyBuffer_Release(&sb);
@@ -473,7 +458,7 @@ static PyObject *py_pose(PyObject *self, PyObject *const *args, Py_ssize_t nargs
     }}
     pose(in, out);
     PyObject *values[NPOSEFIELDS] = {{
-        Py_NewRef(args[4]), tuple_of(out, 3), tuple_of(out + 3, 4), PyFloat_FromDouble(in[POSE_SIGMA]),
+        Py_NewRef(args[4]), double_tuple(out, 3), double_tuple(out + 3, 4), PyFloat_FromDouble(in[POSE_SIGMA]),
         PyFloat_FromDouble(in[POSE_SIGMA + 1]),
     }};
     return build_record(&pose_record, values);

@@ -27,6 +27,21 @@ static int get_doubles(PyObject *obj, Py_buffer *view, int writable, Py_ssize_t 
     return 0;
 }
 
+/* A tuple of the n doubles x (a new reference), or NULL with an exception set. */
+static inline PyObject *double_tuple(const double *x, int n)
+{
+    PyObject *t = PyTuple_New(n);
+    for (int i = 0; t != NULL && i < n; i++) {
+        PyObject *v = PyFloat_FromDouble(x[i]);
+        if (v == NULL) {
+            Py_CLEAR(t);
+            break;
+        }
+        PyTuple_SET_ITEM(t, i, v);
+    }
+    return t;
+}
+
 #define STEP_IN 108
 #define STEP_OUT 25
 static void step(const double *restrict in, double *restrict out)
@@ -1078,7 +1093,7 @@ static void step(const double *restrict in, double *restrict out)
 #define NS 12
 #define STEP_INPUTS 36
 
-static const char LAW_DIGEST[] = "65756009d3e0e1b1592d687db2e77e23";
+static const char LAW_DIGEST[] = "fbff08d41defdd3345bd923472afcfea";
 
 /* Append obj, a number or a tuple or list of numbers, to x[*n]. */
 static int append_input(PyObject *obj, double *x, int *n)

@@ -26,6 +26,21 @@ static int get_doubles(PyObject *obj, Py_buffer *view, int writable, Py_ssize_t 
     return 0;
 }
 
+/* A tuple of the n doubles x (a new reference), or NULL with an exception set. */
+static inline PyObject *double_tuple(const double *x, int n)
+{
+    PyObject *t = PyTuple_New(n);
+    for (int i = 0; t != NULL && i < n; i++) {
+        PyObject *v = PyFloat_FromDouble(x[i]);
+        if (v == NULL) {
+            Py_CLEAR(t);
+            break;
+        }
+        PyTuple_SET_ITEM(t, i, v);
+    }
+    return t;
+}
+
 #define IMU_STEP_IN 47
 #define IMU_STEP_OUT 42
 static void imu_step(const double *restrict in, double *restrict out)
@@ -2889,28 +2904,14 @@ static void mag_heading(const double *restrict in, double *restrict out)
 #define ACC_LIMIT 400.0
 #define GYRO_LIMIT 70.0
 
-static const char KERNEL_DIGEST[] = "ec885a99ef7cafd2621a01d1dfc86f4b";
-
-static PyObject *float_tuple(const double *x, int n)
-{
-    PyObject *t = PyTuple_New(n);
-    for (int i = 0; t != NULL && i < n; i++) {
-        PyObject *v = PyFloat_FromDouble(x[i]);
-        if (v == NULL) {
-            Py_CLEAR(t);
-            break;
-        }
-        PyTuple_SET_ITEM(t, i, v);
-    }
-    return t;
-}
+static const char KERNEL_DIGEST[] = "4ea54e7f7eed50293340048a5be3911f";
 
 /* (finite, position, velocity, quaternion, euler, rate, gyro_bias) from a state and output()'s results. */
 static PyObject *packed(const double *s, const double *r)
 {
     double pos[3] = {s[XO], s[XO + 2], s[XO + 4]}, vel[3] = {s[XO + 1], s[XO + 3], s[XO + 5]};
-    PyObject *items[6] = {float_tuple(pos, 3), float_tuple(vel, 3), float_tuple(s + Q, 4), float_tuple(r + 1, 3),
-                          float_tuple(s + RATE, 3), float_tuple(s + BG, 3)};
+    PyObject *items[6] = {double_tuple(pos, 3), double_tuple(vel, 3), double_tuple(s + Q, 4), double_tuple(r + 1, 3),
+                          double_tuple(s + RATE, 3), double_tuple(s + BG, 3)};
     PyObject *t = NULL;
     for (int i = 0; i < 6; i++)
         if (items[i] == NULL)
@@ -3030,7 +3031,7 @@ static PyObject *py_accel_bias_step(PyObject *self, PyObject *arg)
     memcpy(in, sb.buf, NS * sizeof(double));
     PyBuffer_Release(&sb);
     accel_bias(in, out);
-    return float_tuple(out, ACCEL_BIAS_OUT);
+    return double_tuple(out, ACCEL_BIAS_OUT);
 }
 
 /* The four numbers of a tuple into x. */
@@ -3143,7 +3144,7 @@ static PyObject *py_history_attitude(PyObject *self, PyObject *const *args, Py_s
         Py_INCREF(same);
         return same;
     }
-    return float_tuple(q, 4);
+    return double_tuple(q, 4);
 }
 
 PyDoc_STRVAR(pose_step_doc,
@@ -3182,7 +3183,7 @@ static PyObject *py_pose_step(PyObject *self, PyObject *const *args, Py_ssize_t 
     pose_attitude(in, out);
     memcpy(sb.buf, out, NS * sizeof(double));
     PyBuffer_Release(&sb);
-    return float_tuple(out + NS, POSE_ATTITUDE_OUT - NS);
+    return double_tuple(out + NS, POSE_ATTITUDE_OUT - NS);
 }
 
 /* fn on (state, the n numbers after it): the state updated in place, the results after it returned. */
@@ -3203,7 +3204,7 @@ static PyObject *on_state(void (*fn)(const double *restrict, double *restrict), 
     fn(in, out);
     memcpy(sb.buf, out, NS * sizeof(double));
     PyBuffer_Release(&sb);
-    return float_tuple(out + NS, n_out - NS);
+    return double_tuple(out + NS, n_out - NS);
 }
 
 PyDoc_STRVAR(rotate_step_doc,

@@ -461,8 +461,8 @@ def delayed_step(s, x, ops=FLOAT_OPS) -> tuple:
 
 
 # ---------------------------------------------------------------------- position measurements
-# The fusions of the delayed filter (firmware_py.estimation.kalman's covariance operations and
-# the estimator's corrections, in the same order). Each takes the axis covariance's upper
+# The fusions of the delayed filter (the covariance's propagation, gain and update, then the
+# estimator's corrections, in that order; firmware_py.estimation.kalman holds the covariance). Each takes the axis covariance's upper
 # triangle ``u`` and returns the state, the new ``u``, ``applied`` and the innovations: not
 # applied (state unchanged but for the covariance's propagation) when the measurement is
 # gated, the filter not initialised, or (barometer) the offset not set; the estimator then
@@ -615,7 +615,7 @@ def _gain4(u, h0, h1, h2, h3, r):
 
 
 def _h_applied(s, u, phv, sv, yn, ye, big_t, ops):
-    """Cov3.apply, then the estimator's _correct_h."""
+    """Horizontal measurement update of the covariance (variances kept >= _MIN_VAR), then the state correction."""
     a, b, c = phv
     ka, kb, kc = a / sv, b / sv, c / sv
     p00, p01, p02, p11, p12, p22 = u
@@ -641,7 +641,7 @@ def _h_applied(s, u, phv, sv, yn, ye, big_t, ops):
 
 
 def _v_applied(s, u, phv, sv, y, big_t, ops):
-    """Cov4.apply, then the estimator's _correct_v."""
+    """Vertical measurement update of the covariance (variances kept >= _MIN_VAR), then the state correction."""
     a, b, c, e = phv
     ka, kb, kc, ke = a / sv, b / sv, c / sv, e / sv
     p00, p01, p02, p03, p11, p12, p13, p22, p23, p33 = u
@@ -805,26 +805,12 @@ _N_POSE = 17
 _TEMPLATE = r"""
 static const char KERNEL_DIGEST[] = "{digest}";
 
-static PyObject *float_tuple(const double *x, int n)
-{{
-    PyObject *t = PyTuple_New(n);
-    for (int i = 0; t != NULL && i < n; i++) {{
-        PyObject *v = PyFloat_FromDouble(x[i]);
-        if (v == NULL) {{
-            Py_CLEAR(t);
-            break;
-        }}
-        PyTuple_SET_ITEM(t, i, v);
-    }}
-    return t;
-}}
-
 /* (finite, position, velocity, quaternion, euler, rate, gyro_bias) from a state and output()'s results. */
 static PyObject *packed(const double *s, const double *r)
 {{
     double pos[3] = {{s[XO], s[XO + 2], s[XO + 4]}}, vel[3] = {{s[XO + 1], s[XO + 3], s[XO + 5]}};
-    PyObject *items[6] = {{float_tuple(pos, 3), float_tuple(vel, 3), float_tuple(s + Q, 4), float_tuple(r + 1, 3),
-                          float_tuple(s + RATE, 3), float_tuple(s + BG, 3)}};
+    PyObject *items[6] = {{double_tuple(pos, 3), double_tuple(vel, 3), double_tuple(s + Q, 4), double_tuple(r + 1, 3),
+                          double_tuple(s + RATE, 3), double_tuple(s + BG, 3)}};
     PyObject *t = NULL;
     for (int i = 0; i < 6; i++)
         if (items[i] == NULL)
@@ -944,7 +930,7 @@ static PyObject *py_accel_bias_step(PyObject *self, PyObject *arg)
     memcpy(in, sb.buf, NS * sizeof(double));
     PyBuffer_Release(&sb);
     accel_bias(in, out);
-    return float_tuple(out, ACCEL_BIAS_OUT);
+    return double_tuple(out, ACCEL_BIAS_OUT);
 }}
 
 /* The four numbers of a tuple into x. */
@@ -1057,7 +1043,7 @@ static PyObject *py_history_attitude(PyObject *self, PyObject *const *args, Py_s
         Py_INCREF(same);
         return same;
     }}
-    return float_tuple(q, 4);
+    return double_tuple(q, 4);
 }}
 
 PyDoc_STRVAR(pose_step_doc,
@@ -1096,7 +1082,7 @@ static PyObject *py_pose_step(PyObject *self, PyObject *const *args, Py_ssize_t 
     pose_attitude(in, out);
     memcpy(sb.buf, out, NS * sizeof(double));
     PyBuffer_Release(&sb);
-    return float_tuple(out + NS, POSE_ATTITUDE_OUT - NS);
+    return double_tuple(out + NS, POSE_ATTITUDE_OUT - NS);
 }}
 
 /* fn on (state, the n numbers after it): the state updated in place, the results after it returned. */
@@ -1117,7 +1103,7 @@ static PyObject *on_state(void (*fn)(const double *restrict, double *restrict), 
     fn(in, out);
     memcpy(sb.buf, out, NS * sizeof(double));
     PyBuffer_Release(&sb);
-    return float_tuple(out + NS, n_out - NS);
+    return double_tuple(out + NS, n_out - NS);
 }}
 
 PyDoc_STRVAR(rotate_step_doc,

@@ -320,7 +320,8 @@ class GcsService:
 
     def queue_wire(self, msg_id: int, values: tuple) -> None:
         """Broadcast a message (wire values) with the next :meth:`poll`, in its datagrams."""
-        self._queued.append((msg_id, values))
+        if not self._closed:
+            self._queued.append((msg_id, values))
 
     def statustext(self, severity: int, text: str, link: UdpLink | None = None, addr=None) -> None:
         """STATUSTEXT (chunked above 50 characters) to one peer, or to everyone."""

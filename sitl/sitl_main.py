@@ -84,9 +84,8 @@ def _common(args: argparse.Namespace, program: int) -> list[str]:
     """Options both children take; ``program`` 0 is the vehicle, 1 the autopilot (for ``--split-cpus``)."""
     out = ["-i", str(args.instance), "--peer-timeout", repr(args.peer_timeout),
            "--start-timeout", repr(args.start_timeout), "--spin", repr(args.spin)]
-    split = getattr(args, "split_cpus", None)
-    if split is not None:
-        out += ["--cpu", str(split[program])]
+    if args.split_cpus is not None:
+        out += ["--cpu", str(args.split_cpus[program])]
     elif args.cpu is not None:
         out += ["--cpu", ",".join(map(str, sorted(args.cpu)))]
     return out + (["-v"] if args.verbose else [])

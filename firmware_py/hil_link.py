@@ -24,9 +24,9 @@ from sitl.link import (
     ID_ATT_POS_MOCAP, ID_HEARTBEAT, ID_HIL_GPS, ID_HIL_SENSOR, ID_HIL_STATE_QUATERNION, ID_STATUSTEXT,
     VEHICLE_COMPONENT, ActuatorScale, DatagramParser, HilTruth, LinkStats, Packer, UdpEndpoint, command_message,
     frame_from_messages, heartbeat_message, heartbeat_status, notice_messages, sim_port, statustext_text, system_id,
-    truth_from_message,
+    truth_from_message, truth_message,
 )
-from sitl.messages import ActuatorCommand, SensorFrame
+from sitl.messages import ActuatorCommand, SensorFrame, TruthState
 
 __all__ = ["AutopilotLike", "AutopilotLink", "FlightSoftware", "LinkService"]
 
@@ -65,9 +65,8 @@ class FlightSoftware:
     def __init__(self, autopilot: AutopilotLike, services: Iterable[LinkService] = ()) -> None:
         self.autopilot = autopilot
         self.services: list[LinkService] = list(services)
-        #: The wire values of the vehicle's latest HIL_STATE_QUATERNION (forwarded to the
-        #: ground station in SITL; :func:`sitl.link.pymavlink_message` makes a message of them).
-        self.truth_message: tuple | None = None
+        self._truth_message: tuple | None = None
+        self._truth_state: TruthState | None = None  # in-process: encoded on first read
         self._truth: HilTruth | None = None
         self._truth_home: Home | None = None
         #: Set by :meth:`request_finish`: the reason the run ends, else None.
@@ -78,15 +77,40 @@ class FlightSoftware:
         self._command: ActuatorCommand | None = None
 
     @property
+    def truth_message(self) -> tuple | None:
+        """The wire values of the vehicle's latest HIL_STATE_QUATERNION, or None.
+
+        Forwarded to the ground station in SITL; :func:`sitl.link.pymavlink_message` makes a
+        message of them.
+        """
+        if self._truth_state is not None:
+            self._truth_message = truth_message(self._truth_state, self._truth_home)[1]
+            self._truth_state = None
+        return self._truth_message
+
+    @property
     def truth(self) -> HilTruth | None:
         """Latest ground truth from the vehicle, for logs only (decoded on first use)."""
-        if self._truth is None and self.truth_message is not None:
-            self._truth = truth_from_message(self.truth_message, self._truth_home)
+        if self._truth is None:
+            values = self.truth_message
+            if values is not None:
+                self._truth = truth_from_message(values, self._truth_home)
         return self._truth
 
     def receive_truth(self, values: tuple, home: Home) -> None:
         """Take the wire values of a HIL_STATE_QUATERNION (positions decoded about ``home``)."""
-        self.truth_message = values
+        self._truth_message = values
+        self._truth_state = None
+        self._truth_home = home
+        self._truth = None
+
+    def receive_truth_state(self, truth: TruthState, home: Home) -> None:
+        """Take the vehicle's ground truth in this process (the in-process peer).
+
+        Encoded as :meth:`receive_truth` would receive it, on the first read of
+        :attr:`truth_message`: nothing is spent on it while nobody reads it.
+        """
+        self._truth_state = truth
         self._truth_home = home
         self._truth = None
 

@@ -6,6 +6,14 @@
 #include <math.h>
 #include <string.h>
 
+/* x rounded to float32 (ops.float32). Through a volatile: GCC 12's SLP vectoriser drops a plain
+ * (double)(float)x round trip from vectorised code (seen at -O2), which would change the results. */
+static inline double float32_round(double x)
+{
+    volatile float y = (float)x;
+    return y;
+}
+
 /* A contiguous buffer of doubles (writable if asked) holding exactly n of them (any number if n < 0):
  * TypeError for another kind of buffer, ValueError for another length; nothing held on failure. */
 static int get_doubles(PyObject *obj, Py_buffer *view, int writable, Py_ssize_t n, const char *what)
@@ -3404,7 +3412,7 @@ static void truth(const double *restrict in, double *restrict out)
 #define NROW 27
 #define NV 3
 
-static const char EQUATIONS_DIGEST[] = "cdf1d2035fe102ebba0ff970faf0590b";
+static const char EQUATIONS_DIGEST[] = "03e694c33d240bb23145ba40c72a1b7b";
 
 /* consts, state (writable if asked) and varying from args[0..2]; all released on failure. */
 static int get_buffers(PyObject *const *args, Py_buffer *cb, Py_buffer *sb, Py_buffer *vb, int state_writable)

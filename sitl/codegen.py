@@ -24,6 +24,7 @@ import importlib
 import logging
 import math
 import os
+import struct
 from pathlib import Path
 from types import SimpleNamespace
 from typing import Callable, Sequence
@@ -236,10 +237,24 @@ def _libm(name: str):
     return f
 
 
+_FLOAT32 = struct.Struct("<f")
+
+
+def float32(x: float) -> float:
+    """``x`` rounded to the nearest float32, as the C cast ``(float)x`` rounds it (overflow: +-inf)."""
+    try:
+        return _FLOAT32.unpack(_FLOAT32.pack(x))[0]
+    except OverflowError:  # struct refuses what the cast (IEEE 754) takes to infinity
+        return math.copysign(math.inf, x)
+    except struct.error:
+        raise TypeError(f"float32: a number is required, got {type(x).__name__}") from None
+
+
 TRACE_OPS = SimpleNamespace(
     # Not math.hypot or **: Python computes those with its own algorithms, not the C library's.
     **{name: _libm(name) for name in ("sqrt", "exp", "log", "sin", "cos", "tan", "asin", "acos", "atan", "atan2")},
     relu=lambda x: x.trace.select(x > 0.0, x, 0.0) if isinstance(x, Value) else (x if x > 0.0 else 0.0),
+    float32=lambda x: x.trace.call("float32_round", x) if isinstance(x, Value) else float32(x),
     # Python's min(a, b) keeps a unless b < a; max(a, b) keeps a unless b > a.
     minimum=lambda a, b: _trace_of(a, b).select(b < a, b, a),
     maximum=lambda a, b: _trace_of(a, b).select(b > a, b, a),
@@ -255,6 +270,7 @@ FLOAT_OPS = SimpleNamespace(
     **{name: getattr(math, name) for name in ("sqrt", "exp", "log", "sin", "cos", "tan", "asin", "acos", "atan",
                                               "atan2")},
     relu=lambda x: x if x > 0.0 else 0.0,
+    float32=float32,
     minimum=min,
     maximum=max,
     any=bool,
@@ -295,7 +311,15 @@ def trace(function: Callable, n_inputs: int) -> tuple[list[str], int]:
     return lines, len(outputs)
 
 
-_BINDING_HELPERS = r"""/* A contiguous buffer of doubles (writable if asked) holding exactly n of them (any number if n < 0):
+_BINDING_HELPERS = r"""/* x rounded to float32 (ops.float32). Through a volatile: GCC 12's SLP vectoriser drops a plain
+ * (double)(float)x round trip from vectorised code (seen at -O2), which would change the results. */
+static inline double float32_round(double x)
+{
+    volatile float y = (float)x;
+    return y;
+}
+
+/* A contiguous buffer of doubles (writable if asked) holding exactly n of them (any number if n < 0):
  * TypeError for another kind of buffer, ValueError for another length; nothing held on failure. */
 static int get_doubles(PyObject *obj, Py_buffer *view, int writable, Py_ssize_t n, const char *what)
 {

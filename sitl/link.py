@@ -53,6 +53,7 @@ from pymavlink.generator import mavcrc
 
 from .geodesy import Home, geodetic_to_ned, ned_to_geodetic
 from .messages import ActuatorCommand, GpsFix, PoseFix, SensorFrame, TruthState
+from .sensor_kernel import wire_command_of, wire_frame
 
 __all__ = [
     "ActuatorScale", "add_link_options", "AUTOPILOT_COMPONENT", "command_from_message", "command_message",
@@ -403,18 +404,16 @@ def quantise_frame(frame: SensorFrame) -> SensorFrame:
     """The frame exactly as the autopilot rebuilds it from the wire.
 
     Equal to :func:`frame_from_messages` of the :func:`frame_messages`, computed directly:
-    one float32 rounding of all float fields, no wire tuples.
+    one float32 rounding of all float fields (:data:`sitl.sensor_kernel.wire_frame`, compiled
+    with the sensor arithmetic), no wire tuples.
     """
-    v = _frame_f32(frame)
     gps, pose = frame.gps, frame.pose
     if pose is not None:
         p = _pose_f32(pose)
         pose = PoseFix(pose.time_us, p[4:7], p[0:4], _pose_variance_std(p[7]), _pose_variance_std(p[8]))
-    return SensorFrame(
-        frame.time_us, v[0:3], v[3:6], v[6:9], v[9] * 100.0, v[10], v[11], v[14:16], v[12:14],
-        bool(frame.mag_updated), bool(frame.baro_updated),
-        _gps_from_message(_gps_message(gps)[1]) if gps is not None else None, pose,
-    )
+    if gps is not None:
+        gps = _gps_from_message(_gps_message(gps)[1])
+    return wire_frame(frame, gps, pose)
 
 
 def command_message(command: ActuatorCommand, time_usec: int, scale: ActuatorScale) -> tuple[int, tuple]:
@@ -452,11 +451,10 @@ def command_from_message(values: tuple, scale: ActuatorScale) -> ActuatorCommand
 def quantise_command(command: ActuatorCommand, scale: ActuatorScale) -> ActuatorCommand:
     """The command exactly as the vehicle rebuilds it from the wire.
 
-    Equal to :func:`command_from_message` of the :func:`command_message`, computed directly.
+    Equal to :func:`command_from_message` of the :func:`command_message`, computed directly
+    (:data:`sitl.sensor_kernel.wire_command_of`).
     """
-    c1, c2, c3, c4 = _controls_f32(command, scale)
-    rmax, travel = scale.rotor_max_rad_s, scale.mass_travel_m
-    return ActuatorCommand((c1 * rmax, c2 * rmax), (c3 * travel, c4 * travel), bool(command.armed))
+    return wire_command_of(command, scale.rotor_max_rad_s, scale.mass_travel_m)
 
 
 @dataclass(frozen=True, slots=True)

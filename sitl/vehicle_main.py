@@ -104,20 +104,21 @@ class RunResult:
 class LinkPeer:
     """The autopilot in another process, over a :class:`~sitl.link.VehicleLink`."""
 
-    def __init__(self, link: VehicleLink, scale: ActuatorScale) -> None:
+    def __init__(self, link: VehicleLink, scale: ActuatorScale, home: Home) -> None:
         self.link = link
         self.scale = scale
+        self.home = home
 
     @property
     def finish_reason(self) -> str:
         """What the autopilot said when it ended the run."""
         return self.link.peer_finished or ""
 
-    def exchange(self, frame: SensorFrame, truth_msg: tuple | None) -> tuple[ActuatorCommand, bool]:
-        """Send the frame (and the truth message, if any), return (the answer, whether the autopilot ended the run)."""
+    def exchange(self, frame: SensorFrame, truth: TruthState | None) -> tuple[ActuatorCommand, bool]:
+        """Send the frame (and HIL_STATE_QUATERNION of ``truth``, if given), return (the answer, whether the autopilot ended the run)."""
         msgs = frame_messages(frame)
-        if truth_msg is not None:
-            msgs.insert(0, truth_msg)
+        if truth is not None:
+            msgs.insert(0, truth_message(truth, self.home))
         answer = self.link.exchange(msgs, frame.time_us)
         return command_from_message(answer, self.scale), self.link.peer_finished is not None
 
@@ -145,11 +146,11 @@ class InProcessPeer:
         """What the flight software said when it ended the run."""
         return self.software.finish_reason or ""
 
-    def exchange(self, frame: SensorFrame, truth_msg: tuple | None) -> tuple[ActuatorCommand, bool]:
-        """Step the flight software on the frame, return (its command, whether it ended the run)."""
+    def exchange(self, frame: SensorFrame, truth: TruthState | None) -> tuple[ActuatorCommand, bool]:
+        """Step the flight software on the frame (and the truth, if given), return (its command, whether it ended the run)."""
         software = self.software
-        if truth_msg is not None:
-            software.receive_truth(truth_msg[1], self.home)  # forwarded to the ground station, as behind the link
+        if truth is not None:  # forwarded to the ground station, as behind the link (encoded if read)
+            software.receive_truth_state(truth, self.home)
         finished = software.finished  # as behind the link: a request from frame k ends the run at k + 1
         command = quantise_command(software.step(quantise_frame(frame)), self.scale)
         if finished and not software.finish_ok:
@@ -200,7 +201,7 @@ class VehicleSim:
         """
         if not (math.isfinite(speedup) and speedup >= 0.0):
             raise ValueError(f"speedup must be >= 0, got {speedup!r}")
-        plant, sensors, home = self.plant, self.sensors, self.home
+        plant, sensors = self.plant, self.sensors
         frame_s, truth_every = self.frame_s, self.truth_every
         clock = time.perf_counter
         wall0 = clock()
@@ -213,7 +214,7 @@ class VehicleSim:
             if end is not None and truth.time_s >= end:
                 break
             frame = sensors.sample(truth)
-            truth_msg = truth_message(truth, home) if truth_every and self.frames % truth_every == 0 else None
+            truth_due = truth if truth_every and self.frames % truth_every == 0 else None
             if speedup > 0.0:
                 delay = anchor_wall + (truth.time_s - anchor_sim) / speedup - clock()
                 if delay > 0.0:
@@ -225,7 +226,7 @@ class VehicleSim:
                                  -delay, speedup)
                         behind_logged = now
                     anchor_wall, anchor_sim = now, truth.time_s
-            command, finished = peer.exchange(frame, truth_msg)
+            command, finished = peer.exchange(frame, truth_due)
             if trajectory is not None:
                 trajectory.write(truth, command)
             plant.step(command, frame_s)
@@ -326,7 +327,7 @@ def main(argv: list[str] | None = None) -> int:
         link.wait_for_autopilot()
         log.info("lockstep started: %g Hz frames, speedup %g, sensors %s, seed %d", 1.0 / sim.frame_s, args.speedup,
                  args.sensors, args.seed)
-        result = sim.run(LinkPeer(link, scale), args.duration, args.speedup, trajectory)
+        result = sim.run(LinkPeer(link, scale, sim.home), args.duration, args.speedup, trajectory)
         if result.ended_by == "autopilot":
             message = f"autopilot ended the run: {result.reason or 'no reason given'}"
             link.notify(True, "vehicle: end confirmed")

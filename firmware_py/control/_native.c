@@ -7,6 +7,14 @@
 #include <math.h>
 #include <string.h>
 
+/* x rounded to float32 (ops.float32). Through a volatile: GCC 12's SLP vectoriser drops a plain
+ * (double)(float)x round trip from vectorised code (seen at -O2), which would change the results. */
+static inline double float32_round(double x)
+{
+    volatile float y = (float)x;
+    return y;
+}
+
 /* A contiguous buffer of doubles (writable if asked) holding exactly n of them (any number if n < 0):
  * TypeError for another kind of buffer, ValueError for another length; nothing held on failure. */
 static int get_doubles(PyObject *obj, Py_buffer *view, int writable, Py_ssize_t n, const char *what)
@@ -1093,7 +1101,7 @@ static void step(const double *restrict in, double *restrict out)
 #define NS 12
 #define STEP_INPUTS 36
 
-static const char LAW_DIGEST[] = "fbff08d41defdd3345bd923472afcfea";
+static const char LAW_DIGEST[] = "7303992f10208d366754c2b3a622bda3";
 
 /* Append obj, a number or a tuple or list of numbers, to x[*n]. */
 static int append_input(PyObject *obj, double *x, int *n)

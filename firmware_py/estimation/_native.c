@@ -6,6 +6,14 @@
 #include <math.h>
 #include <string.h>
 
+/* x rounded to float32 (ops.float32). Through a volatile: GCC 12's SLP vectoriser drops a plain
+ * (double)(float)x round trip from vectorised code (seen at -O2), which would change the results. */
+static inline double float32_round(double x)
+{
+    volatile float y = (float)x;
+    return y;
+}
+
 /* A contiguous buffer of doubles (writable if asked) holding exactly n of them (any number if n < 0):
  * TypeError for another kind of buffer, ValueError for another length; nothing held on failure. */
 static int get_doubles(PyObject *obj, Py_buffer *view, int writable, Py_ssize_t n, const char *what)
@@ -2904,7 +2912,7 @@ static void mag_heading(const double *restrict in, double *restrict out)
 #define ACC_LIMIT 400.0
 #define GYRO_LIMIT 70.0
 
-static const char KERNEL_DIGEST[] = "4ea54e7f7eed50293340048a5be3911f";
+static const char KERNEL_DIGEST[] = "26ab88af387a5b5b92a3108f94c43ab3";
 
 /* (finite, position, velocity, quaternion, euler, rate, gyro_bias) from a state and output()'s results. */
 static PyObject *packed(const double *s, const double *r)

@@ -4,8 +4,9 @@ Each kernel's C is generated from its Python equations and committed: ``sitl/_na
 (the plant, ``python -m sitl.codegen``), ``sitl/_sensors_native.c`` (the sensor suite,
 ``python -m sitl.sensor_kernel``), ``firmware_py/control/_native.c`` (the control law,
 ``python -m firmware_py.control.law``) and ``firmware_py/estimation/_native.c`` (the
-estimator, ``python -m firmware_py.estimation.kernel``). Without a C compiler the build
-skips them and all run interpreted.
+estimator, ``python -m firmware_py.estimation.kernel``). ``sitl/_link_native.c``, the sim
+link's MAVLink framing, is written by hand. Without a C compiler the build skips them and
+all run interpreted.
 """
 
 from setuptools import Extension, setup
@@ -21,5 +22,6 @@ setup(
                   optional=True),
         Extension("firmware_py.estimation._native", ["firmware_py/estimation/_native.c"], extra_compile_args=_FLAGS,
                   optional=True),
+        Extension("sitl._link_native", ["sitl/_link_native.c"], extra_compile_args=_FLAGS, optional=True),
     ]
 )

@@ -46,13 +46,14 @@ import time
 from array import array
 from dataclasses import dataclass, fields
 from pathlib import Path
-from typing import Iterable, Sequence
+from typing import Callable, Iterable, Sequence
 
 from pymavlink.dialects.v20 import common as mavlink2
 from pymavlink.generator import mavcrc
 
 from .geodesy import Home, geodetic_to_ned, ned_to_geodetic
 from .messages import ActuatorCommand, GpsFix, PoseFix, SensorFrame, TruthState
+from .codegen import load_native
 from .sensor_kernel import wire_command_of, wire_frame
 
 __all__ = [
@@ -141,6 +142,20 @@ _CRC_EXTRA = {msg_id: bytes((cls.crc_extra,)) for msg_id, cls in mavlink2.mavlin
 #: The messages :class:`Packer` can frame (the common dialect's).
 WIRE_MESSAGE_IDS = frozenset(_LAYOUTS)
 _TRUNCATED: dict[int, list] = {}
+
+
+def _load_codec():
+    """The compiled framing (``sitl._link_native``) with the dialect's layouts, or None."""
+    module = load_native("sitl._link_native", Path(__file__).with_name("_link_native.c"), "codec_version",
+                         "the sim link's framing")
+    if module is not None:
+        module.init({msg_id: (layout.format, _CRC_EXTRA[msg_id][0]) for msg_id, layout in _LAYOUTS.items()})
+    return module
+
+
+#: The compiled :meth:`Packer.pack` and fast path of :meth:`DatagramParser.parse`, or None
+#: (then both run in Python, with the same results).
+NATIVE_CODEC = _load_codec()
 #: Headers a :class:`Packer` keeps per message id (4 payload lengths' worth of sequence numbers).
 _HEADERS_KEPT = 1024
 _FIELD = re.compile(r"(\d*)([a-zA-Z?])")
@@ -577,15 +592,20 @@ class Packer:
         Keep the headers (up to 1024 per message id). Off for a sender of many kinds of
         message, each sent seldom (a ground-station link): there the cache would fill
         for an hour and save little.
+    native : bool
+        Frame with :data:`NATIVE_CODEC` where it is built (same bytes; False: Python only,
+        for tests). A message the compiled code refuses is framed in Python, which gives
+        struct's result or error.
     """
 
-    def __init__(self, system: int, component: int, cache_headers: bool = True) -> None:
+    def __init__(self, system: int, component: int, cache_headers: bool = True, native: bool = True) -> None:
         for name, value in (("system", system), ("component", component)):
             if not 0 <= value <= 255:
                 raise ValueError(f"{name} id must be within [0, 255], got {value!r}")
         self._system = system
         self._component = component
         self._cache_headers = cache_headers
+        self._codec = NATIVE_CODEC if native else None
         self.seq = 0
         #: Per message id: (layout, CRC steps of its extra byte, {payload length << 8 |
         #: sequence number: (header bytes, CRC of the header without the magic byte)}).
@@ -618,6 +638,16 @@ class Packer:
 
     def pack(self, messages: Iterable[tuple[int, tuple]]) -> bytes:
         """Pack messages into one datagram, one sequence number each."""
+        codec = self._codec
+        if codec is not None and messages.__class__ in (list, tuple):
+            try:
+                data, self.seq = codec.pack(self._system, self._component, self.seq & 0xFF, messages)
+                return data
+            except Exception:  # noqa: BLE001 - a value the compiled code does not take: struct decides
+                pass
+        return self._pack_python(messages)
+
+    def _pack_python(self, messages: Iterable[tuple[int, tuple]]) -> bytes:
         parts = []
         seq = self.seq & 0xFF
         encodings = self._encodings
@@ -862,8 +892,9 @@ class DatagramParser:
     A datagram of unsigned MAVLink 2 frames that are all valid, from the peer and taken
     on this end (what the peer sends every frame) takes a fast path: one lookup of the
     header's system, component and message id per frame, the CRC, and an unpack of the
-    payload as it came. Anything else is parsed again from its start by the checks above,
-    so every result and counter is theirs.
+    payload as it came (compiled, :data:`NATIVE_CODEC`, where it is built). Anything else
+    is parsed again from its start by the checks above, so every result and counter is
+    theirs.
 
     Parameters
     ----------
@@ -874,12 +905,16 @@ class DatagramParser:
     accepted : iterable of int
         Message ids taken on this end; any other valid message is counted and dropped.
     stats : LinkStats
+    native : bool
+        Take the fast path in compiled code where it is built (False: Python only, for tests).
     """
 
-    def __init__(self, system: int, component: int, accepted: Iterable[int], stats: LinkStats) -> None:
+    def __init__(self, system: int, component: int, accepted: Iterable[int], stats: LinkStats,
+                 native: bool = True) -> None:
         self._system = system
         self._component = component
         self._accepted = frozenset(accepted)
+        self._codec = NATIVE_CODEC if native and 0 <= system <= 255 and 0 <= component <= 255 else None
         unknown = self._accepted - _LAYOUTS.keys()
         if unknown:
             raise ValueError(f"message ids {sorted(unknown)} are not in the MAVLink dialect")
@@ -915,6 +950,10 @@ class DatagramParser:
         """The valid, accepted messages of one datagram as ``(message id, wire values)``, in order."""
         if data.__class__ is not bytes:
             data = bytes(data)
+        codec = self._codec
+        if codec is not None:
+            out = codec.parse(data, self._system, self._component, self._accepted)
+            return out if out is not None else self._parse(data)
         fast = self._fast
         out = []
         end = len(data)
@@ -1177,11 +1216,14 @@ class VehicleLink:
                 raise LinkTimeout(f"no autopilot heartbeat on udp {self.address[0]}:{self.address[1]} within "
                                   f"{self.start_timeout_s:g} s: is mmc-autopilot running with -i {self.instance}?")
 
-    def exchange(self, messages: Sequence[tuple[int, tuple]], time_usec: int) -> tuple:
+    def exchange(self, messages: Sequence[tuple[int, tuple]], time_usec: int,
+                 while_waiting: Callable[[], None] | None = None) -> tuple:
         """Send one frame datagram and return the wire values of the HIL_ACTUATOR_CONTROLS answering it.
 
         Re-sends the same datagram every ``resend_s`` until the answer with this
         ``time_usec`` arrives; older answers (to re-sends) are counted and ignored.
+        ``while_waiting``, if given, is called once right after the first send (work that
+        can overlap the autopilot's step).
 
         Raises
         ------
@@ -1199,6 +1241,8 @@ class VehicleLink:
         clock = time.perf_counter
         endpoint.send(data, peer)
         start = clock()
+        if while_waiting is not None:
+            while_waiting()
         deadline = start + self.timeout_s
         next_resend = start + self.resend_s
         while True:

@@ -102,12 +102,19 @@ class RunResult:
 
 
 class LinkPeer:
-    """The autopilot in another process, over a :class:`~sitl.link.VehicleLink`."""
+    """The autopilot in another process, over a :class:`~sitl.link.VehicleLink`.
+
+    The ground truth of a frame travels in the next frame's datagram: its
+    HIL_STATE_QUATERNION is encoded while the autopilot steps, off the lockstep's
+    critical path (the message carries its own ``time_usec``).
+    """
 
     def __init__(self, link: VehicleLink, scale: ActuatorScale, home: Home) -> None:
         self.link = link
         self.scale = scale
         self.home = home
+        self._truth: TruthState | None = None  # to encode while waiting for the answer
+        self._truth_msg: tuple | None = None  # encoded, for the next datagram
 
     @property
     def finish_reason(self) -> str:
@@ -115,19 +122,25 @@ class LinkPeer:
         return self.link.peer_finished or ""
 
     def exchange(self, frame: SensorFrame, truth: TruthState | None) -> tuple[ActuatorCommand, bool]:
-        """Send the frame (and HIL_STATE_QUATERNION of ``truth``, if given), return (the answer, whether the autopilot ended the run)."""
+        """Send the frame (``truth``, if given, follows with the next), return (the answer, whether the autopilot ended the run)."""
         msgs = frame_messages(frame)
-        if truth is not None:
-            msgs.insert(0, truth_message(truth, self.home))
-        answer = self.link.exchange(msgs, frame.time_us)
+        if self._truth_msg is not None:
+            msgs.insert(0, self._truth_msg)
+            self._truth_msg = None
+        self._truth = truth
+        answer = self.link.exchange(msgs, frame.time_us, self._encode_truth if truth is not None else None)
         return command_from_message(answer, self.scale), self.link.peer_finished is not None
+
+    def _encode_truth(self) -> None:
+        self._truth_msg = truth_message(self._truth, self.home)
 
 
 class InProcessPeer:
     """The flight software in this process: a function call per frame, no sockets.
 
     Frames and commands are quantised exactly as the link quantises them, so the
-    trajectory is bit-identical to the two-process one.
+    trajectory is bit-identical to the two-process one; as behind the link, the ground
+    truth of a frame reaches the flight software with the next frame.
 
     Parameters
     ----------
@@ -140,6 +153,7 @@ class InProcessPeer:
         self.software = software
         self.scale = scale
         self.home = home
+        self._truth: TruthState | None = None  # for the next frame
 
     @property
     def finish_reason(self) -> str:
@@ -149,8 +163,9 @@ class InProcessPeer:
     def exchange(self, frame: SensorFrame, truth: TruthState | None) -> tuple[ActuatorCommand, bool]:
         """Step the flight software on the frame (and the truth, if given), return (its command, whether it ended the run)."""
         software = self.software
-        if truth is not None:  # forwarded to the ground station, as behind the link (encoded if read)
-            software.receive_truth_state(truth, self.home)
+        if self._truth is not None:  # forwarded to the ground station, as behind the link (encoded if read)
+            software.receive_truth_state(self._truth, self.home)
+        self._truth = truth
         finished = software.finished  # as behind the link: a request from frame k ends the run at k + 1
         command = quantise_command(software.step(quantise_frame(frame)), self.scale)
         if finished and not software.finish_ok:

@@ -18,8 +18,10 @@ import random
 import signal
 import socket
 import struct
+import shutil
 import subprocess
 import sys
+import sysconfig
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -56,6 +58,15 @@ SCALE = ActuatorScale.from_airframe(reference_airframe())
 VEHICLE_ARGS = ["--sensors", "mocap", "--seed", str(SEED), "--duration", "40"]
 SCRIPT_ARGS = ["--script", "takeoff-hover-land", "--script-hover", "1", "--script-give-up", "30"]
 WALL_GUARD_S = 30.0
+#: The framing implementations: Python alone (None), and the compiled one where it is built.
+CODECS = [None] + ([link_module.NATIVE_CODEC] if link_module.NATIVE_CODEC is not None else [])
+
+
+@pytest.fixture(params=CODECS, ids=lambda c: "python" if c is None else "compiled")
+def codec(request, monkeypatch):
+    """Packers and parsers made in the test use this framing."""
+    monkeypatch.setattr(link_module, "NATIVE_CODEC", request.param)
+    return request.param
 
 
 def _free_port() -> int:
@@ -193,7 +204,7 @@ def _every_message_kind(n: int):
         plant.step(command, 0.004)
 
 
-def test_packer_frames_are_byte_identical_to_pymavlink():
+def test_packer_frames_are_byte_identical_to_pymavlink(codec):
     packer = Packer(3, VEHICLE_COMPONENT)
     reference = mavlink2.MAVLink(None)
     kinds = set()
@@ -212,7 +223,7 @@ def test_packer_frames_are_byte_identical_to_pymavlink():
                      ID_HIL_ACTUATOR_CONTROLS, ID_HEARTBEAT, ID_STATUSTEXT}
 
 
-def test_parser_reads_pymavlink_frames_as_the_packer_wrote_them():
+def test_parser_reads_pymavlink_frames_as_the_packer_wrote_them(codec):
     stats = LinkStats()
     parser = DatagramParser(3, VEHICLE_COMPONENT, (
         ID_HIL_STATE_QUATERNION, ID_HIL_GPS, ID_ATT_POS_MOCAP, ID_ACTUATOR_OUTPUT_STATUS, ID_HIL_SENSOR,
@@ -262,7 +273,7 @@ def _reference_parse(system: int, component: int, accepted, data: bytes, stats: 
     return out
 
 
-def test_parser_accepts_and_counts_exactly_as_pymavlink_on_mangled_input():
+def test_parser_accepts_and_counts_exactly_as_pymavlink_on_mangled_input(codec):
     rng = random.Random(4)
     accepted = (ID_HIL_SENSOR, ID_ACTUATOR_OUTPUT_STATUS, ID_HIL_GPS, ID_HEARTBEAT)
     ours, theirs = LinkStats(), LinkStats()
@@ -296,7 +307,7 @@ def test_parser_accepts_and_counts_exactly_as_pymavlink_on_mangled_input():
     assert min(ours.malformed, ours.not_mavlink2, ours.wrong_system, ours.unexpected_message) > 0
 
 
-def test_frame_codec_rebuilds_exactly_what_quantise_frame_gives():
+def test_frame_codec_rebuilds_exactly_what_quantise_frame_gives(codec):
     stats = LinkStats()
     parser = DatagramParser(1, VEHICLE_COMPONENT, (ID_HIL_SENSOR, ID_ACTUATOR_OUTPUT_STATUS, ID_HIL_GPS,
                                                    ID_ATT_POS_MOCAP), stats)
@@ -355,7 +366,7 @@ def test_actuator_channels_are_normalised_and_round_trip():
     assert quantise_command(off, SCALE) == off
 
 
-def test_parser_counts_every_kind_of_bad_input():
+def test_parser_counts_every_kind_of_bad_input(codec):
     stats = LinkStats()
     parser = DatagramParser(1, AUTOPILOT_COMPONENT, (ID_HIL_ACTUATOR_CONTROLS,), stats)
     good = _pymavlink_pack(1, AUTOPILOT_COMPONENT, [command_message(ActuatorCommand(), 4000, SCALE)])
@@ -419,7 +430,7 @@ class _CountingParser(DatagramParser):
         return super()._parse(data)
 
 
-def test_parser_fast_path_gives_what_the_general_checks_give():
+def test_parser_fast_path_gives_what_the_general_checks_give(codec):
     rng = random.Random(12)
     frames_in = (ID_HIL_SENSOR, ID_HIL_GPS, ID_ATT_POS_MOCAP, ID_ACTUATOR_OUTPUT_STATUS, ID_HIL_STATE_QUATERNION,
                  ID_HEARTBEAT, ID_STATUSTEXT)
@@ -486,7 +497,7 @@ def _raw_frame(system: int, component: int, msg_id: int, payload: bytes, seq: in
     return b"\xfd" + head + payload + struct.pack("<H", crc.crc)
 
 
-def test_parser_fast_path_takes_payloads_of_every_length():
+def test_parser_fast_path_takes_payloads_of_every_length(codec):
     rng = random.Random(3)
     accepted = (ID_HIL_SENSOR, ID_ACTUATOR_OUTPUT_STATUS, ID_HIL_ACTUATOR_CONTROLS, ID_STATUSTEXT)
     fast, general = _CountingParser(1, 1, accepted, LinkStats()), DatagramParser(1, 1, accepted, LinkStats())
@@ -516,7 +527,7 @@ def test_truncated_payloads_unpack_as_zero_padded_ones():
     assert all(link_module._truncated(ID_HIL_SENSOR)[n][0] is not None for n in (61, 62))
 
 
-def test_packer_cuts_trailing_zeros_as_pymavlink_when_they_change():
+def test_packer_cuts_trailing_zeros_as_pymavlink_when_they_change(codec):
     rng = random.Random(6)
     packer = Packer(7, AUTOPILOT_COMPONENT)
     choices = (0.0, -0.0, 1.5, 1e-45, math.inf, math.nan)
@@ -535,7 +546,8 @@ def test_packer_cuts_trailing_zeros_as_pymavlink_when_they_change():
         messages = [(ID_STATUSTEXT, (6, b"t" * (k % 51), 0, 0))]
         seq = packer.seq
         assert packer.pack(messages) == _pymavlink_pack(7, AUTOPILOT_COMPONENT, messages, seq)
-    assert len(packer._encodings[ID_STATUSTEXT][2]) <= link_module._HEADERS_KEPT
+    if codec is None:  # the compiled framing keeps no headers
+        assert len(packer._encodings[ID_STATUSTEXT][2]) <= link_module._HEADERS_KEPT
     uncached = Packer(7, AUTOPILOT_COMPONENT, cache_headers=False)  # as a ground-station link packs
     for k in range(300):
         messages = [(ID_STATUSTEXT, (6, b"t" * (k % 51), 0, 0)), heartbeat]
@@ -572,7 +584,50 @@ def _edge_frames():
     yield dataclasses.replace(base, gps=None, pose=None, mag_updated=0, baro_updated=1)
 
 
-def test_quantise_functions_equal_encode_then_decode():
+def test_native_codec_is_built_where_a_compiler_exists():
+    compiler = (sysconfig.get_config_var("CC") or "cc").split()[0]
+    if os.environ.get("MMC_NATIVE") == "0" or shutil.which(compiler) is None:
+        pytest.skip("no C compiler, or MMC_NATIVE=0: the Python framing is the one in use")
+    assert link_module.NATIVE_CODEC is not None, "a C compiler exists but sitl._link_native was not built or is stale"
+
+
+def _pack_outcome(packer: Packer, messages):
+    """The datagram, or the type of the error, and the sequence number after it."""
+    try:
+        return packer.pack(messages), packer.seq
+    except Exception as exc:  # noqa: BLE001 - the outcome is compared
+        return type(exc), packer.seq
+
+
+@pytest.mark.skipif(link_module.NATIVE_CODEC is None, reason="sitl._link_native is not built here")
+def test_compiled_packer_gives_the_python_packers_result_or_error_on_odd_values():
+    """Values the compiled framing does not take go through struct: the same bytes or the same error."""
+    fine = (ID_HEARTBEAT, (0, 2, 3, 4, 5, 3))
+    odd_values = [
+        (ID_HEARTBEAT, (np.uint32(7), np.int64(2), True, 4, 5, 3)),  # numpy integers, a bool
+        (ID_STATUSTEXT, (6, bytearray(b"text"), 0, 0)),  # a bytearray text
+        (ID_STATUSTEXT, (6, b"t" * 60, 0, 0)),  # a text longer than the field: cut
+        (ID_HIL_ACTUATOR_CONTROLS, (1, 0) + (np.float32(0.25),) * 16 + (1,)),  # numpy floats
+        (ID_HIL_ACTUATOR_CONTROLS, (1, 0) + (1e39,) + (0.0,) * 15 + (1,)),  # float overflow
+        (ID_HEARTBEAT, (2**32, 2, 3, 4, 5, 3)),  # out of range
+        (ID_HEARTBEAT, (-1, 2, 3, 4, 5, 3)),
+        (ID_HEARTBEAT, (0, 256, 3, 4, 5, 3)),
+        (ID_HEARTBEAT, (0, 2, 3, 4, 5)),  # a value missing
+        (ID_HEARTBEAT, [0, 2, 3, 4, 5, 3]),  # values in a list
+        (ID_HEARTBEAT, (0.5, 2, 3, 4, 5, 3)),  # a float where an integer goes
+        (ID_HIL_SENSOR, (1,) + ("x",) * 13 + (0, 0)),  # not a number
+        (999999, ()),  # not in the dialect
+        ("0", (0, 2, 3, 4, 5, 3)),
+    ]
+    for odd in odd_values:
+        for messages in ([odd], [fine, odd], (fine, odd), iter([fine, odd])):
+            compiled, python = Packer(4, 1), Packer(4, 1, native=False)
+            compiled.seq = python.seq = 250
+            assert _pack_outcome(compiled, messages if not hasattr(messages, "__next__") else iter([fine, odd])) \
+                == _pack_outcome(python, messages), odd
+
+
+def test_quantise_functions_equal_encode_then_decode(codec):
     parser = DatagramParser(1, VEHICLE_COMPONENT, (ID_HIL_SENSOR, ID_ACTUATOR_OUTPUT_STATUS, ID_HIL_GPS,
                                                    ID_ATT_POS_MOCAP), LinkStats())
     packer = Packer(1, VEHICLE_COMPONENT)

@@ -37,7 +37,7 @@ if str(ROOT) not in sys.path:
 
 from sitl.link import (  # noqa: E402
     AUTOPILOT_COMPONENT, ID_HIL_ACTUATOR_CONTROLS, ID_HIL_SENSOR, VEHICLE_COMPONENT, ActuatorScale, DatagramParser,
-    LinkStats, Packer, UdpEndpoint, command_message, frame_messages, parse_cpus, pin_cpus,
+    LinkStats, Packer, UdpEndpoint, command_message, frame_messages, parse_cpus, parse_spin, pin_cpus,
 )
 from sitl.messages import ActuatorCommand, SensorFrame  # noqa: E402
 
@@ -119,19 +119,19 @@ def _rss_kb(pid: int) -> int | None:
     return None
 
 
-def bench_two_process(sim_s: float, autopilot: str, spin_s: float, rss_every_s: float | None = None,
+def bench_two_process(sim_s: float, autopilot: str, spin: str = "auto", rss_every_s: float | None = None,
                       cpu: str | tuple[str, str] | None = None) -> dict:
     """Run a two-process flight of ``sim_s`` vehicle seconds; RTF and (optionally) RSS samples.
 
-    ``cpu``: the ``--cpu`` of both programs, or ``(vehicle's, autopilot's)`` (as ``mmc-sitl
-    --split-cpus``); None: the scheduler places them.
+    ``spin``: the ``--spin`` of both programs. ``cpu``: the ``--cpu`` of both programs, or
+    ``(vehicle's, autopilot's)`` (as ``mmc-sitl --split-cpus``); None: the scheduler places them.
     """
     sensors = "mocap" if autopilot == "standin" else "gps"
     port = _free_port()
     cpus = (cpu, cpu) if cpu is None or isinstance(cpu, str) else cpu
     with tempfile.TemporaryDirectory() as tmp:
         vstats = Path(tmp) / "v.json"
-        common = ["--spin", repr(spin_s), "--peer-timeout", "5"]
+        common = ["--spin", spin, "--peer-timeout", "5"]
         vehicle = subprocess.Popen(
             [PY, "-m", "sitl.vehicle_main", "--sensors", sensors, "--speedup", "0", "--duration", repr(sim_s),
              "--port", str(port), "--stats-json", str(vstats), *common]
@@ -226,7 +226,7 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--sim", type=float, default=30.0, help="simulated seconds of each RTF run")
     parser.add_argument("--long", type=float, default=600.0, help="simulated seconds of the RSS run (0: skip)")
-    parser.add_argument("--spin", type=float, default=0.0, help="busy-poll time of both programs (their default: 0)")
+    parser.add_argument("--spin", default="auto", help="--spin of both programs (their default: auto)")
     parser.add_argument("--cpu", default="0", help="CPU of the one-CPU runs (both programs pinned to it)")
     parser.add_argument("--repeat", type=int, default=3, help="two-process runs per placement (the median is shown)")
     parser.add_argument("--echo", type=int, help=argparse.SUPPRESS)
@@ -234,15 +234,16 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     if args.echo is not None:
         pin_cpus(args.echo_cpu)
-        _echo(args.echo, args.spin)
+        _echo(args.echo, float(args.spin))
         return 0
+    spin_s = parse_spin(args.spin)[0]
     kinds = ["standin"] + (["real"] if _real_available() else [])
-    print(f"lockstep benchmark: 1 kHz physics, 250 Hz frames, speedup 0, spin {args.spin * 1e6:.0f} us; "
+    print(f"lockstep benchmark: 1 kHz physics, 250 Hz frames, speedup 0, --spin {args.spin}; "
           f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
     placements = ((None, "any CPU"), (args.cpu, f"CPU {args.cpu}"))
     allowed = sorted(os.sched_getaffinity(0))
     split = (str(allowed[0]), str(allowed[1])) if len(allowed) >= 2 else None
-    for spin in sorted({0.0, args.spin, 0.0005}):
+    for spin in sorted({0.0, spin_s, SPLIT_SPIN_S}):
         for cpu, where in placements:
             floor = bench_floor(2000, spin, cpu)
             print(f"bare floor (spin {spin * 1e6:.0f} us, {where}): {floor:.0f} us per HIL_SENSOR/HIL_ACTUATOR_CONTROLS"
@@ -253,8 +254,8 @@ def main(argv=None) -> int:
               f"-> serial compute bound {FRAME_S * 1e6 / (vehicle_us + pilot_us):.1f}x")
         runs_of = [(cpu, args.spin, where) for cpu, where in placements]
         if split is not None:
-            runs_of.append((split, SPLIT_SPIN_S, f"vehicle on CPU {split[0]}, autopilot on CPU {split[1]}, "
-                                                 f"spin {SPLIT_SPIN_S * 1e3:g} ms (mmc-sitl --split-cpus)"))
+            runs_of.append((split, repr(SPLIT_SPIN_S), f"vehicle on CPU {split[0]}, autopilot on CPU {split[1]}, "
+                                                       f"spin {SPLIT_SPIN_S * 1e3:g} ms (mmc-sitl --split-cpus)"))
         for cpu, spin, where in runs_of:
             runs = sorted((bench_two_process(args.sim, kind, spin, cpu=cpu) for _ in range(args.repeat)),
                           key=lambda r: r["rtf"])

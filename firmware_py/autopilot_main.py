@@ -465,8 +465,8 @@ def main(argv: list[str] | None = None) -> int:
         log.info("no ground-station link services registered")
     try:
         link = AutopilotLink(software, ActuatorScale.from_airframe(airframe), args.instance, home, args.vehicle_port,
-                             args.bind_port, args.peer_timeout, args.start_timeout, args.spin, args.test_drop_rate,
-                             args.test_drop_seed)
+                             args.bind_port, args.peer_timeout, args.start_timeout, args.spin[0],
+                             args.test_drop_rate, args.test_drop_seed, spin_adaptive=args.spin[1])
     except (LinkError, ValueError) as exc:
         log.error("%s", exc)
         return EXIT_USAGE

@@ -175,8 +175,9 @@ class AutopilotLink:
         Wall-clock time without a frame after which the vehicle is declared gone.
     start_timeout_s : float
         Wall-clock time to wait for the first frame.
-    spin_s : float
-        Busy-poll time of each receive.
+    spin_s, spin_adaptive : float, bool
+        Busy-poll time of each receive, and whether only while the vehicle answers within
+        it (see :class:`sitl.link.UdpEndpoint`).
     drop_rate, drop_seed : float, int
         Test only: injected loss of outgoing datagrams.
     """
@@ -186,7 +187,7 @@ class AutopilotLink:
     def __init__(self, software: FlightSoftware, scale: ActuatorScale, instance: int = 0, home: Home | None = None,
                  vehicle_port: int | None = None, bind_port: int = 0, timeout_s: float = 1.5,
                  start_timeout_s: float = 30.0, spin_s: float = 0.0, drop_rate: float = 0.0,
-                 drop_seed: int = 0) -> None:
+                 drop_seed: int = 0, spin_adaptive: bool = False) -> None:
         for name, value in (("timeout_s", timeout_s), ("start_timeout_s", start_timeout_s)):
             if not (math.isfinite(value) and value > 0.0):
                 raise ValueError(f"{name} must be positive, got {value!r}")
@@ -206,7 +207,7 @@ class AutopilotLink:
              ID_HEARTBEAT, ID_STATUSTEXT),
             self.stats,
         )
-        self.endpoint = UdpEndpoint(bind_port, self.stats, spin_s, drop_rate, drop_seed)
+        self.endpoint = UdpEndpoint(bind_port, self.stats, spin_s, drop_rate, drop_seed, spin_adaptive)
         self.address = self.endpoint.address
         self.last_time_usec = -1
         self.frames = 0

@@ -57,7 +57,7 @@ from .codegen import load_native
 from .sensor_kernel import wire_command_of, wire_frame
 
 __all__ = [
-    "ActuatorScale", "add_link_options", "AUTOPILOT_COMPONENT", "command_from_message", "command_message",
+    "ActuatorScale", "add_link_options", "format_spin", "parse_spin", "SPIN_AUTO_S", "AUTOPILOT_COMPONENT", "command_from_message", "command_message",
     "DatagramParser", "EXIT_ERROR", "EXIT_OK", "EXIT_PEER_ABORTED", "EXIT_PEER_TIMEOUT", "EXIT_USAGE",
     "frame_from_messages", "frame_messages", "heartbeat_message", "heartbeat_status", "HilTruth", "HOST",
     "install_stop_handlers", "LinkError", "LinkStats", "LinkTimeout", "nonnegative_float", "notice_messages", "Packer",
@@ -752,6 +752,33 @@ def pin_cpus(cpus: Iterable[int] | None) -> None:
     log.debug("pinned to CPU %s", ",".join(map(str, wanted)))
 
 
+#: The busy-poll of ``--spin auto`` (the default): longer than a lockstep round trip at
+#: ``--speedup 0`` (about 100 µs), short against a 4 ms frame.
+SPIN_AUTO_S = 0.0002
+
+
+def parse_spin(text: str) -> tuple[float, bool]:
+    """argparse type of ``--spin``: ``auto`` or seconds >= 0, as ``(seconds, adaptive)``.
+
+    ``auto`` busy-polls :data:`SPIN_AUTO_S` while the peer answers within it (see
+    :class:`UdpEndpoint`); seconds busy-poll that long before every blocking receive.
+    """
+    if text.strip().lower() == "auto":
+        return SPIN_AUTO_S, True
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not (math.isfinite(value) and 0.0 <= value <= 1.0):
+        raise argparse.ArgumentTypeError(f"must be 'auto' or seconds within [0, 1], got {text!r}")
+    return value, False
+
+
+def format_spin(spin: tuple[float, bool]) -> str:
+    """The ``--spin`` text of a :func:`parse_spin` value."""
+    return "auto" if spin[1] else repr(spin[0])
+
+
 def _allowed_cpus() -> str:
     try:
         return ",".join(map(str, sorted(os.sched_getaffinity(0))))
@@ -767,8 +794,9 @@ def add_link_options(parser: argparse.ArgumentParser) -> None:
                         help="wall-clock seconds without the peer before giving up with an error (default 1.5)")
     parser.add_argument("--start-timeout", type=positive_float, default=30.0,
                         help="wall-clock seconds to wait for the peer to appear")
-    parser.add_argument("--spin", type=nonnegative_float, default=0.0,
-                        help="seconds to busy-poll the socket before blocking (0: never spin)")
+    parser.add_argument("--spin", type=parse_spin, default=(SPIN_AUTO_S, True), metavar="auto|S",
+                        help="busy-poll the socket before blocking: auto (default: 0.2 ms while the peer answers "
+                             "within it, as at --speedup 0), S seconds before every receive, 0 never")
     parser.add_argument("--cpu", type=parse_cpus,
                         help="pin the program to these CPUs, e.g. 0 (give both programs the same ones: a hand-over "
                              "between two CPUs costs a wake-up; default: the scheduler places them)")
@@ -1057,6 +1085,10 @@ class UdpEndpoint:
     spin_s : float
         Busy-poll this long before blocking (cuts the wake-up latency when the peer
         answers quickly; 0 disables spinning).
+    spin_adaptive : bool
+        Spin only while the peer answers within ``spin_s``: a receive that waited longer
+        (real-time pacing, a paused peer) turns spinning off until one completes within
+        ``spin_s`` again, so a program waiting out a 4 ms frame does not busy-poll.
     drop_rate : float
         Test only: probability of dropping each outgoing datagram.
     drop_seed : int
@@ -1064,13 +1096,16 @@ class UdpEndpoint:
     """
 
     def __init__(self, port: int, stats: LinkStats, spin_s: float = 0.0, drop_rate: float = 0.0,
-                 drop_seed: int = 0) -> None:
+                 drop_seed: int = 0, spin_adaptive: bool = False) -> None:
         if not 0.0 <= drop_rate < 1.0:
             raise ValueError(f"drop rate must be within [0, 1), got {drop_rate!r}")
         if not 0.0 <= spin_s <= 1.0:
             raise ValueError(f"spin time must be within [0, 1] s, got {spin_s!r}")
         self.stats = stats
         self.spin_s = spin_s
+        self.spin_adaptive = spin_adaptive
+        #: Whether the next waiting receive spins first (adaptive: the last one was quick).
+        self.spinning = spin_s > 0.0
         self.drop_rate = drop_rate
         self._drop = random.Random(drop_seed) if drop_rate > 0.0 else None
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -1122,7 +1157,7 @@ class UdpEndpoint:
         clock = time.perf_counter
         start = clock()
         deadline = start + timeout_s
-        if self.spin_s > 0.0:
+        if self.spinning:
             spin_end = start + min(self.spin_s, timeout_s)
             yield_cpu = os.sched_yield
             while clock() < spin_end:
@@ -1130,6 +1165,13 @@ class UdpEndpoint:
                 if got is not None:
                     return got
                 yield_cpu()  # let ksoftirqd deliver loopback packets when both ends spin
+        got = self._blocking_receive(deadline)
+        if self.spin_adaptive:
+            self.spinning = got is not None and clock() - start <= self.spin_s
+        return got
+
+    def _blocking_receive(self, deadline: float):
+        clock = time.perf_counter
         remaining = deadline - clock()
         while remaining > 0.0:
             timeout_ms = math.ceil(remaining * 1000.0)
@@ -1163,15 +1205,16 @@ class VehicleLink:
         Wall-clock time without the answer after which the autopilot is declared gone.
     start_timeout_s : float
         Wall-clock time to wait for the autopilot's first heartbeat.
-    spin_s : float
-        Busy-poll time of each receive (see :class:`UdpEndpoint`).
+    spin_s, spin_adaptive : float, bool
+        Busy-poll time of each receive, and whether only while the peer answers within it
+        (see :class:`UdpEndpoint`).
     drop_rate, drop_seed : float, int
         Test only: injected loss of outgoing datagrams.
     """
 
     def __init__(self, instance: int = 0, port: int | None = None, resend_s: float = 0.005,
                  timeout_s: float = 1.5, start_timeout_s: float = 30.0, spin_s: float = 0.0, drop_rate: float = 0.0,
-                 drop_seed: int = 0) -> None:
+                 drop_seed: int = 0, spin_adaptive: bool = False) -> None:
         for name, value in (("resend_s", resend_s), ("timeout_s", timeout_s), ("start_timeout_s", start_timeout_s)):
             if not (math.isfinite(value) and value > 0.0):
                 raise ValueError(f"{name} must be positive, got {value!r}")
@@ -1185,7 +1228,7 @@ class VehicleLink:
         self.parser = DatagramParser(self.system, AUTOPILOT_COMPONENT,
                                      (ID_HIL_ACTUATOR_CONTROLS, ID_HEARTBEAT, ID_STATUSTEXT), self.stats)
         self.endpoint = UdpEndpoint(sim_port(instance) if port is None else port, self.stats, spin_s,
-                                    drop_rate, drop_seed)
+                                    drop_rate, drop_seed, spin_adaptive)
         self.address = self.endpoint.address
         self.peer: tuple[str, int] | None = None
         #: Set when the autopilot announced the end of the run: its STATUSTEXT, or "".

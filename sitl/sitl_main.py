@@ -25,8 +25,8 @@ import time
 from pathlib import Path
 
 from .link import (
-    EXIT_ERROR, EXIT_OK, EXIT_PEER_ABORTED, EXIT_USAGE, PeerAborted, nonnegative_float, parse_cpus, parse_home,
-    pin_cpus, positive_float, sim_port, system_id,
+    EXIT_ERROR, EXIT_OK, EXIT_PEER_ABORTED, EXIT_USAGE, SPIN_AUTO_S, PeerAborted, format_spin, nonnegative_float,
+    parse_cpus, parse_home, parse_spin, pin_cpus, positive_float, sim_port, system_id,
 )
 from .vehicle_main import add_vehicle_options
 
@@ -53,15 +53,15 @@ def build_parser() -> argparse.ArgumentParser:
                         help="wall-clock seconds without the peer before either program gives up")
     parser.add_argument("--start-timeout", type=positive_float, default=30.0,
                         help="wall-clock seconds the programs wait for each other at start")
-    parser.add_argument("--spin", type=nonnegative_float, default=0.0,
-                        help="seconds each program busy-polls its socket before blocking")
+    parser.add_argument("--spin", type=parse_spin, default=(SPIN_AUTO_S, True), metavar="auto|S",
+                        help="busy-poll of each program's socket before blocking: auto (default: 0.2 ms while the "
+                             "peer answers within it, as at --speedup 0), S seconds before every receive, 0 never")
     parser.add_argument("--cpu", type=parse_cpus,
                         help="pin both programs to these CPUs, e.g. 0 (a CPU of its own for each of several "
                              "simulations running side by side; default: the scheduler places them)")
     parser.add_argument("--split-cpus", type=_cpu_pair, metavar="V,A",
                         help="pin the vehicle to CPU V and the autopilot to CPU A (with --spin 0.002 the fastest "
-                             "lockstep at --speedup 0 on a machine with two free cores: neither waits for a "
-                             "wake-up)")
+                             "lockstep at --speedup 0 on a machine with two free cores, which stay fully busy)")
     parser.add_argument("--log", help="trajectory log file of the vehicle")
     parser.add_argument("--inprocess", action="store_true", help="run vehicle and autopilot in this process")
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging in both programs")
@@ -83,7 +83,7 @@ def _cpu_pair(text: str) -> tuple[int, int]:
 def _common(args: argparse.Namespace, program: int) -> list[str]:
     """Options both children take; ``program`` 0 is the vehicle, 1 the autopilot (for ``--split-cpus``)."""
     out = ["-i", str(args.instance), "--peer-timeout", repr(args.peer_timeout),
-           "--start-timeout", repr(args.start_timeout), "--spin", repr(args.spin)]
+           "--start-timeout", repr(args.start_timeout), "--spin", format_spin(args.spin)]
     if args.split_cpus is not None:
         out += ["--cpu", str(args.split_cpus[program])]
     elif args.cpu is not None:

@@ -331,7 +331,7 @@ def main(argv: list[str] | None = None) -> int:
         pin_cpus(args.cpu)
         sim, scale = build_vehicle(args)
         link = VehicleLink(args.instance, args.port, args.resend_timeout, args.peer_timeout, args.start_timeout,
-                           args.spin, args.test_drop_rate, args.test_drop_seed)
+                           args.spin[0], args.test_drop_rate, args.test_drop_seed, spin_adaptive=args.spin[1])
     except (AirframeError, PlantError, LinkError, ValueError) as exc:
         log.error("%s", exc)
         return EXIT_USAGE

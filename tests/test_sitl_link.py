@@ -22,6 +22,7 @@ import shutil
 import subprocess
 import sys
 import sysconfig
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -44,7 +45,8 @@ from sitl.link import (
     ID_HIL_ACTUATOR_CONTROLS, ID_HIL_GPS, ID_HIL_SENSOR, ID_HIL_STATE_QUATERNION, ID_STATUSTEXT, VEHICLE_COMPONENT,
     ActuatorScale, DatagramParser, LinkError, LinkStats, Packer, QuantisedAutopilot, UdpEndpoint, command_from_message,
     command_message, frame_from_messages, frame_messages, heartbeat_message, notice_messages, parse_cpus, pin_cpus,
-    pymavlink_message, quantise_command, quantise_frame, statustext_text, truth_message,
+    SPIN_AUTO_S, format_spin, parse_spin, pymavlink_message, quantise_command, quantise_frame, statustext_text,
+    truth_message,
 )
 from sitl.messages import ActuatorCommand
 from sitl.plant import Plant
@@ -674,6 +676,49 @@ def test_endpoint_receive_waits_within_its_timeout_and_never_blocks_on_zero():
         assert stats.datagrams_in == 2 and stats.datagrams_out == 1 and stats.send_errors == 0
     finally:
         endpoint.close()
+
+
+def test_adaptive_spin_stops_while_the_peer_is_slow_and_resumes_when_it_is_quick():
+    endpoint = UdpEndpoint(0, LinkStats(), SPIN_AUTO_S, spin_adaptive=True)
+    fixed = UdpEndpoint(0, LinkStats(), SPIN_AUTO_S)
+    try:
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as peer:
+            peer.bind(("127.0.0.1", 0))
+            assert endpoint.spinning and fixed.spinning
+            assert endpoint.receive(0.02) is None and fixed.receive(0.02) is None  # a slow peer (or none)
+            assert not endpoint.spinning and fixed.spinning
+            assert endpoint.receive(0.0) is None and not endpoint.spinning  # a poll decides nothing
+            peer.sendto(b"quick", endpoint.address)
+            time.sleep(0.01)  # queued before the receive starts: it completes at once
+            assert endpoint.receive(1.0) == (b"quick", peer.getsockname()) and endpoint.spinning
+            timer = threading.Timer(0.02, peer.sendto, (b"late", endpoint.address))
+            timer.start()
+            try:
+                assert endpoint.receive(1.0) == (b"late", peer.getsockname())  # 20 ms: longer than the spin
+            finally:
+                timer.join()
+            assert not endpoint.spinning
+    finally:
+        endpoint.close()
+        fixed.close()
+    off = UdpEndpoint(0, LinkStats(), 0.0, spin_adaptive=True)
+    try:
+        assert not off.spinning
+    finally:
+        off.close()
+
+
+def test_spin_option_takes_auto_or_seconds():
+    assert parse_spin("auto") == (SPIN_AUTO_S, True) == parse_spin(" AUTO ")
+    assert parse_spin("0") == (0.0, False) and parse_spin("0.002") == (0.002, False)
+    for spin in (parse_spin("auto"), parse_spin("0.002"), parse_spin("0")):
+        assert parse_spin(format_spin(spin)) == spin
+    for bad in ("", "fast", "-0.1", "nan", "inf", "2"):
+        with pytest.raises(argparse.ArgumentTypeError):
+            parse_spin(bad)
+    result = subprocess.run([PY, "-m", "sitl.vehicle_main", "--spin", "fast"], cwd=ROOT, capture_output=True,
+                            text=True, timeout=60)
+    assert result.returncode == 2 and "--spin: must be 'auto' or seconds" in result.stderr
 
 
 def test_cpu_lists_parse_like_taskset():

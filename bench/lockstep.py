@@ -252,7 +252,9 @@ def main(argv=None) -> int:
         vehicle_us, pilot_us = bench_parts(1000, kind)
         print(f"[{kind}] vehicle alone {vehicle_us:.0f} us/frame, autopilot step {pilot_us:.0f} us/frame "
               f"-> serial compute bound {FRAME_S * 1e6 / (vehicle_us + pilot_us):.1f}x")
-        runs_of = [(cpu, args.spin, where) for cpu, where in placements]
+        # both on one CPU without the busy-poll, as mmc-sitl --cpu N runs them (it would hold the other one up)
+        runs_of = [(None, args.spin, "any CPU"), (args.cpu, "0" if args.spin == "auto" else args.spin,
+                                                   f"CPU {args.cpu}")]
         if split is not None:
             runs_of.append((split, repr(SPLIT_SPIN_S), f"vehicle on CPU {split[0]}, autopilot on CPU {split[1]}, "
                                                        f"spin {SPLIT_SPIN_S * 1e3:g} ms (mmc-sitl --split-cpus)"))

@@ -82,8 +82,11 @@ def _cpu_pair(text: str) -> tuple[int, int]:
 
 def _common(args: argparse.Namespace, program: int) -> list[str]:
     """Options both children take; ``program`` 0 is the vehicle, 1 the autopilot (for ``--split-cpus``)."""
+    spin = args.spin
+    if spin[1] and args.split_cpus is None and args.cpu is not None and len(args.cpu) == 1:
+        spin = (0.0, False)  # both programs on one CPU: a busy-poll would only hold the other one up
     out = ["-i", str(args.instance), "--peer-timeout", repr(args.peer_timeout),
-           "--start-timeout", repr(args.start_timeout), "--spin", format_spin(args.spin)]
+           "--start-timeout", repr(args.start_timeout), "--spin", format_spin(spin)]
     if args.split_cpus is not None:
         out += ["--cpu", str(args.split_cpus[program])]
     elif args.cpu is not None:

@@ -180,8 +180,16 @@ def test_a_busy_sim_port_is_a_clear_error(launcher):
     assert "cannot bind udp 127.0.0.1" in launcher.text("vehicle", "err")
 
 
-def _placement_of_children(launcher, *placement: str) -> list:
-    """Start a stand-in SITL with ``placement`` options; the CPUs of (vehicle, autopilot) once in lockstep."""
+def _spin_of(pid: int) -> str:
+    """The ``--spin`` a child was started with."""
+    args = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+    return args[args.index(b"--spin") + 1].decode()
+
+
+def _placement_of_children(launcher, *placement: str, spins: list | None = None) -> list:
+    """Start a stand-in SITL with ``placement`` options; the CPUs of (vehicle, autopilot) once in lockstep.
+
+    ``spins``, if given, receives the children's ``--spin``."""
     p = launcher.start("sitl", ["-m", "sitl.sitl_main", "--sensors", "mocap", "--autopilot", "standin",
                                 "--speedup", "1", "-i", str(_free_instance()), *placement])
     pids = launcher.banner_pids("sitl")
@@ -190,6 +198,8 @@ def _placement_of_children(launcher, *placement: str) -> list:
         assert time.monotonic() < deadline and p.poll() is None, launcher.text("sitl", "err")
         time.sleep(0.02)
     cpus = [os.sched_getaffinity(pid) for pid in pids]
+    if spins is not None:
+        spins += [_spin_of(pid) for pid in pids]
     os.kill(p.pid, signal.SIGTERM)
     assert p.wait(5) == 0
     return cpus
@@ -197,13 +207,24 @@ def _placement_of_children(launcher, *placement: str) -> list:
 
 def test_cpu_option_pins_both_children(launcher):
     cpu = min(os.sched_getaffinity(0))
-    assert _placement_of_children(launcher, "--cpu", str(cpu)) == [{cpu}, {cpu}]
+    spins = []
+    assert _placement_of_children(launcher, "--cpu", str(cpu), spins=spins) == [{cpu}, {cpu}]
+    assert spins == ["0.0", "0.0"]  # on one CPU, --spin auto would only hold the other program up
+    spins = []
+    _placement_of_children(launcher, "--cpu", str(cpu), "--spin", "0.001", spins=spins)
+    assert spins == ["0.001", "0.001"]  # asked for: given
 
 
 @pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="needs two CPUs")
 def test_split_cpus_gives_each_program_its_own_cpu(launcher):
     v, a = sorted(os.sched_getaffinity(0))[:2]
     assert _placement_of_children(launcher, "--split-cpus", f"{v},{a}", "--spin", "0.001") == [{v}, {a}]
+    spins = []
+    assert _placement_of_children(launcher, "--split-cpus", f"{v},{a}", spins=spins) == [{v}, {a}]
+    assert spins == ["auto", "auto"]
+    spins = []
+    _placement_of_children(launcher, spins=spins)
+    assert spins == ["auto", "auto"]
 
 
 @pytest.mark.parametrize("args, message", [

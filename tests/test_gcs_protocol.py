@@ -219,6 +219,24 @@ def test_streams_built_as_wire_values_hold_the_named_fields(flying):
         assert t.build(msg_id).to_dict() == msg.to_dict()  # the pymavlink builder is the same message
 
 
+def test_the_queued_truth_leads_the_streams_of_its_poll(flying):
+    """It is a frame older than the streams: a sample-and-hold recorder takes each value at the
+    vehicle time it has reached, so the truth must come first."""
+    v = flying
+    g = v.clients["gcs"]
+    g.drain()
+    t = v.service.telemetry
+    for table in t.streams.values():
+        for entry in table.values():
+            entry[1] = None  # every stream due at the next poll
+    t._next_due_us = -math.inf
+    before = len(g.received)
+    v.service.queue_wire(*_truth_wire(v))
+    v.run(0.004)
+    new = [m.get_type() for m in g.received[before:]]
+    assert new[0] == "HIL_STATE_QUATERNION" and len(new) > 5 and "ATTITUDE" in new
+
+
 def test_a_polls_broadcasts_share_datagrams_and_replies_go_at_once(flying):
     from firmware_py.mavlink.link import BUNDLE_BYTES
 

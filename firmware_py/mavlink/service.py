@@ -258,6 +258,12 @@ class GcsService:
                 link.signing.tick(unix)
             link.begin_bundle()
         try:
+            # The queued messages first: the forwarded ground truth is a frame older than the streams
+            # (it travels with the next frame), and a recorder's sample-and-hold table takes each
+            # value at the vehicle time it has reached when the value arrives.
+            queued, self._queued = self._queued, []
+            for msg_id, values in queued:
+                self.broadcast_wire(msg_id, values)
             for fd, _ in self._readable.poll(0):  # one system call for every link; mostly nothing there
                 link = self._link_of_fd[fd]
                 for msg, addr, _ in link.receive(now_wall_s, self.max_datagrams_per_poll, ready=True):
@@ -267,9 +273,6 @@ class GcsService:
             self.missions.poll(now_wall_s)
             self._heartbeat(now_wall_s)
             self.telemetry.poll(self.vehicle_time_us if est is not None else None)
-            queued, self._queued = self._queued, []
-            for msg_id, values in queued:
-                self.broadcast_wire(msg_id, values)
         finally:
             for link in links:
                 link.flush_bundle()

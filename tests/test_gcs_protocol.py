@@ -127,13 +127,18 @@ def test_streams_rates_interval_and_request_message(vehicle):
     assert 2 <= counts["BATTERY_STATUS"] <= 3 and 7 <= counts["VFR_HUD"] <= 9 and counts["GPS_RAW_INT"] >= 8
     assert counts["POSITION_TARGET_LOCAL_NED"] >= 19 and counts["ACTUATOR_OUTPUT_STATUS"] >= 39
     assert counts["MISSION_CURRENT"] >= 2 and counts["HEARTBEAT"] >= 2
-    # 50 Hz of ATTITUDE on the GCS link only; LOCAL_POSITION_NED off.
+    # 50 Hz of ATTITUDE on the GCS link only (asked off its 20 ms grid); LOCAL_POSITION_NED off.
+    while vehicle.service.vehicle_time_us % 20000 != 4000:
+        vehicle.run(0.004)
     assert send_command(vehicle, g, M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_ATTITUDE, 20000).result == 0
     assert send_command(vehicle, g, M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_LOCAL_POSITION_NED, -1).result == 0
     since_g, since_a = len(g.received), len(a.received)
     vehicle.run(1.0)
     assert 49 <= len(g.of_type("ATTITUDE", since_g)) <= 51
     assert 19 <= len(a.of_type("ATTITUDE", since_a)) <= 21
+    # Whenever they were requested, streams keep to the multiples of their interval (frames are 4 ms apart).
+    assert all(m.time_boot_ms % 20 == 0 for m in g.of_type("ATTITUDE", since_g)[1:])
+    assert all(m.time_boot_ms % 50 < 4 for m in a.of_type("ATTITUDE", since_a)[1:])  # the first 4 ms frame on or after
     assert not g.of_type("LOCAL_POSITION_NED", since_g)
     since = len(g.received)
     g.command_long(M.MAV_CMD_GET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_ATTITUDE)

@@ -181,15 +181,17 @@ class Telemetry:
         for link in self.service.links:
             for msg_id, entry in self.streams[link.name].items():
                 due = entry[1]
-                if due is None:
-                    entry[1] = t_us + entry[0]
+                if due is None:  # a new stream: sent now, then on the multiples of its interval
+                    period = entry[0]
+                    entry[1] = t_us - t_us % period + period
                 elif t_us < due:
                     next_due = min(next_due, due)
                     continue
                 else:
-                    entry[1] = due + entry[0]
+                    period = entry[0]
+                    entry[1] = due + period
                     if entry[1] <= t_us:
-                        entry[1] = t_us + entry[0]
+                        entry[1] = t_us - t_us % period + period
                 next_due = min(next_due, entry[1])
                 built = self._wire.get(msg_id)
                 if built is None:

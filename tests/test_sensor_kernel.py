@@ -7,7 +7,6 @@ import dataclasses
 import math
 import os
 import shutil
-import struct
 import sysconfig
 from array import array
 from collections import deque
@@ -15,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from bit_util import bits as _bits
 
 from sitl import atmosphere, sensor_kernel
 from sitl.codegen import load_native
@@ -426,17 +426,6 @@ def _wire_cases():
     # ints where floats are expected, as the interpreted code takes them
     yield (SensorFrame(1, (0, 1, 2), (3, 4, 5), (6, 7, 8), 101325, 10, 20, (0, 0), (150, 150), True, False),
            ActuatorCommand((150, 151), (0, 0), True))
-
-
-def _bits(value):
-    """``value`` with every float replaced by its bit pattern (NaN == NaN, 0.0 != -0.0)."""
-    if isinstance(value, float):
-        return struct.pack("<d", value)
-    if isinstance(value, (tuple, list)):
-        return tuple(_bits(v) for v in value)
-    if dataclasses.is_dataclass(value):
-        return type(value).__name__, tuple(_bits(getattr(value, f.name)) for f in dataclasses.fields(value))
-    return value
 
 
 @native

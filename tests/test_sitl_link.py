@@ -29,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from bit_util import bits as _bits
 
 from proc_util import kill_groups
 from pymavlink.dialects.v20 import common as mavlink2
@@ -560,17 +561,6 @@ def test_packer_cuts_trailing_zeros_as_pymavlink_when_they_change(codec):
         Packer(256, 1)
     with pytest.raises(AttributeError):
         packer.system = 3  # the header bytes are built per sender
-
-
-def _bits(value):
-    """``value`` with every float replaced by its bit pattern (NaN == NaN, 0.0 != -0.0)."""
-    if isinstance(value, float):
-        return struct.pack("<d", value)
-    if isinstance(value, (tuple, list)):
-        return tuple(_bits(v) for v in value)
-    if dataclasses.is_dataclass(value):
-        return type(value).__name__, tuple(_bits(getattr(value, f.name)) for f in dataclasses.fields(value))
-    return value
 
 
 def _edge_frames():

@@ -1,10 +1,11 @@
 """Build of the optional compiled kernels; everything else is declared in pyproject.toml.
 
-Each kernel's C is generated from its Python equations and committed: ``sitl/_native.c``
-(the plant, ``python -m sitl.codegen``), ``sitl/_sensors_native.c`` (the sensor suite,
-``python -m sitl.sensor_kernel``), ``firmware_py/control/_native.c`` (the control law,
-``python -m firmware_py.control.law``) and ``firmware_py/estimation/_native.c`` (the
-estimator, ``python -m firmware_py.estimation.kernel``). ``sitl/_link_native.c``, the sim
+Each kernel's C is generated from its Python code and committed: ``sitl/_native.c`` (the
+plant, ``python -m sitl.codegen``), ``sitl/_sensors_native.c`` (the sensor suite, ``python -m
+sitl.sensor_kernel``), ``firmware_py/control/_native.c`` (the control law, ``python -m
+firmware_py.control.law``), ``firmware_py/estimation/_native.c`` (the estimator, ``python -m
+firmware_py.estimation.kernel``) and ``firmware_py/navigation/_native.c`` (the figure-8
+reference, ``python -m firmware_py.navigation.kernel``). ``sitl/_link_native.c``, the sim
 link's MAVLink framing, is written by hand. Without a C compiler the build skips them and
 all run interpreted.
 """
@@ -21,6 +22,8 @@ setup(
         Extension("firmware_py.control._native", ["firmware_py/control/_native.c"], extra_compile_args=_FLAGS,
                   optional=True),
         Extension("firmware_py.estimation._native", ["firmware_py/estimation/_native.c"], extra_compile_args=_FLAGS,
+                  optional=True),
+        Extension("firmware_py.navigation._native", ["firmware_py/navigation/_native.c"], extra_compile_args=_FLAGS,
                   optional=True),
         Extension("sitl._link_native", ["sitl/_link_native.c"], extra_compile_args=_FLAGS, optional=True),
     ]

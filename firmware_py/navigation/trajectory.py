@@ -13,7 +13,10 @@ from __future__ import annotations
 
 import functools
 import math
+from array import array
 from typing import NamedTuple, Sequence
+
+from .kernel import figure8, smoothstep9
 
 __all__ = [
     "TrajectoryError",
@@ -62,35 +65,6 @@ class TrajectoryPoint(NamedTuple):
 #: :class:`TrajectoryPoint` from all eight fields at C speed, without the Python-level
 #: ``__new__`` of a NamedTuple (about 0.3 us less; a reference is sampled every control step).
 _point = functools.partial(tuple.__new__, TrajectoryPoint)
-
-
-def smoothstep9(tau: float) -> tuple[float, float, float, float, float]:
-    """The degree-9 rest-to-rest step and its first four derivatives with respect to ``tau``.
-
-    ``s = 126 tau^5 - 420 tau^6 + 540 tau^7 - 315 tau^8 + 70 tau^9`` on [0, 1]; it is clamped
-    to 0 / 1 outside. Its first derivative is ``630 (tau (1 - tau))^4``, so derivatives 1-4
-    vanish at both ends.
-
-    Returns
-    -------
-    tuple of float
-        ``(s, s', s'', s''', s'''')``.
-    """
-    if tau <= 0.0:
-        return 0.0, 0.0, 0.0, 0.0, 0.0
-    if tau >= 1.0:
-        return 1.0, 0.0, 0.0, 0.0, 0.0
-    u = tau * (1.0 - tau)
-    du = 1.0 - 2.0 * tau
-    u2 = u * u
-    s = tau * tau * tau * tau * tau * (126.0 + tau * (-420.0 + tau * (540.0 + tau * (-315.0 + 70.0 * tau))))
-    return (
-        s,
-        630.0 * u2 * u2,
-        2520.0 * u2 * u * du,
-        7560.0 * u2 * du * du - 5040.0 * u2 * u,
-        15120.0 * u * du * du * du - 45360.0 * u2 * du,
-    )
 
 
 def _smoothstep9_integral(tau: float) -> float:
@@ -441,6 +415,9 @@ class Figure8(Reference):
         r = self.ramp_s
         self._ramp_pow = (r, r * r, r * r * r, r * r * r * r)
         self._full_end_s = self.duration_s - r
+        # The same, laid out for the per-sample kernel (firmware_py.navigation.kernel.FIGURE8_CONSTS).
+        self._consts = array("d", (w, a1, a2, *self._u_amp, *self._v_amp, *self._ramp_pow, self._full_end_s,
+                                   self.duration_s, *self.h_axis[:2], *self.v_axis, *self.centre))
 
     def envelope(self, t_s: float) -> tuple[float, float, float, float, float]:
         """The amplitude envelope and its first four derivatives at ``t_s``."""
@@ -454,40 +431,14 @@ class Figure8(Reference):
         return 1.0, 0.0, 0.0, 0.0, 0.0
 
     def sample(self, t_s: float) -> TrajectoryPoint:
-        """The figure-8 at ``t_s``; the centre (at rest) outside [0, duration]."""
+        """The figure-8 at ``t_s``; the centre (at rest) outside [0, duration].
+
+        The arithmetic is :func:`firmware_py.navigation.kernel.figure8_point` (compiled where
+        built).
+        """
         if t_s <= 0.0 or t_s >= self.duration_s:
             return self._rest
-        wt = self.omega * t_s
-        s1, c1 = math.sin(wt), math.cos(wt)
-        s2, c2 = 2.0 * s1 * c1, 1.0 - 2.0 * s1 * s1
-        # Carrier derivatives 0..4 of u = a1 sin(w t) and v = a2 sin(2 w t).
-        k1, k2, k3, k4 = self._u_amp
-        u0, u1, u2, u3, u4 = self.a1 * s1, k1 * c1, k2 * s1, k3 * c1, k4 * s1
-        k1, k2, k3, k4 = self._v_amp
-        v0, v1, v2, v3, v4 = self.a2 * s2, k1 * c2, k2 * s2, k3 * c2, k4 * s2
-        if self.ramp_s <= t_s <= self._full_end_s:
-            p0, p1, p2, p3, p4 = u0, u1, u2, u3, u4
-            q0, q1, q2, q3, q4 = v0, v1, v2, v3, v4
-        else:
-            e0, e1, e2, e3, e4 = self.envelope(t_s)
-            # Leibniz rule for the product e * carrier.
-            p0, p1, p2 = e0 * u0, e0 * u1 + e1 * u0, e0 * u2 + 2.0 * e1 * u1 + e2 * u0
-            p3 = e0 * u3 + 3.0 * (e1 * u2 + e2 * u1) + e3 * u0
-            p4 = e0 * u4 + 4.0 * (e1 * u3 + e3 * u1) + 6.0 * e2 * u2 + e4 * u0
-            q0, q1, q2 = e0 * v0, e0 * v1 + e1 * v0, e0 * v2 + 2.0 * e1 * v1 + e2 * v0
-            q3 = e0 * v3 + 3.0 * (e1 * v2 + e2 * v1) + e3 * v0
-            q4 = e0 * v4 + 4.0 * (e1 * v3 + e3 * v1) + 6.0 * e2 * v2 + e4 * v0
-        hn, he, _ = self.h_axis
-        vn, ve, vd = self.v_axis
-        cn, ce, cd = self.centre
-        return _point((
-            (cn + hn * p0 + vn * q0, ce + he * p0 + ve * q0, cd + vd * q0),
-            (hn * p1 + vn * q1, he * p1 + ve * q1, vd * q1),
-            (hn * p2 + vn * q2, he * p2 + ve * q2, vd * q2),
-            (hn * p3 + vn * q3, he * p3 + ve * q3, vd * q3),
-            (hn * p4 + vn * q4, he * p4 + ve * q4, vd * q4),
-            self.heading, 0.0, 0.0,
-        ))
+        return _point((*figure8(self._consts, t_s), self.heading, 0.0, 0.0))
 
 
 def paper_figure8(omega_rad_s: float = 0.4, loops: float = 2.0, ramp_s: float | None = None,

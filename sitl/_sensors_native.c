@@ -314,7 +314,7 @@ static void wire_command(const double *restrict in, double *restrict out)
 #define NPOSEFIELDS 5
 #define POSE_SIGMA 19
 
-static const char SENSORS_DIGEST[] = "da768133ec7ac5013a2cd4e44b6ab8b3";
+static const char SENSORS_DIGEST[] = "5fc0b994f6c6306d531fed5cc88209b5";
 
 static PyObject *names[6];  /* truth attributes, interned at import */
 static const char *const name_text[6] = {

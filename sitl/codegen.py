@@ -387,6 +387,36 @@ def emit_c(functions: dict[str, tuple[Callable, int]], header: str, template: st
     return "\n".join(parts).rstrip() + "\n"
 
 
+def module_definition(module: str, doc: str, methods: Sequence[tuple[str, str, str]], digest_attr: str,
+                      digest_constant: str, init: str = "") -> str:
+    """C text that ends a generated extension: its method table, module and init function.
+
+    Parameters
+    ----------
+    module : str
+        Dotted name of the extension (``PyInit_`` takes its last part).
+    doc : str
+        Module docstring.
+    methods : sequence of tuple
+        ``(Python name, C function, docstring variable)``, a ``METH_FASTCALL`` function, or
+        with a fourth item ``"METH_O"`` for a function of one argument.
+    digest_attr, digest_constant : str
+        The module attribute :func:`load_native` checks, and the C string constant it holds.
+    init : str
+        C statements run first (returning NULL on failure), e.g. interning names.
+    """
+    rows = "".join(f'    {{"{name}", (PyCFunction)(void (*)(void)){function}, METH_FASTCALL, {doc_var}}},\n'
+                   if flags == "METH_FASTCALL" else f'    {{"{name}", (PyCFunction){function}, {flags}, {doc_var}}},\n'
+                   for name, function, doc_var, flags in ((*m, "METH_FASTCALL")[:4] for m in methods))
+    init_text = "".join(f"    {line}\n" if line else "\n" for line in init.strip("\n").splitlines())
+    return (f"static PyMethodDef methods[] = {{\n{rows}    {{NULL, NULL, 0, NULL}},\n}};\n\n"
+            f"static struct PyModuleDef module = {{\n    PyModuleDef_HEAD_INIT, \"{module}\",\n    \"{doc}\", -1, methods,\n}};\n\n"
+            f"PyMODINIT_FUNC PyInit_{module.rsplit('.', 1)[-1]}(void)\n{{\n{init_text}"
+            f"    PyObject *m = PyModule_Create(&module);\n"
+            f"    if (m != NULL && PyModule_AddStringConstant(m, \"{digest_attr}\", {digest_constant}) < 0)\n"
+            f"        Py_CLEAR(m);\n    return m;\n}}\n")
+
+
 def digest(text: str) -> str:
     """Short SHA-256 of generated C: compiled into the module, checked against the file at import."""
     return hashlib.sha256(text.encode()).hexdigest()[:32]

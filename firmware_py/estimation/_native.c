@@ -2912,7 +2912,7 @@ static void mag_heading(const double *restrict in, double *restrict out)
 #define ACC_LIMIT 400.0
 #define GYRO_LIMIT 70.0
 
-static const char KERNEL_DIGEST[] = "26ab88af387a5b5b92a3108f94c43ab3";
+static const char KERNEL_DIGEST[] = "1956ae99d1476ed388d2cc51502f2f05";
 
 /* (finite, position, velocity, quaternion, euler, rate, gyro_bias) from a state and output()'s results. */
 static PyObject *packed(const double *s, const double *r)
@@ -3355,8 +3355,7 @@ static PyMethodDef methods[] = {
     {"output_step", (PyCFunction)py_output_step, METH_O, output_step_doc},
     {"accel_bias_step", (PyCFunction)py_accel_bias_step, METH_O, accel_bias_step_doc},
     {"rotate_step", (PyCFunction)(void (*)(void))py_rotate_step, METH_FASTCALL, rotate_step_doc},
-    {"pose_attitude_step", (PyCFunction)(void (*)(void))py_pose_attitude_step, METH_FASTCALL,
-     pose_attitude_step_doc},
+    {"pose_attitude_step", (PyCFunction)(void (*)(void))py_pose_attitude_step, METH_FASTCALL, pose_attitude_step_doc},
     {"advance", (PyCFunction)(void (*)(void))py_advance, METH_FASTCALL, advance_doc},
     {"history_attitude", (PyCFunction)(void (*)(void))py_history_attitude, METH_FASTCALL, history_attitude_doc},
     {"pose_step", (PyCFunction)(void (*)(void))py_pose_step, METH_FASTCALL, pose_step_doc},

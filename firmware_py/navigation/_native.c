@@ -382,7 +382,7 @@ static void figure8(const double *restrict in, double *restrict out)
     out[13] = t243;
     out[14] = t244;
 }
-static const char NAVIGATION_DIGEST[] = "188ae8b9ceda0aae1a70edc94f79fdf8";
+static const char NAVIGATION_DIGEST[] = "d9aef9041b06bfebf2fa4ae442bb57b4";
 
 PyDoc_STRVAR(figure8_doc,
 "figure8(consts, t) -> (position, velocity, acceleration, jerk, snap)\n\n"

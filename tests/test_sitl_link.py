@@ -678,9 +678,13 @@ def test_adaptive_spin_stops_while_the_peer_is_slow_and_resumes_when_it_is_quick
             assert endpoint.receive(0.02) is None and fixed.receive(0.02) is None  # a slow peer (or none)
             assert not endpoint.spinning and fixed.spinning
             assert endpoint.receive(0.0) is None and not endpoint.spinning  # a poll decides nothing
-            peer.sendto(b"quick", endpoint.address)
-            time.sleep(0.01)  # queued before the receive starts: it completes at once
-            assert endpoint.receive(1.0) == (b"quick", peer.getsockname()) and endpoint.spinning
+            for _ in range(20):  # a receive preempted for longer than the spin would not count: retry
+                peer.sendto(b"quick", endpoint.address)
+                time.sleep(0.01)  # queued before the receive starts: it completes at once
+                assert endpoint.receive(1.0) == (b"quick", peer.getsockname())
+                if endpoint.spinning:
+                    break
+            assert endpoint.spinning
             timer = threading.Timer(0.02, peer.sendto, (b"late", endpoint.address))
             timer.start()
             try:

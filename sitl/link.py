@@ -51,13 +51,14 @@ from typing import Callable, Iterable, Sequence
 from pymavlink.dialects.v20 import common as mavlink2
 from pymavlink.generator import mavcrc
 
+from .codegen import load_native
 from .geodesy import Home, geodetic_to_ned, ned_to_geodetic
 from .messages import ActuatorCommand, GpsFix, PoseFix, SensorFrame, TruthState
-from .codegen import load_native
 from .sensor_kernel import wire_command_of, wire_frame
 
 __all__ = [
-    "ActuatorScale", "add_link_options", "format_spin", "parse_spin", "SPIN_AUTO_S", "AUTOPILOT_COMPONENT", "command_from_message", "command_message",
+    "ActuatorScale", "add_link_options", "AUTOPILOT_COMPONENT", "command_from_message", "command_message",
+    "format_spin", "parse_spin", "SPIN_AUTO_S",
     "DatagramParser", "EXIT_ERROR", "EXIT_OK", "EXIT_PEER_ABORTED", "EXIT_PEER_TIMEOUT", "EXIT_USAGE",
     "frame_from_messages", "frame_messages", "heartbeat_message", "heartbeat_status", "HilTruth", "HOST",
     "install_stop_handlers", "LinkError", "LinkStats", "LinkTimeout", "nonnegative_float", "notice_messages", "Packer",
@@ -950,8 +951,9 @@ class DatagramParser:
         #: Header bytes 5-9 (system, component, message id) of a frame the fast path takes:
         #: (message id, layout, CRC extra byte, how to unpack each of the 256 payload lengths:
         #: :func:`_truncated_layouts`, then the layout itself for payloads longer than it).
+        #: Only the Python fast path uses it.
         self._fast: dict[bytes, tuple] = {}
-        if 0 <= system <= 255 and 0 <= component <= 255:
+        if self._codec is None and 0 <= system <= 255 and 0 <= component <= 255:
             for msg_id in self._accepted:
                 layout = _LAYOUTS[msg_id]
                 truncated = _truncated(msg_id)

@@ -181,18 +181,14 @@ class Telemetry:
         for link in self.service.links:
             for msg_id, entry in self.streams[link.name].items():
                 due = entry[1]
-                if due is None:  # a new stream: sent now, then on the multiples of its interval
-                    period = entry[0]
-                    entry[1] = t_us - t_us % period + period
-                elif t_us < due:
+                if due is not None and t_us < due:
                     next_due = min(next_due, due)
                     continue
-                else:
-                    period = entry[0]
-                    entry[1] = due + period
-                    if entry[1] <= t_us:
-                        entry[1] = t_us - t_us % period + period
-                next_due = min(next_due, entry[1])
+                # Due (or new: sent now): next on the following multiple of the interval, which
+                # skips any missed while frames came late.
+                period = entry[0]
+                entry[1] = due = t_us - t_us % period + period
+                next_due = min(next_due, due)
                 built = self._wire.get(msg_id)
                 if built is None:
                     built = self._wire[msg_id] = self._frame_values(msg_id)

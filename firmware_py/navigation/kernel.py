@@ -22,8 +22,8 @@ from pathlib import Path
 
 from sitl.codegen import FLOAT_OPS, digest, emit_c, load_native, module_definition, write_or_check
 
-__all__ = ["FIGURE8_CONSTS", "N_CONSTS", "NATIVE", "figure8", "figure8_point", "figure8_python", "generate_c",
-           "smoothstep9"]
+__all__ = ["FIGURE8_CONSTS", "N_CONSTS", "NATIVE", "figure8", "figure8_envelope", "figure8_point", "figure8_python",
+           "generate_c", "smoothstep9"]
 
 log = logging.getLogger(__name__)
 
@@ -105,8 +105,12 @@ def _after_rise(c, t, ops):
     return ops.cond(t > c[15], _fall, _full_amplitude, (c, t, ops))
 
 
-def _envelope(c, t, ops):
-    """The amplitude envelope and its first four derivatives at ``t`` (outside the full part)."""
+def figure8_envelope(c, t, ops=FLOAT_OPS) -> tuple[float, float, float, float, float]:
+    """The figure-8's amplitude envelope and its first four derivatives at ``t``.
+
+    It rises over the first ramp, stays at 1 between the ramps and falls over the last one
+    (constants ``c``, :data:`FIGURE8_CONSTS`).
+    """
     return ops.cond(t < c[11], _rise, _after_rise, (c, t, ops))
 
 
@@ -115,7 +119,7 @@ def _carriers(u0, u1, u2, u3, u4, v0, v1, v2, v3, v4):
 
 
 def _enveloped(c, t, ops, u0, u1, u2, u3, u4, v0, v1, v2, v3, v4):
-    e0, e1, e2, e3, e4 = _envelope(c, t, ops)
+    e0, e1, e2, e3, e4 = figure8_envelope(c, t, ops)
     # Leibniz rule for the product e * carrier.
     p0, p1, p2 = e0 * u0, e0 * u1 + e1 * u0, e0 * u2 + 2.0 * e1 * u1 + e2 * u0
     p3 = e0 * u3 + 3.0 * (e1 * u2 + e2 * u1) + e3 * u0

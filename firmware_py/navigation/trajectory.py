@@ -16,7 +16,7 @@ import math
 from array import array
 from typing import NamedTuple, Sequence
 
-from .kernel import figure8, smoothstep9
+from .kernel import figure8, figure8_envelope, smoothstep9
 
 __all__ = [
     "TrajectoryError",
@@ -421,14 +421,7 @@ class Figure8(Reference):
 
     def envelope(self, t_s: float) -> tuple[float, float, float, float, float]:
         """The amplitude envelope and its first four derivatives at ``t_s``."""
-        r, r2, r3, r4 = self._ramp_pow
-        if t_s < r:
-            s0, s1, s2, s3, s4 = smoothstep9(t_s / r)
-            return s0, s1 / r, s2 / r2, s3 / r3, s4 / r4
-        if t_s > self._full_end_s:
-            s0, s1, s2, s3, s4 = smoothstep9((self.duration_s - t_s) / r)
-            return s0, -s1 / r, s2 / r2, -s3 / r3, s4 / r4
-        return 1.0, 0.0, 0.0, 0.0, 0.0
+        return figure8_envelope(self._consts, t_s)
 
     def sample(self, t_s: float) -> TrajectoryPoint:
         """The figure-8 at ``t_s``; the centre (at rest) outside [0, duration].

@@ -35,11 +35,12 @@ ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from sitl.link import (  # noqa: E402
-    AUTOPILOT_COMPONENT, ID_HIL_ACTUATOR_CONTROLS, ID_HIL_SENSOR, VEHICLE_COMPONENT, ActuatorScale, DatagramParser,
-    LinkStats, Packer, UdpEndpoint, command_message, frame_messages, parse_cpus, parse_spin, pin_cpus,
-)
-from sitl.messages import ActuatorCommand, SensorFrame  # noqa: E402
+from firmware_py.interface.framing import DatagramParser, LinkStats, Packer
+from firmware_py.interface.hil_codec import ActuatorScale, command_message, frame_messages
+from firmware_py.interface.ids import AUTOPILOT_COMPONENT, ID_HIL_ACTUATOR_CONTROLS, ID_HIL_SENSOR, VEHICLE_COMPONENT
+from firmware_py.interface.messages import ActuatorCommand, SensorFrame
+from firmware_py.interface.process import parse_cpus, parse_spin, pin_cpus
+from firmware_py.interface.transport import UdpEndpoint
 
 PY = sys.executable
 FRAME_S = 0.004
@@ -168,7 +169,7 @@ def bench_inprocess(sim_s: float, autopilot: str, gcs: bool = True) -> float:
     ``gcs`` False: without the ground-station links (no sockets at all: the in-process mode
     of batch work and tests)."""
     from firmware_py.autopilot_main import add_software_options, build_software
-    from sitl.airframe import reference_airframe
+    from firmware_py.interface.airframe import reference_airframe
     from sitl.vehicle_main import InProcessPeer, build_parser, build_vehicle
 
     sensors = "mocap" if autopilot == "standin" else "gps"
@@ -184,8 +185,8 @@ def bench_inprocess(sim_s: float, autopilot: str, gcs: bool = True) -> float:
 def bench_parts(frames: int, autopilot: str) -> tuple[float, float]:
     """Per-frame cost in microseconds of the vehicle alone (plant + sensors) and of the autopilot step."""
     from firmware_py.autopilot_main import StandInAutopilot
-    from sitl.link import quantise_frame
-    from sitl.messages import ActuatorCommand
+    from firmware_py.interface.hil_codec import quantise_frame
+    from firmware_py.interface.messages import ActuatorCommand
     from sitl.plant import Plant
     from sitl.sensors import SensorSuite
 

@@ -14,8 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
-from sitl.airframe import reference_airframe
-from sitl.messages import ActuatorCommand
+from firmware_py.interface.airframe import reference_airframe
+from firmware_py.interface.messages import ActuatorCommand
 from sitl.plant import BatchPlant, Plant
 
 

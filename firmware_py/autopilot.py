@@ -13,9 +13,9 @@ import logging
 import math
 from typing import Callable
 
-from sitl.airframe import Airframe, reference_airframe
-from sitl.geodesy import Home
-from sitl.messages import ActuatorCommand, SensorFrame, TruthState
+from firmware_py.interface.airframe import Airframe, reference_airframe
+from firmware_py.interface.geodesy import Home
+from firmware_py.interface.messages import ActuatorCommand, SensorFrame, TruthState
 
 from firmware_py.commander import Commander
 from firmware_py.estimation.state import EstimatorState

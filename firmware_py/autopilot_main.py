@@ -22,12 +22,17 @@ import math
 import sys
 from dataclasses import dataclass
 
-from sitl.airframe import Airframe, AirframeError, load_airframe, reference_airframe
-from sitl.link import (
-    EXIT_ERROR, EXIT_OK, EXIT_USAGE, ID_HIL_STATE_QUATERNION, ActuatorScale, LinkError, StopRequested,
-    add_link_options, install_stop_handlers, parse_home, pin_cpus, system_id, write_stats,
+from firmware_py.interface.airframe import Airframe, AirframeError, load_airframe, reference_airframe
+from firmware_py.interface.hil_codec import ActuatorScale
+from firmware_py.interface.ids import (
+    API_LOCAL_PORT, API_PORT, EXIT_ERROR, EXIT_OK, EXIT_USAGE, GCS_LOCAL_PORT, GCS_PORT, ID_HIL_STATE_QUATERNION,
+    system_id,
 )
-from sitl.messages import ActuatorCommand, SensorFrame
+from firmware_py.interface.messages import ActuatorCommand, SensorFrame
+from firmware_py.interface.process import (
+    StopRequested, add_link_options, install_stop_handlers, parse_home, pin_cpus, write_stats,
+)
+from firmware_py.interface.transport import LinkError
 
 from firmware_py.hil_link import AutopilotLink, FlightSoftware, LinkService
 
@@ -36,9 +41,6 @@ __all__ = ["SCRIPTS", "StandInAutopilot", "TakeoffHoverLand", "add_software_opti
 
 log = logging.getLogger("mmc-autopilot")
 
-#: Default ground-station ports: QGroundControl's, and the offboard API's of instance 0.
-GCS_PORT = 14550
-API_PORT = 14540
 
 
 # ---------------------------------------------------------------------------------- scripted flights
@@ -357,7 +359,6 @@ def build_services(args: argparse.Namespace, software: FlightSoftware) -> list[L
                                              give_up_s=args.script_give_up))
     if args.autopilot == "real" and not args.no_gcs:
         from firmware_py.mavlink import GcsService, LinkConfig
-        from firmware_py.mavlink.service import API_LOCAL_PORT, API_PORT, GCS_LOCAL_PORT, GCS_PORT
 
         i = getattr(args, "instance", 0) or 0
         gcs_port = args.gcs_port if args.gcs_port is not None else GCS_PORT
@@ -438,7 +439,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Run ``mmc-autopilot``; returns the exit status (see :mod:`sitl.link`)."""
+    """Run ``mmc-autopilot``; returns the exit status (see :mod:`firmware_py.interface.ids`)."""
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="%(asctime)s mmc-autopilot %(levelname)s: %(message)s", stream=sys.stderr)

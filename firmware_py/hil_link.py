@@ -3,8 +3,8 @@
 :class:`FlightSoftware` is the autopilot plus its *link services* (ground-station links,
 scripted test sequences, loggers): one :meth:`FlightSoftware.step` per sensor frame, the
 same call in-process and behind the socket. :class:`AutopilotLink` serves the sim link
-of :mod:`sitl.link`: it announces itself with HEARTBEATs until the vehicle streams,
-rebuilds each :class:`~sitl.messages.SensorFrame` exactly, steps the flight software
+(docs/protocol.md): it announces itself with HEARTBEATs until the vehicle streams,
+rebuilds each :class:`~firmware_py.interface.messages.SensorFrame` exactly, steps the flight software
 once per new ``time_usec``, answers duplicates from a cache (the vehicle re-sends when an
 answer is lost) and gives up with a logged error when the vehicle falls silent.
 """
@@ -14,29 +14,27 @@ from __future__ import annotations
 import logging
 import math
 import time
-from typing import Callable, Iterable, Protocol
+from typing import Callable, Iterable
 
 from pymavlink.dialects.v20 import common as mavlink2
 
-from sitl.geodesy import Home
-from sitl.link import (
+from firmware_py.interface.framing import DatagramParser, LinkStats, Packer
+from firmware_py.interface.geodesy import Home
+from firmware_py.interface.hil_codec import (
+    ActuatorScale, HilTruth, command_message, frame_from_messages, heartbeat_message, heartbeat_status, notice_messages,
+    statustext_text, truth_from_message, truth_message,
+)
+from firmware_py.interface.ids import (
     AUTOPILOT_COMPONENT, EXIT_OK, EXIT_PEER_ABORTED, EXIT_PEER_TIMEOUT, HOST, ID_ACTUATOR_OUTPUT_STATUS,
     ID_ATT_POS_MOCAP, ID_HEARTBEAT, ID_HIL_GPS, ID_HIL_SENSOR, ID_HIL_STATE_QUATERNION, ID_STATUSTEXT,
-    VEHICLE_COMPONENT, ActuatorScale, DatagramParser, HilTruth, LinkStats, Packer, UdpEndpoint, command_message,
-    frame_from_messages, heartbeat_message, heartbeat_status, notice_messages, sim_port, statustext_text, system_id,
-    truth_from_message, truth_message,
+    VEHICLE_COMPONENT, sim_port, system_id,
 )
-from sitl.messages import ActuatorCommand, SensorFrame, TruthState
+from firmware_py.interface.messages import ActuatorCommand, AutopilotLike, SensorFrame, TruthState
+from firmware_py.interface.transport import UdpEndpoint
 
-__all__ = ["AutopilotLike", "AutopilotLink", "FlightSoftware", "LinkService"]
+__all__ = ["AutopilotLink", "FlightSoftware", "LinkService"]
 
 log = logging.getLogger(__name__)
-
-
-class AutopilotLike(Protocol):
-    """Anything that answers a sensor frame with an actuator command."""
-
-    def step(self, frame: SensorFrame) -> ActuatorCommand: ...
 
 
 #: A link service: called as ``service(software, frame, command)`` after every autopilot
@@ -53,7 +51,7 @@ class FlightSoftware:
     Behind the link, the answer goes out between :meth:`control` and :meth:`serve`, so the
     services (telemetry, scripts) run while the vehicle computes its physics. A request to
     end the run made by a service in frame k therefore travels with the answer to frame
-    k + 1, in both modes (see :class:`sitl.vehicle_main.InProcessPeer`).
+    k + 1, in both modes (see ``InProcessPeer`` of :mod:`sitl.vehicle_main`).
 
     Parameters
     ----------
@@ -80,7 +78,7 @@ class FlightSoftware:
     def truth_message(self) -> tuple | None:
         """The wire values of the vehicle's latest HIL_STATE_QUATERNION, or None.
 
-        Forwarded to the ground station in SITL; :func:`sitl.link.pymavlink_message` makes a
+        Forwarded to the ground station in SITL; :func:`firmware_py.interface.framing.pymavlink_message` makes a
         message of them.
         """
         if self._truth_state is not None:
@@ -177,7 +175,7 @@ class AutopilotLink:
         Wall-clock time to wait for the first frame.
     spin_s, spin_adaptive : float, bool
         Busy-poll time of each receive, and whether only while the vehicle answers within
-        it (see :class:`sitl.link.UdpEndpoint`).
+        it (see :class:`firmware_py.interface.transport.UdpEndpoint`).
     drop_rate, drop_seed : float, int
         Test only: injected loss of outgoing datagrams.
     """
@@ -223,8 +221,8 @@ class AutopilotLink:
         Returns
         -------
         int
-            Exit status: 0 when the run ended normally, :data:`~sitl.link.EXIT_PEER_TIMEOUT`
-            when the vehicle fell silent, :data:`~sitl.link.EXIT_PEER_ABORTED` when it
+            Exit status: 0 when the run ended normally, :data:`~firmware_py.interface.ids.EXIT_PEER_TIMEOUT`
+            when the vehicle fell silent, :data:`~firmware_py.interface.ids.EXIT_PEER_ABORTED` when it
             aborted; :attr:`message` says why.
         """
         clock = time.perf_counter

@@ -235,7 +235,7 @@ def _fly(args: argparse.Namespace) -> int:
     from .recorder import Recorder, RecorderError
     from .report import write_summary
 
-    from sitl.link import parse_home
+    from firmware_py.interface.process import parse_home
 
     params = dict(args.param)
     try:

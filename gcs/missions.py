@@ -3,7 +3,7 @@
 Every builder checks its options first and raises :class:`MissionOptionError` with a
 message naming the option, its value and the allowed range; :func:`check_mission` then
 plans the whole mission with the autopilot's own planner and pre-flight feasibility check
-(:func:`firmware_py.mavlink.mission_items.plan_mission`), so an infeasible figure-8 is
+(:func:`firmware_py.navigation.mission_plan.plan_mission`), so an infeasible figure-8 is
 refused on the ground station, with the autopilot's reason, before anything is sent.
 
 Positions are local NED metres about the vehicle's origin (the ground under home);
@@ -356,7 +356,7 @@ def check_mission(items: Sequence[MissionItem], params: Mapping[str, float] | No
     items : sequence of MissionItem
     params : mapping, optional
         Parameter values that differ from the autopilot's defaults (e.g. read from the vehicle).
-    airframe : sitl.airframe.Airframe, optional
+    airframe : firmware_py.interface.airframe.Airframe, optional
         Nominal airframe (default: the reference airframe).
     home_height_m : float, optional
         Height of home above the origin (default: the airframe's gear height).
@@ -366,22 +366,17 @@ def check_mission(items: Sequence[MissionItem], params: Mapping[str, float] | No
     MissionOptionError
         With the autopilot's reason for the first item it would refuse.
     """
-    from firmware_py.mavlink import PARAM_MODULES
-    from firmware_py.mavlink.mission_items import MissionError, PlanContext, plan_mission
-    from firmware_py.navigation.trajectory import TrajectoryPoint
-    from firmware_py.params import PARAM_MODULES as CORE_PARAM_MODULES
+    from firmware_py.interface.airframe import reference_airframe
+    from firmware_py.mavlink.mission_items import MissionError
+    from firmware_py.navigation.mission_plan import preflight_check
     from firmware_py.params import all_param_defs
-    from sitl.airframe import reference_airframe
-    from sitl.geodesy import Home
 
     airframe = airframe if airframe is not None else reference_airframe()
-    values = {d.name: d.default for d in all_param_defs(CORE_PARAM_MODULES + PARAM_MODULES)}
+    values = {d.name: d.default for d in all_param_defs()}
     values.update(params or {})
     height = getattr(airframe, "gear_height_m", DEFAULT_HOME_HEIGHT_M) if home_height_m is None else home_height_m
-    home = (0.0, 0.0, -float(height))
-    ctx = PlanContext(origin=Home(), params=values, airframe=airframe, home=lambda: home)
     try:
-        plan_mission(list(items), ctx, TrajectoryPoint(home))
+        preflight_check(items, values, airframe, (0.0, 0.0, -float(height)))
     except MissionError as exc:
         item = items[exc.seq] if 0 <= exc.seq < len(items) else None
         what = command_name(item.command) if item is not None else "mission"

@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import concurrent.futures
 import contextlib
-import ctypes
 import logging
 import math
 import multiprocessing
@@ -38,7 +37,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
-from sitl.sitl_main import child_env, python_module
+from firmware_py.interface.ids import API_LOCAL_PORT, GCS_LOCAL_PORT, SIM_PORT
+from firmware_py.interface.process import child_env, die_with_parent, python_module
 
 from .connection import Connection, FlightAborted, GcsError, VehicleLost, WaitTimeout
 from .metrics import MetricsError, compute_metrics
@@ -81,7 +81,6 @@ _RECORDING_RATES = {"POSITION_TARGET_LOCAL_NED": 50.0, "LOCAL_POSITION_NED": 50.
 
 _LOOPBACK = "127.0.0.1"
 _DO_FIGURE_EIGHT = 35
-_SIM_PORT, _GCS_LOCAL_PORT, _API_LOCAL_PORT = 4560, 18570, 14580
 
 
 def paper_spec(omega_rad_s: float = 0.4, loops: int = 1, ramp_periods: float = 1.0) -> Figure8Spec:
@@ -281,11 +280,9 @@ def _try_to_land(conn: Connection) -> None:
 
 
 def _param_defaults() -> dict[str, float]:
-    from firmware_py.mavlink import PARAM_MODULES
-    from firmware_py.params import PARAM_MODULES as CORE_PARAM_MODULES
     from firmware_py.params import all_param_defs
 
-    return {d.name: d.default for d in all_param_defs(CORE_PARAM_MODULES + PARAM_MODULES)}
+    return {d.name: d.default for d in all_param_defs()}
 
 
 _DEFAULTS = _param_defaults()
@@ -300,7 +297,7 @@ def analyse_run(run_dir: str | Path, csv_path: str | Path, outcome: FlightOutcom
     RunResult or None
         None when the recording holds no usable figure-8 (the reason is logged).
     """
-    from sitl.airframe import reference_airframe
+    from firmware_py.interface.airframe import reference_airframe
 
     from .plots import plot_run
 
@@ -352,7 +349,7 @@ def _port_free(port: int) -> bool:
 
 
 def _instance_free(instance: int) -> bool:
-    return all(_port_free(base + instance) for base in (_SIM_PORT, _GCS_LOCAL_PORT, _API_LOCAL_PORT))
+    return all(_port_free(base + instance) for base in (SIM_PORT, GCS_LOCAL_PORT, API_LOCAL_PORT))
 
 
 def free_instance(exclude: Sequence[int] = (), rng: random.Random | None = None) -> int:
@@ -369,11 +366,6 @@ def free_instance(exclude: Sequence[int] = (), rng: random.Random | None = None)
         if _instance_free(instance):
             return instance
     raise GcsError("no free SITL instance: UDP ports 4570-4813, 14590-14833 and 18580-18823 are all busy")
-
-
-def _die_with_parent() -> None:
-    with contextlib.suppress(OSError, AttributeError):
-        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
 
 
 class SitlProcess:
@@ -426,7 +418,7 @@ class SitlProcess:
         try:
             self.process = subprocess.Popen(self.argv, stdin=subprocess.DEVNULL, stdout=self._log, env=child_env(),
                                             stderr=subprocess.STDOUT, process_group=0,
-                                            preexec_fn=_die_with_parent)
+                                            preexec_fn=die_with_parent)
         except OSError as exc:
             self._close_files()
             raise GcsError(f"cannot start the SITL ({self.argv[0]}): {exc}") from exc

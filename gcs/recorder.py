@@ -12,7 +12,7 @@ The vehicle's messages also update the *table*, ``<name>.csv``: one row every
 holding the latest value received at or before the row's time (sample-and-hold; empty
 before the first value). Columns are in :data:`COLUMNS`; frames are NED (world) and FRD
 (body), angles in radians, the ground truth converted from HIL_STATE_QUATERNION around a
-given home with :func:`sitl.geodesy.geodetic_to_ned`. Rows are written as they are
+given home with :func:`firmware_py.interface.geodesy.geodetic_to_ned`. Rows are written as they are
 complete and both files are flushed at least once per second of wall time and of vehicle
 time, so a crash loses at most the last second.
 """
@@ -30,7 +30,7 @@ from typing import Any, Iterable, Mapping
 
 import numpy as np
 
-from sitl.geodesy import Home, geodetic_to_ned
+from firmware_py.interface.geodesy import Home, geodetic_to_ned
 
 __all__ = ["ACTUATOR_OUTPUT_MAP", "COLUMNS", "Recorder", "RecorderError", "as_table", "load_table"]
 
@@ -113,9 +113,9 @@ class Recorder:
     ----------
     out_dir : str or path-like
         Output folder, created if missing.
-    home : sitl.geodesy.Home, optional
+    home : firmware_py.interface.geodesy.Home, optional
         Origin of the NED frame for the ground truth; must be the vehicle's local origin
-        (default: :class:`~sitl.geodesy.Home`'s default, the SITL's).
+        (default: :class:`~firmware_py.interface.geodesy.Home`'s default, the SITL's).
     rate_hz : float
         Table rows per second of vehicle time.
     name : str

@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable, Mapping
 
-from sitl.conditions import CONDITIONS as _TABLE1
+from firmware_py.interface.conditions import CONDITIONS as _TABLE1
 
 from .metrics import FlightMetrics
 

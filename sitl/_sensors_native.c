@@ -242,68 +242,6 @@ static void pose(const double *restrict in, double *restrict out)
     out[5] = t41;
     out[6] = t48;
 }
-
-#define WIRE_IN 16
-#define WIRE_OUT 16
-static void wire(const double *restrict in, double *restrict out)
-{
-    const double t0 = float32_round(in[0]);
-    const double t1 = float32_round(in[1]);
-    const double t2 = float32_round(in[2]);
-    const double t3 = float32_round(in[3]);
-    const double t4 = float32_round(in[4]);
-    const double t5 = float32_round(in[5]);
-    const double t6 = float32_round(in[6]);
-    const double t7 = float32_round(in[7]);
-    const double t8 = float32_round(in[8]);
-    const double t9 = in[9] / 100.0;
-    const double t10 = float32_round(t9);
-    const double t11 = t10 * 100.0;
-    const double t12 = float32_round(in[10]);
-    const double t13 = float32_round(in[11]);
-    const double t14 = float32_round(in[12]);
-    const double t15 = float32_round(in[13]);
-    const double t16 = float32_round(in[14]);
-    const double t17 = float32_round(in[15]);
-    out[0] = t0;
-    out[1] = t1;
-    out[2] = t2;
-    out[3] = t3;
-    out[4] = t4;
-    out[5] = t5;
-    out[6] = t6;
-    out[7] = t7;
-    out[8] = t8;
-    out[9] = t11;
-    out[10] = t12;
-    out[11] = t13;
-    out[12] = t14;
-    out[13] = t15;
-    out[14] = t16;
-    out[15] = t17;
-}
-
-#define WIRE_COMMAND_IN 6
-#define WIRE_COMMAND_OUT 4
-static void wire_command(const double *restrict in, double *restrict out)
-{
-    const double t0 = in[0] / in[4];
-    const double t1 = float32_round(t0);
-    const double t2 = t1 * in[4];
-    const double t3 = in[1] / in[4];
-    const double t4 = float32_round(t3);
-    const double t5 = t4 * in[4];
-    const double t6 = in[2] / in[5];
-    const double t7 = float32_round(t6);
-    const double t8 = t7 * in[5];
-    const double t9 = in[3] / in[5];
-    const double t10 = float32_round(t9);
-    const double t11 = t10 * in[5];
-    out[0] = t2;
-    out[1] = t5;
-    out[2] = t8;
-    out[3] = t11;
-}
 #include <structmember.h>
 
 #define NSTATE 24
@@ -314,7 +252,7 @@ static void wire_command(const double *restrict in, double *restrict out)
 #define NPOSEFIELDS 5
 #define POSE_SIGMA 19
 
-static const char SENSORS_DIGEST[] = "5fc0b994f6c6306d531fed5cc88209b5";
+static const char SENSORS_DIGEST[] = "2a58980663ea297c5da1429fcdea969c";
 
 static PyObject *names[6];  /* truth attributes, interned at import */
 static const char *const name_text[6] = {
@@ -334,11 +272,9 @@ typedef struct {
 
 static const char *const frame_fields[NFIELDS] = {"time_us", "accel_frd_m_s2", "gyro_frd_rad_s", "mag_frd_gauss", "baro_pressure_pa", "baro_altitude_m", "temperature_c", "servo_position_m", "rotor_speed_rad_s", "mag_updated", "baro_updated", "gps", "pose"};
 static const char *const pose_fields[NPOSEFIELDS] = {"time_us", "position_ned_m", "quaternion_wxyz", "position_std_m", "attitude_std_rad"};
-static const char *const command_fields[3] = {"rotor_speed_rad_s", "mass_position_m", "armed"};
 static Record frame_record = {frame_fields, NFIELDS, NULL, {0}, 0};
 static Record pose_record = {pose_fields, NPOSEFIELDS, NULL, {0}, 0};
-static Record command_record = {command_fields, 3, NULL, {0}, 0};
-static PyObject *frame_names[NFIELDS], *command_names[3];  /* interned at import */
+static PyObject *frame_names[NFIELDS];  /* interned at import */
 
 /* Bind r to type: direct if asked and every field is a writable object slot of type. */
 static int bind_record(Record *r, PyObject *type_obj, PyObject *want_direct)
@@ -424,18 +360,16 @@ static int get_truth(PyObject *truth, int k, double *x)
 }
 
 PyDoc_STRVAR(bind_doc,
-"bind(frame_cls, frame_direct, pose_cls, pose_direct, command_cls, command_direct) -> (bool, bool, bool)\n\n"
-"Make frame() and wire_frame() return frame_cls instances, pose_sample() pose_cls ones and\n"
-"wire_command() command_cls ones, classes with the fields of SensorFrame, PoseFix and\n"
-"ActuatorCommand in order. With *_direct true and every field a writable slot, a new\n"
-"instance's slots are filled here (what the generated __init__ of a plain slotted dataclass\n"
-"does); otherwise the class is called. Returns whether each is filled directly.");
+"bind(frame_cls, frame_direct, pose_cls, pose_direct) -> (bool, bool)\n\n"
+"Make frame() return frame_cls instances and pose_sample() pose_cls ones, classes with the\n"
+"fields of SensorFrame and PoseFix in order. With *_direct true and every field a writable\n"
+"slot, a new instance's slots are filled here (what the generated __init__ of a plain slotted\n"
+"dataclass does); otherwise the class is called. Returns whether each is filled directly.");
 
 static PyObject *py_bind(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
 {
-    if (nargs != 6) {
-        PyErr_SetString(PyExc_TypeError,
-                        "bind(frame_cls, frame_direct, pose_cls, pose_direct, command_cls, command_direct)");
+    if (nargs != 4) {
+        PyErr_SetString(PyExc_TypeError, "bind(frame_cls, frame_direct, pose_cls, pose_direct)");
         return NULL;
     }
     int a = bind_record(&frame_record, args[0], args[1]);
@@ -444,111 +378,7 @@ static PyObject *py_bind(PyObject *self, PyObject *const *args, Py_ssize_t nargs
     int b = bind_record(&pose_record, args[2], args[3]);
     if (b < 0)
         return NULL;
-    int c = bind_record(&command_record, args[4], args[5]);
-    if (c < 0)
-        return NULL;
-    return Py_BuildValue("(OOO)", a ? Py_True : Py_False, b ? Py_True : Py_False, c ? Py_True : Py_False);
-}
-
-/* n doubles from attribute `name` of obj: a number if n == 1, else a sequence of n numbers. */
-static int get_field(PyObject *obj, PyObject *name, double *x, Py_ssize_t n)
-{
-    PyObject *value = PyObject_GetAttr(obj, name);
-    if (value == NULL)
-        return -1;
-    int rc = 0;
-    if (n == 1) {
-        x[0] = PyFloat_CheckExact(value) ? PyFloat_AS_DOUBLE(value) : PyFloat_AsDouble(value);
-        rc = x[0] == -1.0 && PyErr_Occurred() ? -1 : 0;
-    } else {
-        rc = get_values(value, x, n, PyUnicode_AsUTF8(name));
-    }
-    Py_DECREF(value);
-    return rc;
-}
-
-/* A new reference to True or False: the truth of attribute `name` of obj. */
-static PyObject *get_flag(PyObject *obj, PyObject *name)
-{
-    PyObject *value = PyObject_GetAttr(obj, name);
-    if (value == NULL)
-        return NULL;
-    int truth = PyObject_IsTrue(value);
-    Py_DECREF(value);
-    return truth < 0 ? NULL : PyBool_FromLong(truth);
-}
-
-/* Where wire() finds each float field of a frame: (index in SensorFrame, number of doubles). */
-static const int wire_field[8][2] = {{1, 3}, {2, 3}, {3, 3}, {4, 1}, {5, 1}, {6, 1}, {7, 2}, {8, 2}};
-
-PyDoc_STRVAR(wire_frame_doc,
-"wire_frame(frame, gps, pose) -> SensorFrame\n\n"
-"The frame as the sim link carries it (sitl.sensor_kernel.wire of its float fields, the flags\n"
-"as bools), with the gps and pose fixes given (already quantised by the caller).");
-
-static PyObject *py_wire_frame(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
-{
-    if (nargs != 3) {
-        PyErr_SetString(PyExc_TypeError, "wire_frame(frame, gps, pose)");
-        return NULL;
-    }
-    if (frame_record.type == NULL) {
-        PyErr_SetString(PyExc_RuntimeError, "wire_frame: bind() has not been called");
-        return NULL;
-    }
-    PyObject *frame = args[0];
-    double in[WIRE_IN], out[WIRE_OUT];
-    for (int i = 0, k = 0; i < 8; k += wire_field[i][1], i++) {
-        if (get_field(frame, frame_names[wire_field[i][0]], in + k, wire_field[i][1]) < 0)
-            return NULL;
-    }
-    PyObject *time_us = PyObject_GetAttr(frame, frame_names[0]);
-    if (time_us == NULL)
-        return NULL;
-    PyObject *mag_updated = get_flag(frame, frame_names[9]);
-    PyObject *baro_updated = mag_updated != NULL ? get_flag(frame, frame_names[10]) : NULL;
-    if (baro_updated == NULL) {
-        Py_DECREF(time_us);
-        Py_XDECREF(mag_updated);
-        return NULL;
-    }
-    wire(in, out);
-    PyObject *values[NFIELDS] = {
-        time_us, double_tuple(out, 3), double_tuple(out + 3, 3), double_tuple(out + 6, 3), PyFloat_FromDouble(out[9]),
-        PyFloat_FromDouble(out[10]), PyFloat_FromDouble(out[11]), double_tuple(out + 12, 2), double_tuple(out + 14, 2),
-        mag_updated, baro_updated, Py_NewRef(args[1]), Py_NewRef(args[2]),
-    };
-    return build_record(&frame_record, values);
-}
-
-PyDoc_STRVAR(wire_command_doc,
-"wire_command(command, rotor_max_rad_s, travel_m) -> ActuatorCommand\n\n"
-"The command as the vehicle rebuilds it from the sim link (sitl.sensor_kernel.wire_command).");
-
-static PyObject *py_wire_command(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
-{
-    if (nargs != 3) {
-        PyErr_SetString(PyExc_TypeError, "wire_command(command, rotor_max_rad_s, travel_m)");
-        return NULL;
-    }
-    if (command_record.type == NULL) {
-        PyErr_SetString(PyExc_RuntimeError, "wire_command: bind() has not been called");
-        return NULL;
-    }
-    double in[WIRE_COMMAND_IN], out[WIRE_COMMAND_OUT];
-    if (get_field(args[0], command_names[0], in, 2) < 0 || get_field(args[0], command_names[1], in + 2, 2) < 0)
-        return NULL;
-    for (int i = 1; i < 3; i++) {
-        in[3 + i] = PyFloat_CheckExact(args[i]) ? PyFloat_AS_DOUBLE(args[i]) : PyFloat_AsDouble(args[i]);
-        if (in[3 + i] == -1.0 && PyErr_Occurred())
-            return NULL;
-    }
-    PyObject *armed = get_flag(args[0], command_names[2]);
-    if (armed == NULL)
-        return NULL;
-    wire_command(in, out);
-    PyObject *values[3] = {double_tuple(out, 2), double_tuple(out + 2, 2), armed};
-    return build_record(&command_record, values);
+    return Py_BuildValue("(OO)", a ? Py_True : Py_False, b ? Py_True : Py_False);
 }
 
 PyDoc_STRVAR(frame_doc,
@@ -676,8 +506,6 @@ static PyMethodDef methods[] = {
     {"bind", (PyCFunction)(void (*)(void))py_bind, METH_FASTCALL, bind_doc},
     {"frame", (PyCFunction)(void (*)(void))py_frame, METH_FASTCALL, frame_doc},
     {"pose_sample", (PyCFunction)(void (*)(void))py_pose, METH_FASTCALL, pose_doc},
-    {"wire_frame", (PyCFunction)(void (*)(void))py_wire_frame, METH_FASTCALL, wire_frame_doc},
-    {"wire_command", (PyCFunction)(void (*)(void))py_wire_command, METH_FASTCALL, wire_command_doc},
     {NULL, NULL, 0, NULL},
 };
 
@@ -694,10 +522,6 @@ PyMODINIT_FUNC PyInit__sensors_native(void)
     }
     for (int i = 0; i < NFIELDS; i++) {
         if (frame_names[i] == NULL && (frame_names[i] = PyUnicode_InternFromString(frame_fields[i])) == NULL)
-            return NULL;
-    }
-    for (int i = 0; i < 3; i++) {
-        if (command_names[i] == NULL && (command_names[i] = PyUnicode_InternFromString(command_fields[i])) == NULL)
             return NULL;
     }
     PyObject *m = PyModule_Create(&module);

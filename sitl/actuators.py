@@ -13,9 +13,9 @@ import math
 from dataclasses import dataclass
 from typing import NamedTuple, Sequence
 
-from .airframe import Airframe
+from firmware_py.interface.airframe import Airframe
+from firmware_py.interface.messages import ActuatorCommand
 from .dynamics import SCALAR_OPS
-from .messages import ActuatorCommand
 
 __all__ = [
     "ActuatorLimits", "CommandError", "StepConstants", "first_order_response", "limits_from_airframe",

@@ -7,9 +7,9 @@ import logging
 import math
 import sys
 
-from .airframe import AirframeError, load_airframe, reference_airframe
-from .conditions import CONDITIONS, parse_conditions
-from .messages import ActuatorCommand
+from firmware_py.interface.airframe import AirframeError, load_airframe, reference_airframe
+from firmware_py.interface.conditions import CONDITIONS, parse_conditions
+from firmware_py.interface.messages import ActuatorCommand
 from .plant import Plant
 
 log = logging.getLogger(__name__)

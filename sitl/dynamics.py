@@ -29,8 +29,8 @@ from typing import Sequence
 
 import numpy as np
 
-from .airframe import Airframe
-from .codegen import FLOAT_OPS
+from firmware_py.codegen import FLOAT_OPS
+from firmware_py.interface.airframe import Airframe
 
 __all__ = [
     "ARRAY_OPS",
@@ -49,10 +49,10 @@ __all__ = [
 
 
 SCALAR_OPS = FLOAT_OPS
-"""Operations for one vehicle on Python floats (:data:`sitl.codegen.FLOAT_OPS`).
+"""Operations for one vehicle on Python floats (:data:`firmware_py.codegen.FLOAT_OPS`).
 
 ``cond(c, f, g, args)`` is ``f(*args)`` if ``c`` else ``g(*args)``: only the branch taken
-is evaluated (a C ``if`` once compiled, see :mod:`sitl.codegen`); ``where`` evaluates both
+is evaluated (a C ``if`` once compiled, see :mod:`firmware_py.codegen`); ``where`` evaluates both
 sides. Branch inputs go in ``args``, not in a closure (captured locals are slow in CPython).
 """
 
@@ -68,7 +68,7 @@ class DynamicsParams:
     """Plant constants in the form the equations use (all plain floats).
 
     Built by :func:`params_from_airframe`; the Table 1 perturbations of
-    :mod:`sitl.conditions` act on the airframe before this conversion.
+    :mod:`firmware_py.interface.conditions` act on the airframe before this conversion.
     """
 
     total_mass_kg: float

@@ -7,19 +7,15 @@ then the physics advances one IMU period), with no sockets: for batch work and t
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Callable, Protocol
+from typing import Callable
 
-from .messages import ActuatorCommand, SensorFrame, TruthState
+from firmware_py.interface.hil_codec import ActuatorScale, quantise_command, quantise_frame
+from firmware_py.interface.messages import ActuatorCommand, AutopilotLike, SensorFrame, TruthState
+
 from .plant import Plant
 from .sensors import SensorSuite
 
-__all__ = ["AutopilotLike", "InProcessSim", "Sample"]
-
-
-class AutopilotLike(Protocol):
-    """Anything that answers a sensor frame with an actuator command."""
-
-    def step(self, frame: SensorFrame) -> ActuatorCommand: ...
+__all__ = ["InProcessSim", "QuantisedAutopilot", "Sample"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -75,3 +71,26 @@ class InProcessSim:
             if on_sample is not None and on_sample(sample):
                 break
         return self.plant.time_s
+
+
+class QuantisedAutopilot:
+    """An in-process autopilot that sees and answers exactly what it would over the link.
+
+    Wrap the autopilot (anything with ``step(frame) -> ActuatorCommand``) before handing
+    it to :class:`InProcessSim`, so that the in-process and two-process
+    modes give bit-identical trajectories.
+
+    Parameters
+    ----------
+    autopilot : object
+    scale : ActuatorScale
+        Full scale of the normalised actuator channels (the nominal airframe's).
+    """
+
+    def __init__(self, autopilot, scale: ActuatorScale) -> None:
+        self.autopilot = autopilot
+        self.scale = scale
+
+    def step(self, frame: SensorFrame) -> ActuatorCommand:
+        """Quantise the frame, step the autopilot, quantise its command."""
+        return quantise_command(self.autopilot.step(quantise_frame(frame)), self.scale)

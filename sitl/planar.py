@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import control
 import numpy as np
 
-from .airframe import Airframe
+from firmware_py.interface.airframe import Airframe
 
 __all__ = ["PlanarModel", "controllability_rank", "observability_rank"]
 

@@ -1,13 +1,13 @@
 """The simulated vehicle: dynamics, actuators and environment composed into one object.
 
 >>> from sitl.plant import Plant
->>> from sitl.messages import ActuatorCommand
+>>> from firmware_py.interface.messages import ActuatorCommand
 >>> plant = Plant()                       # reference airframe, nominal, resting on the ground
 >>> truth = plant.step(ActuatorCommand((200.0, 200.0), (0.0, 0.0)), 0.004)
 
 :class:`Plant` steps one vehicle with plain floats (the fast path); :class:`BatchPlant`
 steps many at once with the same equations on numpy arrays. Sensors are separate
-(:mod:`sitl.sensors`): they read the :class:`~sitl.messages.TruthState` a step returns.
+(:mod:`sitl.sensors`): they read the :class:`~firmware_py.interface.messages.TruthState` a step returns.
 """
 
 from __future__ import annotations
@@ -19,15 +19,15 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
+from firmware_py.interface.airframe import Airframe, reference_airframe
+from firmware_py.interface.conditions import apply_conditions, parse_conditions
+from firmware_py.interface.messages import ActuatorCommand, TruthState
 from . import dynamics as dyn
 from . import kernel
 from .actuators import (
     ActuatorLimits, CommandError, limits_from_airframe, sanitize_command, step_constants,
 )
-from .airframe import Airframe, reference_airframe
-from .conditions import apply_conditions, parse_conditions
 from .environment import Wind, WindConfig
-from .messages import ActuatorCommand, TruthState
 
 __all__ = ["BatchPlant", "Plant", "PlantError", "euler_from_quaternion"]
 

@@ -3,9 +3,9 @@
 :func:`imu`, :func:`mag` and :func:`pose` are the noise, bias and rotation arithmetic of
 :class:`sitl.sensors.SensorSuite`: the IMU, servo and ESC readings of every frame, the
 magnetometer sample (100 Hz) and the external pose (100 Hz). They are plain scalar
-Python; :mod:`sitl.codegen` traces them into ``sitl/_sensors_native.c``, which the
+Python; :mod:`firmware_py.codegen` traces them into ``sitl/_sensors_native.c``, which the
 package build compiles into the extension ``sitl._sensors_native``, whose :func:`frame`
-also builds the :class:`~sitl.messages.SensorFrame`. Both paths perform the same
+also builds the :class:`~firmware_py.interface.messages.SensorFrame`. Both paths perform the same
 floating-point operations in the same order and give bit-identical frames; without a C
 compiler, or with ``MMC_NATIVE=0``, :func:`frame_python` and :func:`pose_python` run.
 
@@ -25,12 +25,11 @@ import dataclasses
 import logging
 from pathlib import Path
 
-from .codegen import FLOAT_OPS, digest, emit_c, load_native, module_definition, write_or_check
-from .messages import ActuatorCommand, PoseFix, SensorFrame
+from firmware_py.codegen import FLOAT_OPS, digest, emit_c, load_native, module_definition, plain_slotted, write_or_check
+from firmware_py.interface.messages import PoseFix, SensorFrame
 
 __all__ = ["FRAME_DRAWS", "N_STATE", "NATIVE", "STATE_FIELDS", "frame", "frame_python", "generate_c", "imu", "mag",
-           "pose", "pose_python", "pose_sample", "wire", "wire_command", "wire_command_of", "wire_command_python",
-           "wire_frame", "wire_frame_python"]
+           "pose", "pose_python", "pose_sample"]
 
 log = logging.getLogger(__name__)
 
@@ -160,30 +159,6 @@ def pose(s, p, q, e, ops=FLOAT_OPS) -> tuple:
     )
 
 
-def wire(v, ops=FLOAT_OPS) -> tuple:
-    """The float fields of a frame as the sim link carries them (float32; pressure in hPa).
-
-    ``v``: accelerometer (3), gyroscope (3), magnetometer (3), pressure (Pa), pressure
-    altitude, temperature, servo positions (2), rotor speeds (2), in the order of
-    :class:`~sitl.messages.SensorFrame`; returns the same 16 values as the autopilot rebuilds
-    them (see :func:`sitl.link.quantise_frame`).
-    """
-    f = ops.float32
-    return (f(v[0]), f(v[1]), f(v[2]), f(v[3]), f(v[4]), f(v[5]), f(v[6]), f(v[7]), f(v[8]),
-            f(v[9] / 100.0) * 100.0, f(v[10]), f(v[11]), f(v[12]), f(v[13]), f(v[14]), f(v[15]))
-
-
-def wire_command(v, ops=FLOAT_OPS) -> tuple:
-    """A command's set-points as the vehicle rebuilds them from normalised float32 channels.
-
-    ``v``: rotor speeds (2), mass positions (2), the full-scale rotor speed and mass travel
-    (see :func:`sitl.link.quantise_command`).
-    """
-    f = ops.float32
-    rmax, travel = v[4], v[5]
-    return f(v[0] / rmax) * rmax, f(v[1] / rmax) * rmax, f(v[2] / travel) * travel, f(v[3] / travel) * travel
-
-
 # ---------------------------------------------------------------------- interpreted frame
 def frame_python(state, block, row: int, truth, dt: float, t_us: int, mag_due: bool, baro_due: bool, baro: tuple,
                  gps, pose_fix) -> SensorFrame:
@@ -208,25 +183,6 @@ def pose_python(state, truth, events, k: int, t_us: int) -> PoseFix:
         raise ValueError("pose_sample: buffer sizes do not match (state, events, k)")
     (n, e, d, qw, qx, qy, qz) = pose(state, truth.position_ned_m, truth.quaternion_wxyz, events[k:k + 6])
     return PoseFix(t_us, (n, e, d), (qw, qx, qy, qz), state[_POSE_SIGMA], state[_POSE_SIGMA + 1])
-
-
-def wire_frame_python(frame, gps, pose_fix) -> SensorFrame:
-    """Interpreted :data:`wire_frame`."""
-    a, g, m, servo, rotor = (frame.accel_frd_m_s2, frame.gyro_frd_rad_s, frame.mag_frd_gauss, frame.servo_position_m,
-                             frame.rotor_speed_rad_s)
-    if not (len(a) == len(g) == len(m) == 3 and len(servo) == len(rotor) == 2):
-        raise ValueError("wire_frame: the frame's vectors have the wrong sizes")
-    v = wire((*a, *g, *m, frame.baro_pressure_pa, frame.baro_altitude_m, frame.temperature_c, *servo, *rotor))
-    return SensorFrame(frame.time_us, v[0:3], v[3:6], v[6:9], v[9], v[10], v[11], v[12:14], v[14:16],
-                       bool(frame.mag_updated), bool(frame.baro_updated), gps, pose_fix)
-
-
-def wire_command_python(command, rotor_max_rad_s: float, travel_m: float) -> ActuatorCommand:
-    """Interpreted :data:`wire_command_of`."""
-    o1, o2 = command.rotor_speed_rad_s
-    chi, ups = command.mass_position_m
-    c = wire_command((o1, o2, chi, ups, rotor_max_rad_s, travel_m))
-    return ActuatorCommand((c[0], c[1]), (c[2], c[3]), bool(command.armed))
 
 
 # ---------------------------------------------------------------------- code generation
@@ -279,11 +235,9 @@ typedef struct {{
 
 static const char *const frame_fields[NFIELDS] = {{{fields}}};
 static const char *const pose_fields[NPOSEFIELDS] = {{{pose_fields}}};
-static const char *const command_fields[3] = {{"rotor_speed_rad_s", "mass_position_m", "armed"}};
 static Record frame_record = {{frame_fields, NFIELDS, NULL, {{0}}, 0}};
 static Record pose_record = {{pose_fields, NPOSEFIELDS, NULL, {{0}}, 0}};
-static Record command_record = {{command_fields, 3, NULL, {{0}}, 0}};
-static PyObject *frame_names[NFIELDS], *command_names[3];  /* interned at import */
+static PyObject *frame_names[NFIELDS];  /* interned at import */
 
 /* Bind r to type: direct if asked and every field is a writable object slot of type. */
 static int bind_record(Record *r, PyObject *type_obj, PyObject *want_direct)
@@ -369,18 +323,16 @@ static int get_truth(PyObject *truth, int k, double *x)
 }}
 
 PyDoc_STRVAR(bind_doc,
-"bind(frame_cls, frame_direct, pose_cls, pose_direct, command_cls, command_direct) -> (bool, bool, bool)\n\n"
-"Make frame() and wire_frame() return frame_cls instances, pose_sample() pose_cls ones and\n"
-"wire_command() command_cls ones, classes with the fields of SensorFrame, PoseFix and\n"
-"ActuatorCommand in order. With *_direct true and every field a writable slot, a new\n"
-"instance's slots are filled here (what the generated __init__ of a plain slotted dataclass\n"
-"does); otherwise the class is called. Returns whether each is filled directly.");
+"bind(frame_cls, frame_direct, pose_cls, pose_direct) -> (bool, bool)\n\n"
+"Make frame() return frame_cls instances and pose_sample() pose_cls ones, classes with the\n"
+"fields of SensorFrame and PoseFix in order. With *_direct true and every field a writable\n"
+"slot, a new instance's slots are filled here (what the generated __init__ of a plain slotted\n"
+"dataclass does); otherwise the class is called. Returns whether each is filled directly.");
 
 static PyObject *py_bind(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
 {{
-    if (nargs != 6) {{
-        PyErr_SetString(PyExc_TypeError,
-                        "bind(frame_cls, frame_direct, pose_cls, pose_direct, command_cls, command_direct)");
+    if (nargs != 4) {{
+        PyErr_SetString(PyExc_TypeError, "bind(frame_cls, frame_direct, pose_cls, pose_direct)");
         return NULL;
     }}
     int a = bind_record(&frame_record, args[0], args[1]);
@@ -389,111 +341,7 @@ static PyObject *py_bind(PyObject *self, PyObject *const *args, Py_ssize_t nargs
     int b = bind_record(&pose_record, args[2], args[3]);
     if (b < 0)
         return NULL;
-    int c = bind_record(&command_record, args[4], args[5]);
-    if (c < 0)
-        return NULL;
-    return Py_BuildValue("(OOO)", a ? Py_True : Py_False, b ? Py_True : Py_False, c ? Py_True : Py_False);
-}}
-
-/* n doubles from attribute `name` of obj: a number if n == 1, else a sequence of n numbers. */
-static int get_field(PyObject *obj, PyObject *name, double *x, Py_ssize_t n)
-{{
-    PyObject *value = PyObject_GetAttr(obj, name);
-    if (value == NULL)
-        return -1;
-    int rc = 0;
-    if (n == 1) {{
-        x[0] = PyFloat_CheckExact(value) ? PyFloat_AS_DOUBLE(value) : PyFloat_AsDouble(value);
-        rc = x[0] == -1.0 && PyErr_Occurred() ? -1 : 0;
-    }} else {{
-        rc = get_values(value, x, n, PyUnicode_AsUTF8(name));
-    }}
-    Py_DECREF(value);
-    return rc;
-}}
-
-/* A new reference to True or False: the truth of attribute `name` of obj. */
-static PyObject *get_flag(PyObject *obj, PyObject *name)
-{{
-    PyObject *value = PyObject_GetAttr(obj, name);
-    if (value == NULL)
-        return NULL;
-    int truth = PyObject_IsTrue(value);
-    Py_DECREF(value);
-    return truth < 0 ? NULL : PyBool_FromLong(truth);
-}}
-
-/* Where wire() finds each float field of a frame: (index in SensorFrame, number of doubles). */
-static const int wire_field[8][2] = {{{{1, 3}}, {{2, 3}}, {{3, 3}}, {{4, 1}}, {{5, 1}}, {{6, 1}}, {{7, 2}}, {{8, 2}}}};
-
-PyDoc_STRVAR(wire_frame_doc,
-"wire_frame(frame, gps, pose) -> SensorFrame\n\n"
-"The frame as the sim link carries it (sitl.sensor_kernel.wire of its float fields, the flags\n"
-"as bools), with the gps and pose fixes given (already quantised by the caller).");
-
-static PyObject *py_wire_frame(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
-{{
-    if (nargs != 3) {{
-        PyErr_SetString(PyExc_TypeError, "wire_frame(frame, gps, pose)");
-        return NULL;
-    }}
-    if (frame_record.type == NULL) {{
-        PyErr_SetString(PyExc_RuntimeError, "wire_frame: bind() has not been called");
-        return NULL;
-    }}
-    PyObject *frame = args[0];
-    double in[WIRE_IN], out[WIRE_OUT];
-    for (int i = 0, k = 0; i < 8; k += wire_field[i][1], i++) {{
-        if (get_field(frame, frame_names[wire_field[i][0]], in + k, wire_field[i][1]) < 0)
-            return NULL;
-    }}
-    PyObject *time_us = PyObject_GetAttr(frame, frame_names[0]);
-    if (time_us == NULL)
-        return NULL;
-    PyObject *mag_updated = get_flag(frame, frame_names[9]);
-    PyObject *baro_updated = mag_updated != NULL ? get_flag(frame, frame_names[10]) : NULL;
-    if (baro_updated == NULL) {{
-        Py_DECREF(time_us);
-        Py_XDECREF(mag_updated);
-        return NULL;
-    }}
-    wire(in, out);
-    PyObject *values[NFIELDS] = {{
-        time_us, double_tuple(out, 3), double_tuple(out + 3, 3), double_tuple(out + 6, 3), PyFloat_FromDouble(out[9]),
-        PyFloat_FromDouble(out[10]), PyFloat_FromDouble(out[11]), double_tuple(out + 12, 2), double_tuple(out + 14, 2),
-        mag_updated, baro_updated, Py_NewRef(args[1]), Py_NewRef(args[2]),
-    }};
-    return build_record(&frame_record, values);
-}}
-
-PyDoc_STRVAR(wire_command_doc,
-"wire_command(command, rotor_max_rad_s, travel_m) -> ActuatorCommand\n\n"
-"The command as the vehicle rebuilds it from the sim link (sitl.sensor_kernel.wire_command).");
-
-static PyObject *py_wire_command(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
-{{
-    if (nargs != 3) {{
-        PyErr_SetString(PyExc_TypeError, "wire_command(command, rotor_max_rad_s, travel_m)");
-        return NULL;
-    }}
-    if (command_record.type == NULL) {{
-        PyErr_SetString(PyExc_RuntimeError, "wire_command: bind() has not been called");
-        return NULL;
-    }}
-    double in[WIRE_COMMAND_IN], out[WIRE_COMMAND_OUT];
-    if (get_field(args[0], command_names[0], in, 2) < 0 || get_field(args[0], command_names[1], in + 2, 2) < 0)
-        return NULL;
-    for (int i = 1; i < 3; i++) {{
-        in[3 + i] = PyFloat_CheckExact(args[i]) ? PyFloat_AS_DOUBLE(args[i]) : PyFloat_AsDouble(args[i]);
-        if (in[3 + i] == -1.0 && PyErr_Occurred())
-            return NULL;
-    }}
-    PyObject *armed = get_flag(args[0], command_names[2]);
-    if (armed == NULL)
-        return NULL;
-    wire_command(in, out);
-    PyObject *values[3] = {{double_tuple(out, 2), double_tuple(out + 2, 2), armed}};
-    return build_record(&command_record, values);
+    return Py_BuildValue("(OO)", a ? Py_True : Py_False, b ? Py_True : Py_False);
 }}
 
 PyDoc_STRVAR(frame_doc,
@@ -623,7 +471,7 @@ static PyObject *py_pose(PyObject *self, PyObject *const *args, Py_ssize_t nargs
 _MODULE = module_definition(
     "sitl._sensors_native", "Compiled sitl.sensor_kernel (generated by python -m sitl.sensor_kernel).",
     [("bind", "py_bind", "bind_doc"), ("frame", "py_frame", "frame_doc"), ("pose_sample", "py_pose", "pose_doc"),
-     ("wire_frame", "py_wire_frame", "wire_frame_doc"), ("wire_command", "py_wire_command", "wire_command_doc")],
+],
     "sensors_digest", "SENSORS_DIGEST", init="""
 for (int i = 0; i < 6; i++) {
     if (names[i] == NULL && (names[i] = PyUnicode_InternFromString(name_text[i])) == NULL)
@@ -631,10 +479,6 @@ for (int i = 0; i < 6; i++) {
 }
 for (int i = 0; i < NFIELDS; i++) {
     if (frame_names[i] == NULL && (frame_names[i] = PyUnicode_InternFromString(frame_fields[i])) == NULL)
-        return NULL;
-}
-for (int i = 0; i < 3; i++) {
-    if (command_names[i] == NULL && (command_names[i] = PyUnicode_InternFromString(command_fields[i])) == NULL)
         return NULL;
 }
 """)
@@ -647,18 +491,12 @@ bit-identical to the interpreted sensor arithmetic."""
 _SOURCE = Path(__file__).with_name("_sensors_native.c")
 _FIELDS = tuple(f.name for f in dataclasses.fields(SensorFrame))
 _POSE_FIELDS = tuple(f.name for f in dataclasses.fields(PoseFix))
-_COMMAND_FIELDS = tuple(f.name for f in dataclasses.fields(ActuatorCommand))
-_WIRE_FIELDS = ("accel_frd_m_s2", "gyro_frd_rad_s", "mag_frd_gauss", "baro_pressure_pa", "baro_altitude_m",
-                "temperature_c", "servo_position_m", "rotor_speed_rad_s")
-if (_FIELDS[1:9] != _WIRE_FIELDS or _FIELDS[0] != "time_us" or _FIELDS[9:11] != ("mag_updated", "baro_updated")
-        or _COMMAND_FIELDS != ("rotor_speed_rad_s", "mass_position_m", "armed")):
-    raise ImportError("sitl.sensor_kernel: the fields of SensorFrame or ActuatorCommand moved; update wire_frame")
 
 
 def generate_c() -> str:
     """The C source of ``sitl._sensors_native`` for the current sensor arithmetic."""
     functions = {"imu": (_imu_flat, _S + 11 + _MAG_DRAW), "mag": (_mag_flat, _S + 4 + 3),
-                 "pose": (_pose_flat, _S + 3 + 4 + 6), "wire": (wire, 16), "wire_command": (wire_command, 6)}
+                 "pose": (_pose_flat, _S + 3 + 4 + 6)}
     body = emit_c(functions, _HEADER, "")
     fields = ", ".join(f'"{name}"' for name in _FIELDS)
     pose_fields = ", ".join(f'"{name}"' for name in _POSE_FIELDS)
@@ -668,20 +506,12 @@ def generate_c() -> str:
         digest=digest(body + _TEMPLATE + fields + pose_fields + _MODULE)).lstrip("\n") + _MODULE
 
 
-def _plain_slotted(cls, fields: tuple) -> bool:
-    """Whether instances of the dataclass ``cls`` are fully built by storing each field in its slot."""
-    return (getattr(cls, "__slots__", None) == fields and not cls.__dataclass_params__.frozen
-            and not hasattr(cls, "__post_init__") and type(cls) is type and cls.__new__ is object.__new__)
-
-
 NATIVE = load_native("sitl._sensors_native", _SOURCE, "sensors_digest", "the sensor arithmetic")
 """The compiled sensor arithmetic, or None (then :func:`frame` and :func:`pose_sample` are interpreted)."""
 
-if NATIVE is not None and not all(NATIVE.bind(SensorFrame, _plain_slotted(SensorFrame, _FIELDS), PoseFix,
-                                                _plain_slotted(PoseFix, _POSE_FIELDS), ActuatorCommand,
-                                                _plain_slotted(ActuatorCommand, _COMMAND_FIELDS))):
-    log.info("SensorFrame, PoseFix or ActuatorCommand is not a plain slotted dataclass: the compiled kernel calls "
-             "the class")
+if NATIVE is not None and not all(NATIVE.bind(SensorFrame, plain_slotted(SensorFrame, _FIELDS), PoseFix,
+                                                plain_slotted(PoseFix, _POSE_FIELDS))):
+    log.info("SensorFrame or PoseFix is not a plain slotted dataclass: the compiled kernel calls the class")
 
 frame = NATIVE.frame if NATIVE is not None else frame_python
 """``frame(state, block, row, truth, dt, t_us, mag_due, baro_due, baro, gps, pose) -> SensorFrame``.
@@ -692,18 +522,6 @@ sample period ``dt``; if ``mag_due``, a new magnetometer sample (held in ``state
 biases in ``state`` are updated in place. The frame carries ``t_us``, the two flags, the
 barometer tuple ``(pressure, altitude, temperature)`` and the ``gps`` and ``pose`` fixes
 (or None) as given."""
-
-wire_frame = NATIVE.wire_frame if NATIVE is not None else wire_frame_python
-"""``wire_frame(frame, gps, pose) -> SensorFrame``: the frame as the sim link carries it.
-
-:func:`wire` of its float fields, its flags as bools, and the (already quantised) ``gps``
-and ``pose`` fixes given. :func:`sitl.link.quantise_frame` is the public entry."""
-
-wire_command_of = NATIVE.wire_command if NATIVE is not None else wire_command_python
-"""``wire_command_of(command, rotor_max_rad_s, travel_m) -> ActuatorCommand``: :func:`wire_command`.
-
-The command as the vehicle rebuilds it from the sim link; :func:`sitl.link.quantise_command`
-is the public entry."""
 
 pose_sample = NATIVE.pose_sample if NATIVE is not None else pose_python
 """``pose_sample(state, truth, events, k, t_us) -> PoseFix``: :func:`pose` of ``truth``.

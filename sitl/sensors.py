@@ -1,7 +1,7 @@
 """Sensors as the flight controller sees them: noise, bias, rates and latency.
 
-A :class:`SensorSuite` turns the plant's :class:`~sitl.messages.TruthState` into the
-:class:`~sitl.messages.SensorFrame` of one IMU period. The caller decides the IMU rate
+A :class:`SensorSuite` turns the plant's :class:`~firmware_py.interface.messages.TruthState` into the
+:class:`~firmware_py.interface.messages.SensorFrame` of one IMU period. The caller decides the IMU rate
 (one :meth:`SensorSuite.sample` per IMU frame, 250 Hz by default); the suite decides from
 ``truth.time_s`` when the slower sensors are due:
 
@@ -18,7 +18,7 @@ A :class:`SensorSuite` turns the plant's :class:`~sitl.messages.TruthState` into
   (time-correlated, as a real receiver's multipath and atmosphere errors are), position
   converted to WGS-84 around ``home``, velocity with white noise.
 * External pose (:class:`PoseConfig`, motion capture): position and attitude with white
-  noise, as :class:`~sitl.messages.PoseFix`.
+  noise, as :class:`~firmware_py.interface.messages.PoseFix`.
 * Servo potentiometers and ESC rotor-speed telemetry, every frame, with white noise.
 
 GNSS and pose solutions are delayed by their latency through a queue: a solution sampled
@@ -45,10 +45,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from firmware_py.interface.airframe import Airframe, reference_airframe
+from firmware_py.interface.geodesy import Home, ned_to_geodetic
+from firmware_py.interface.messages import GpsFix, PoseFix, SensorFrame, TruthState
 from sitl import atmosphere, sensor_kernel
-from sitl.airframe import Airframe, reference_airframe
-from sitl.geodesy import Home, ned_to_geodetic
-from sitl.messages import GpsFix, PoseFix, SensorFrame, TruthState
 
 __all__ = ["GnssConfig", "PoseConfig", "PRESETS", "SensorConfig", "SensorSuite", "preset"]
 

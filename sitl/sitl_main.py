@@ -15,22 +15,24 @@ with no sockets (batch work; same trajectory for the same seed).
 from __future__ import annotations
 
 import argparse
-import ctypes
 import logging
 import os
 import signal
 import subprocess
 import sys
 import time
-from pathlib import Path
 
-from .link import (
-    EXIT_ERROR, EXIT_OK, EXIT_PEER_ABORTED, EXIT_USAGE, SPIN_AUTO_S, PeerAborted, format_spin, nonnegative_float,
-    parse_cpus, parse_home, parse_spin, pin_cpus, positive_float, sim_port, system_id,
+from firmware_py.interface.ids import (
+    API_PORT, EXIT_ERROR, EXIT_OK, EXIT_PEER_ABORTED, EXIT_USAGE, GCS_PORT, sim_port, system_id,
 )
+from firmware_py.interface.process import (
+    SPIN_AUTO_S, child_env, die_with_parent, format_spin, nonnegative_float, parse_cpus, parse_home, parse_spin,
+    pin_cpus, positive_float, python_module,
+)
+from firmware_py.interface.transport import PeerAborted
 from .vehicle_main import add_vehicle_options
 
-__all__ = ["autopilot_argv", "build_parser", "child_env", "main", "python_module", "vehicle_argv"]
+__all__ = ["autopilot_argv", "build_parser", "main", "vehicle_argv"]
 
 log = logging.getLogger("mmc-sitl")
 
@@ -94,28 +96,6 @@ def _common(args: argparse.Namespace, program: int) -> list[str]:
     return out + (["-v"] if args.verbose else [])
 
 
-def python_module(module: str) -> list[str]:
-    """Command line that runs ``module`` in a child Python (with :func:`child_env`).
-
-    ``-P``: the child does not put its working directory first on its path, so a source
-    tree that happens to be the working directory (without the compiled kernels) is not
-    imported in place of the launcher's package.
-    """
-    return [sys.executable, "-P", "-m", module]
-
-
-def child_env() -> dict[str, str]:
-    """This environment, with the folder the launcher's packages came from first on PYTHONPATH.
-
-    A child then runs the same code as its launcher: the installed package, an editable
-    install, or a source tree run without installing.
-    """
-    root = str(Path(__file__).resolve().parent.parent)
-    env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join([root, *(p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p)])
-    return env
-
-
 def vehicle_argv(args: argparse.Namespace) -> list[str]:
     """Command line of the vehicle child for the launcher's options."""
     argv = [*python_module("sitl.vehicle_main"), "--condition", args.condition, "--wind", args.wind,
@@ -149,18 +129,10 @@ def autopilot_argv(args: argparse.Namespace) -> list[str]:
     return argv + _common(args, 1)
 
 
-def _die_with_parent() -> None:
-    """In the child before exec: get SIGTERM when the launcher dies (Linux)."""
-    try:
-        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
-    except (OSError, AttributeError):
-        pass
-
-
 def _run_inprocess(args: argparse.Namespace) -> int:
     from firmware_py.autopilot_main import build_software
 
-    from .airframe import load_airframe, reference_airframe
+    from firmware_py.interface.airframe import load_airframe, reference_airframe
     from .vehicle_main import InProcessPeer, TrajectoryLog, build_vehicle
 
     try:
@@ -205,8 +177,6 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as exc:
         log.error("%s", exc)
         return EXIT_USAGE
-    from firmware_py.autopilot_main import API_PORT, GCS_PORT
-
     if args.gcs_port is None:
         args.gcs_port = GCS_PORT
     if args.api_port is None:
@@ -224,11 +194,11 @@ def main(argv: list[str] | None = None) -> int:
     children: dict[str, subprocess.Popen] = {}
     try:
         env = child_env()
-        children["vehicle"] = subprocess.Popen(vehicle_argv(args), process_group=0, preexec_fn=_die_with_parent,
+        children["vehicle"] = subprocess.Popen(vehicle_argv(args), process_group=0, preexec_fn=die_with_parent,
                                                env=env)
         group = children["vehicle"].pid
         children["autopilot"] = subprocess.Popen(autopilot_argv(args), process_group=group,
-                                                 preexec_fn=_die_with_parent, env=env)
+                                                 preexec_fn=die_with_parent, env=env)
     except OSError as exc:
         log.error("cannot start the simulation: %s", exc)
         _stop(children, 0.0)

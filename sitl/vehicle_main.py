@@ -1,7 +1,7 @@
 """``mmc-vehicle``: the simulated vehicle (plant, sensors, environment) on the sim link.
 
 Binds UDP 127.0.0.1:4560+N, waits for the autopilot's HEARTBEAT, then runs the lockstep
-of :mod:`sitl.link`: one frame datagram per IMU period (250 Hz by default), one
+of docs/protocol.md (:mod:`sitl.vehicle_link`): one frame datagram per IMU period (250 Hz by default), one
 HIL_ACTUATOR_CONTROLS back, then the physics advances one period (1 kHz RK4 steps). Time
 is the plant's; ``--speedup`` only paces the loop to the wall clock.
 
@@ -24,19 +24,25 @@ from pathlib import Path
 
 import numpy as np
 
-from .airframe import AirframeError, load_airframe, reference_airframe
-from .conditions import CONDITIONS, parse_conditions
-from .environment import WindConfig
-from .geodesy import Home
-from .link import (
-    EXIT_ERROR, EXIT_OK, EXIT_PEER_ABORTED, EXIT_PEER_TIMEOUT, EXIT_USAGE, ActuatorScale, LinkError, LinkTimeout,
-    PeerAborted, StopRequested, VehicleLink, add_link_options, command_from_message, frame_messages,
-    install_stop_handlers, nonnegative_float, parse_home, pin_cpus, positive_float, quantise_command, quantise_frame,
-    sim_port, system_id, truth_message, write_stats,
+from firmware_py.interface.airframe import AirframeError, load_airframe, reference_airframe
+from firmware_py.interface.conditions import CONDITIONS, parse_conditions
+from firmware_py.interface.geodesy import Home
+from firmware_py.interface.hil_codec import (
+    ActuatorScale, command_from_message, frame_messages, quantise_command, quantise_frame, truth_message,
 )
-from .messages import ActuatorCommand, SensorFrame, TruthState
+from firmware_py.interface.ids import (
+    EXIT_ERROR, EXIT_OK, EXIT_PEER_ABORTED, EXIT_PEER_TIMEOUT, EXIT_USAGE, sim_port, system_id,
+)
+from firmware_py.interface.messages import ActuatorCommand, SensorFrame, TruthState
+from firmware_py.interface.process import (
+    StopRequested, add_link_options, install_stop_handlers, nonnegative_float, parse_home, pin_cpus, positive_float,
+    write_stats,
+)
+from firmware_py.interface.transport import LinkError, LinkTimeout, PeerAborted
+from .environment import WindConfig
 from .plant import Plant, PlantError
 from .sensors import PRESETS, SensorSuite, preset
+from .vehicle_link import VehicleLink
 
 __all__ = ["COLUMNS", "InProcessPeer", "LinkPeer", "RunResult", "TrajectoryLog", "VehicleSim", "add_vehicle_options",
            "build_vehicle", "main", "parse_wind", "read_trajectory"]
@@ -102,7 +108,7 @@ class RunResult:
 
 
 class LinkPeer:
-    """The autopilot in another process, over a :class:`~sitl.link.VehicleLink`.
+    """The autopilot in another process, over a :class:`~sitl.vehicle_link.VehicleLink`.
 
     The ground truth of a frame travels in the next frame's datagram: its
     HIL_STATE_QUATERNION is encoded while the autopilot steps, off the lockstep's
@@ -323,7 +329,7 @@ def _configure_logging(prog: str, verbose: bool) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Run ``mmc-vehicle``; returns the exit status (see :mod:`sitl.link`)."""
+    """Run ``mmc-vehicle``; returns the exit status (see :mod:`firmware_py.interface.ids`)."""
     args = build_parser().parse_args(argv)
     _configure_logging("mmc-vehicle", args.verbose)
     try:

@@ -28,11 +28,11 @@ from firmware_py.control.controller import Controller
 from firmware_py.control.design import DesignError, channel_models, design, design_channel
 from firmware_py.control.params import PARAMS, defaults
 from firmware_py.estimation.state import EstimatorState
+from firmware_py.interface.airframe import reference_airframe
+from firmware_py.interface.conditions import apply_conditions
+from firmware_py.interface.messages import ActuatorCommand
 from firmware_py.navigation import Hover, TrajectoryPoint, paper_figure8
 from firmware_py.params import ParamError, ParamStore
-from sitl.airframe import reference_airframe
-from sitl.conditions import apply_conditions
-from sitl.messages import ActuatorCommand
 
 AIRFRAME = reference_airframe()
 DT = 0.004  # control period (250 Hz)

@@ -13,15 +13,15 @@ from pathlib import Path
 
 import pytest
 
+from firmware_py.codegen import load_native
+from firmware_py.commander import MissionLeg
 from firmware_py.control import law
 from firmware_py.control.allocation import INVALID_INPUT, SAT_THRUST
-from firmware_py.commander import MissionLeg
 from firmware_py.control.controller import Controller
 from firmware_py.estimation.state import EstimatorState
+from firmware_py.interface.airframe import reference_airframe
 from firmware_py.navigation import Hover, TrajectoryPoint, paper_figure8
 from sitl import kernel
-from sitl.airframe import reference_airframe
-from sitl.codegen import load_native
 
 from flight import fly_figure8, make_flight, paper_case, take_off_to_centre
 

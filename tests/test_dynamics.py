@@ -6,10 +6,10 @@ import math
 import numpy as np
 import pytest
 
+from firmware_py.interface.airframe import reference_airframe
+from firmware_py.interface.messages import ActuatorCommand
 from sitl import dynamics as dyn
 from sitl import kernel
-from sitl.airframe import reference_airframe
-from sitl.messages import ActuatorCommand
 from sitl.planar import PlanarModel, controllability_rank, observability_rank
 from sitl.plant import BatchPlant, Plant, system_diagnostics
 

@@ -20,9 +20,9 @@ import pytest
 from firmware_py.estimation import Estimator, EstimatorState, from_truth
 from firmware_py.estimation.params import PARAMS
 from firmware_py.estimation.quaternion import quat_to_euler, rotation_angle
+from firmware_py.interface.geodesy import Home, ned_to_geodetic
+from firmware_py.interface.messages import GpsFix, PoseFix, TruthState
 from firmware_py.params import ParamStore
-from sitl.geodesy import Home, ned_to_geodetic
-from sitl.messages import GpsFix, PoseFix, TruthState
 from sitl.sensors import SensorSuite, preset
 
 HOME = Home()
@@ -159,7 +159,7 @@ def _raw_gnss_h_rms(frames, truths, settle_s=SETTLE_S):
 
 
 def _ned(fix):
-    from sitl.geodesy import geodetic_to_ned
+    from firmware_py.interface.geodesy import geodetic_to_ned
 
     return geodetic_to_ned(HOME, fix.lat_deg, fix.lon_deg, fix.alt_m)
 
@@ -425,7 +425,7 @@ def test_params_declared_once_and_observed():
 
 def test_with_the_plant_hovering_open_loop():
     """The real plant, no controller: hovering open loop with the masses moving, estimator tracking it."""
-    from sitl.messages import ActuatorCommand
+    from firmware_py.interface.messages import ActuatorCommand
     from sitl.plant import Plant
 
     plant = Plant(on_ground=False, position_ned_m=(0.0, 0.0, -5.0))

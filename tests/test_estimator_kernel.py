@@ -14,10 +14,10 @@ from pathlib import Path
 
 import pytest
 
+from firmware_py.codegen import load_native
 from firmware_py.commander import MissionLeg
 from firmware_py.estimation import Estimator, kernel
 from firmware_py.navigation import Hover
-from sitl.codegen import load_native
 
 from flight import make_flight, take_off_to_centre
 

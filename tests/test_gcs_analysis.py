@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
+from firmware_py.interface.geodesy import Home, ned_to_geodetic
 from gcs.metrics import MetricsError, compute_metrics
 from gcs.plots import (
     detect_plane,
@@ -28,7 +29,6 @@ from gcs.plots import (
 )
 from gcs.recorder import ACTUATOR_OUTPUT_MAP, COLUMNS, Recorder, RecorderError, load_table
 from gcs.report import RunResult, comparison_rows, validate_summary, write_summary
-from sitl.geodesy import Home, ned_to_geodetic
 
 HOME = Home()
 W = 0.4  # the paper's figure-8: east = sin(W t), altitude = 1.5 + sin(2 W t)

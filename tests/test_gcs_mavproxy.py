@@ -19,8 +19,8 @@ from pathlib import Path
 import pytest
 
 from firmware_py.commander import Mode
+from firmware_py.interface.geodesy import ned_to_geodetic
 from firmware_py.mavlink import GcsService, LinkConfig
-from sitl.geodesy import ned_to_geodetic
 
 from test_gcs_support import LOOPBACK, Runner, Vehicle, free_udp_port, make_vehicle
 

@@ -26,8 +26,8 @@ from mavsdk.asyncio.plugins.param import ParamAsync  # noqa: E402
 from mavsdk.asyncio.plugins.telemetry import TelemetryAsync  # noqa: E402
 
 from firmware_py.commander import Mode  # noqa: E402
+from firmware_py.interface.geodesy import ned_to_geodetic
 from firmware_py.mavlink import GcsService, LinkConfig  # noqa: E402
-from sitl.geodesy import ned_to_geodetic  # noqa: E402
 
 from test_gcs_support import LOOPBACK, Runner, Vehicle, free_udp_port, make_vehicle  # noqa: E402
 

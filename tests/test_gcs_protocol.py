@@ -14,11 +14,11 @@ import time
 import pytest
 
 from firmware_py.commander import Mode
+from firmware_py.interface.geodesy import ned_to_geodetic
 from firmware_py.mavlink.dialect import mavlink as M
 from firmware_py.mavlink.mission_items import MAV_CMD_MMC_FIGURE8, MissionItem
 from firmware_py.mavlink.modes import MODES
 from firmware_py.mavlink.telemetry import CAPABILITIES
-from sitl.geodesy import ned_to_geodetic
 
 from test_gcs_support import Client, make_vehicle, param_store
 
@@ -158,7 +158,7 @@ def test_streams_rates_interval_and_request_message(vehicle):
 def test_streamed_messages_framed_from_wire_values_are_pymavlinks_bytes(flying):
     from firmware_py.mavlink.link import wire_values
     from firmware_py.mavlink.telemetry import DEFAULT_RATES_HZ
-    from sitl.link import Packer
+    from firmware_py.interface.framing import Packer
 
     telemetry = flying.service.telemetry
     mav = M.MAVLink(None, srcSystem=1, srcComponent=1)
@@ -178,7 +178,7 @@ def test_streamed_messages_framed_from_wire_values_are_pymavlinks_bytes(flying):
 
 def test_streams_built_as_wire_values_hold_the_named_fields(flying):
     from firmware_py.mavlink.link import wire_values
-    from sitl.link import pymavlink_message
+    from firmware_py.interface.framing import pymavlink_message
 
     v = flying
     v.run(0.5)
@@ -305,7 +305,8 @@ class _Spy:
 
 
 def _truth_wire(v):
-    from sitl.link import ID_HIL_STATE_QUATERNION, truth_message
+    from firmware_py.interface.ids import ID_HIL_STATE_QUATERNION
+    from firmware_py.interface.hil_codec import truth_message
 
     return ID_HIL_STATE_QUATERNION, truth_message(v.sim.plant.truth, v.autopilot.home)[1]
 

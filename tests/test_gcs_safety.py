@@ -51,7 +51,8 @@ def test_wire_values_are_sent_as_pymavlink_would_on_plain_and_signed_links():
     import socket
 
     from firmware_py.mavlink.link import UdpLink
-    from sitl.link import ID_HIL_STATE_QUATERNION, pymavlink_message
+    from firmware_py.interface.ids import ID_HIL_STATE_QUATERNION
+    from firmware_py.interface.framing import pymavlink_message
 
     rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     rx.bind(("127.0.0.1", 0))

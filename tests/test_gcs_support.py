@@ -13,9 +13,8 @@ import time
 from dataclasses import dataclass, field
 
 from firmware_py.autopilot import Autopilot
-from firmware_py.mavlink import GcsService, LinkConfig, PARAM_MODULES
+from firmware_py.mavlink import GcsService, LinkConfig
 from firmware_py.mavlink.dialect import mavlink
-from firmware_py.params import PARAM_MODULES as CORE_PARAM_MODULES
 from firmware_py.params import ParamStore, all_param_defs
 from sitl.inprocess import InProcessSim
 from sitl.plant import Plant
@@ -34,7 +33,7 @@ def free_udp_port() -> int:
 
 def param_store(path=None) -> ParamStore:
     """Every autopilot parameter plus the ground-station ones (battery)."""
-    return ParamStore(all_param_defs(CORE_PARAM_MODULES + PARAM_MODULES), path=path)
+    return ParamStore(all_param_defs(), path=path)
 
 
 class Client:

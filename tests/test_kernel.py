@@ -12,12 +12,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from firmware_py.codegen import TRACE_OPS, Trace, TraceError, Value, trace
+from firmware_py.interface.airframe import reference_airframe
+from firmware_py.interface.messages import ActuatorCommand
 from sitl import kernel
-from sitl.codegen import TRACE_OPS, Trace, TraceError, Value, trace
 from sitl.environment import Gust, WindConfig
-from sitl.messages import ActuatorCommand
 from sitl.plant import BatchPlant, Plant, PlantError
-from sitl.airframe import reference_airframe
 
 AF = reference_airframe()
 native = pytest.mark.skipif(kernel.NATIVE is None, reason="sitl._native is not built here")
@@ -25,7 +25,7 @@ native = pytest.mark.skipif(kernel.NATIVE is None, reason="sitl._native is not b
 
 def test_committed_c_source_is_generated_from_the_current_equations():
     committed = Path(kernel.__file__).with_name("_native.c").read_text()
-    assert committed == kernel.generate_c(), "sitl/_native.c is stale: run python -m sitl.codegen"
+    assert committed == kernel.generate_c(), "sitl/_native.c is stale: run python -m firmware_py.codegen"
 
 
 def test_native_kernel_is_built_where_a_compiler_exists():
@@ -158,7 +158,7 @@ def test_tracer_refuses_what_c_would_compute_differently():
 def test_truth_groups_are_the_fields_of_truth_state():
     from dataclasses import fields
 
-    from sitl.messages import TruthState
+    from firmware_py.interface.messages import TruthState
 
     names = [f.name for f in fields(TruthState)]
     assert names[0] == "time_s" and names[-2:] == ["on_ground", "extra"]
@@ -167,7 +167,7 @@ def test_truth_groups_are_the_fields_of_truth_state():
 
 @pytest.mark.parametrize("truth", [kernel.truth_python] + ([kernel.NATIVE.truth] if kernel.NATIVE else []))
 def test_truth_state_is_assembled_from_the_outputs_and_the_state(truth):
-    from sitl.messages import TruthState
+    from firmware_py.interface.messages import TruthState
     from sitl.plant import euler_from_quaternion
 
     plant = _plant()

@@ -12,9 +12,9 @@ from pathlib import Path
 import pytest
 from bit_util import bits
 
+from firmware_py.codegen import load_native
 from firmware_py.navigation import kernel
 from firmware_py.navigation.trajectory import Figure8, paper_figure8
-from sitl.codegen import load_native
 
 FIGURE8S = [
     paper_figure8(centre_altitude_m=1.5),

@@ -6,11 +6,11 @@ import math
 import numpy as np
 import pytest
 
+from firmware_py.interface.airframe import AirframeError, load_airframe, reference_airframe
+from firmware_py.interface.conditions import apply_conditions, parse_conditions
+from firmware_py.interface.messages import ActuatorCommand
 from sitl.actuators import first_order_response
-from sitl.airframe import AirframeError, load_airframe, reference_airframe
-from sitl.conditions import apply_conditions, parse_conditions
 from sitl.environment import Gust, Wind, WindConfig
-from sitl.messages import ActuatorCommand
 from sitl.plant import Plant, PlantError
 
 AF = reference_airframe()
@@ -108,7 +108,7 @@ def test_bad_step_and_initial_state_raise():
 ])
 def test_malformed_airframe_files_are_rejected(tmp_path, edit, message):
     from importlib import resources
-    text = resources.files("sitl").joinpath("airframes/reference.toml").read_text()
+    text = resources.files("firmware_py.interface").joinpath("airframes/reference.toml").read_text()
     path = tmp_path / "bad.toml"
     path.write_text(edit(text))
     with pytest.raises(AirframeError, match=message):

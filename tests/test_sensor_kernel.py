@@ -14,12 +14,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from bit_util import bits as _bits
 
+from firmware_py.codegen import load_native, plain_slotted
+from firmware_py.interface.geodesy import Home, ned_to_geodetic
+from firmware_py.interface.messages import ActuatorCommand, GpsFix, PoseFix, SensorFrame, TruthState
 from sitl import atmosphere, sensor_kernel
-from sitl.codegen import load_native
-from sitl.geodesy import Home, ned_to_geodetic
-from sitl.messages import ActuatorCommand, GpsFix, PoseFix, SensorFrame, TruthState
 from sitl.plant import Plant
 from sitl.sensors import PRESETS, SensorSuite, preset
 
@@ -383,90 +382,30 @@ def test_biases_and_counters_follow_the_reference(truths, path):
     assert suite.frames == 0
 
 
-def _run_wire(make, truths) -> list[str]:
-    """The frames of :func:`_run` and the wire forms of each frame and of a command made from it."""
-    suite, native, out = make(), sensor_kernel.NATIVE, []
-    for t in truths:
-        frame = suite.sample(t)
-        command = ActuatorCommand(frame.rotor_speed_rad_s, frame.servo_position_m, frame.baro_updated)
-        out.append(repr((frame, native.wire_frame(frame, frame.gps, None), native.wire_command(command, 300.0, 0.06))))
-    return out
+def _run_frames(make, truths) -> list[str]:
+    """The frames of :func:`_run` (with their pose fixes) as text."""
+    suite = make()
+    return [repr(suite.sample(t)) for t in truths]
 
 
 @native
-def test_compiled_frames_equal_the_class_built_ones(truths, monkeypatch):
-    """frame() fills SensorFrame/PoseFix/ActuatorCommand slots itself; calling the classes instead gives the same."""
-    direct = _run_wire(lambda: SensorSuite(preset("mocap_gps"), home=HOME, seed=3), truths)
+def test_compiled_frames_equal_the_class_built_ones(truths):
+    """frame() fills SensorFrame/PoseFix slots itself; calling the classes instead gives the same."""
+    direct = _run_frames(lambda: SensorSuite(preset("mocap_gps"), home=HOME, seed=3), truths)
     try:
-        assert sensor_kernel.NATIVE.bind(SensorFrame, False, PoseFix, False, ActuatorCommand, False) == (False,) * 3
-        called = _run_wire(lambda: SensorSuite(preset("mocap_gps"), home=HOME, seed=3), truths)
+        assert sensor_kernel.NATIVE.bind(SensorFrame, False, PoseFix, False) == (False,) * 2
+        called = _run_frames(lambda: SensorSuite(preset("mocap_gps"), home=HOME, seed=3), truths)
     finally:
-        assert sensor_kernel.NATIVE.bind(SensorFrame, True, PoseFix, True, ActuatorCommand, True) == (True,) * 3
+        assert sensor_kernel.NATIVE.bind(SensorFrame, True, PoseFix, True) == (True,) * 2
     assert called == direct
     frame = SensorSuite(preset("mocap"), home=HOME, seed=3).sample(truths[0])
     assert type(frame) is SensorFrame and frame == SensorFrame(**{f.name: getattr(frame, f.name)
                                                                    for f in dataclasses.fields(SensorFrame)})
 
 
-_EDGE_VALUES = (0.0, -0.0, 1e-46, -1e-46, 1e-310, 3.4028235e38, 3.4028236e38, 3.5e38, -1e39, 1e300, math.inf,
-                -math.inf, math.nan, 0.1, -7.25, 101325.0, 1e45)
-
-
-def _wire_cases():
-    """Frames and commands whose float fields take every edge value (and ordinary ones)."""
-    import random
-
-    rng = random.Random(5)
-    for k in range(400):
-        v = [rng.choice(_EDGE_VALUES) if rng.random() < 0.5 else rng.uniform(-1e3, 1e3) for _ in range(20)]
-        frame = SensorFrame(k, tuple(v[0:3]), tuple(v[3:6]), tuple(v[6:9]), v[9], v[10], v[11], (v[12], v[13]),
-                            (v[14], v[15]), rng.choice((True, False, 0, 1)), rng.choice((True, False, 0, 1)))
-        command = ActuatorCommand((v[16], v[17]), (v[18], v[19]), rng.choice((True, False, 0, 1)))
-        yield frame, command
-    # ints where floats are expected, as the interpreted code takes them
-    yield (SensorFrame(1, (0, 1, 2), (3, 4, 5), (6, 7, 8), 101325, 10, 20, (0, 0), (150, 150), True, False),
-           ActuatorCommand((150, 151), (0, 0), True))
-
-
-@native
-def test_compiled_wire_rounding_equals_the_interpreted_one():
-    """The float32 rounding survives the C compiler (GCC 12's vectoriser once dropped it) on every edge value."""
-    fix = GpsFix(5, 35.0, 51.0, 1200.0, (0.1, 0.2, 0.3), 0.5, 0.8, 3, 12)
-    n = 0
-    for frame, command in _wire_cases():
-        compiled = sensor_kernel.NATIVE.wire_frame(frame, fix, None)
-        assert _bits(compiled) == _bits(sensor_kernel.wire_frame_python(frame, fix, None))
-        assert compiled.gps is fix and type(compiled.mag_updated) is bool
-        for rmax, travel in ((300.0, 0.06), (1e-300, 1e300), (7, 1)):
-            assert (_bits(sensor_kernel.NATIVE.wire_command(command, rmax, travel))
-                    == _bits(sensor_kernel.wire_command_python(command, rmax, travel)))
-        n += 1
-    assert n == 401
-    rounded = sensor_kernel.wire_frame_python(next(_wire_cases())[0], None, None)
-    assert rounded.accel_frd_m_s2 == tuple(array("f", next(_wire_cases())[0].accel_frd_m_s2))
-
-
-def test_wire_functions_refuse_malformed_records():
-    functions = [sensor_kernel.wire_frame_python] + ([sensor_kernel.NATIVE.wire_frame] if sensor_kernel.NATIVE else [])
-    good = next(_wire_cases())[0]
-    for wire_frame in functions:
-        with pytest.raises((TypeError, ValueError)):
-            wire_frame(dataclasses.replace(good, accel_frd_m_s2=(1.0, 2.0)), None, None)
-        with pytest.raises(TypeError):
-            wire_frame(dataclasses.replace(good, baro_altitude_m="high"), None, None)
-    commands = [sensor_kernel.wire_command_python] + ([sensor_kernel.NATIVE.wire_command]
-                                                       if sensor_kernel.NATIVE else [])
-    for wire_command in commands:
-        with pytest.raises((TypeError, ValueError)):
-            wire_command(ActuatorCommand((1.0,), (0.0, 0.0)), 300.0, 0.06)
-        with pytest.raises(TypeError):
-            wire_command(ActuatorCommand((1.0, None), (0.0, 0.0)), 300.0, 0.06)
-
-
 def test_sensor_frame_and_pose_fix_qualify_for_direct_construction():
-    assert sensor_kernel._plain_slotted(SensorFrame, sensor_kernel._FIELDS)
-    assert sensor_kernel._plain_slotted(PoseFix, sensor_kernel._POSE_FIELDS)
-    assert sensor_kernel._plain_slotted(ActuatorCommand, sensor_kernel._COMMAND_FIELDS)
+    assert plain_slotted(SensorFrame, sensor_kernel._FIELDS)
+    assert plain_slotted(PoseFix, sensor_kernel._POSE_FIELDS)
 
     @dataclasses.dataclass(slots=True)
     class Checked:
@@ -475,7 +414,7 @@ def test_sensor_frame_and_pose_fix_qualify_for_direct_construction():
         def __post_init__(self):
             raise AssertionError
 
-    assert not sensor_kernel._plain_slotted(Checked, ("time_us",))
+    assert not plain_slotted(Checked, ("time_us",))
 
 
 def test_committed_c_source_is_generated_from_the_current_arithmetic():
@@ -507,7 +446,6 @@ def test_a_stale_build_is_refused_and_mmc_native_0_forces_the_interpreted_path(t
 @pytest.mark.parametrize("frame, pose_sample", [(sensor_kernel.frame_python, sensor_kernel.pose_python)] + (
     [(sensor_kernel.NATIVE.frame, sensor_kernel.NATIVE.pose_sample)] if sensor_kernel.NATIVE is not None else []))
 def test_bad_buffers_are_rejected(frame, pose_sample, truths):
-    from array import array
 
     state = array("d", [0.0] * sensor_kernel.N_STATE)
     block = array("d", [0.0] * (4 * sensor_kernel.FRAME_DRAWS))

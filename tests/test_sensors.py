@@ -10,9 +10,9 @@ import time
 import numpy as np
 import pytest
 
+from firmware_py.interface.geodesy import Home, geodetic_to_ned
+from firmware_py.interface.messages import TruthState
 from sitl import atmosphere
-from sitl.geodesy import Home, geodetic_to_ned
-from sitl.messages import TruthState
 from sitl.sensors import PRESETS, GnssConfig, PoseConfig, SensorConfig, SensorSuite, preset
 
 HOME = Home()

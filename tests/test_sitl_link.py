@@ -35,21 +35,25 @@ from proc_util import kill_groups
 from pymavlink.dialects.v20 import common as mavlink2
 from pymavlink.generator import mavcrc
 
-import sitl.link as link_module
 from firmware_py.autopilot_main import add_software_options, build_software
 from firmware_py.hil_link import FlightSoftware
-from sitl.airframe import reference_airframe
-from sitl.inprocess import InProcessSim
-from sitl.geodesy import Home
-from sitl.link import (
+from firmware_py.interface.airframe import reference_airframe
+import firmware_py.interface.framing as framing
+from firmware_py.interface.framing import DatagramParser, LinkStats, Packer, pymavlink_message
+from firmware_py.interface.geodesy import Home
+from firmware_py.interface.hil_codec import (
+    ActuatorScale, command_from_message, command_message, frame_from_messages, frame_messages, heartbeat_message,
+    notice_messages, quantise_command, quantise_frame, statustext_text, truth_message,
+)
+from firmware_py.interface.ids import (
     AUTOPILOT_COMPONENT, EXIT_PEER_TIMEOUT, ID_ACTUATOR_OUTPUT_STATUS, ID_ATT_POS_MOCAP, ID_HEARTBEAT,
     ID_HIL_ACTUATOR_CONTROLS, ID_HIL_GPS, ID_HIL_SENSOR, ID_HIL_STATE_QUATERNION, ID_STATUSTEXT, VEHICLE_COMPONENT,
-    ActuatorScale, DatagramParser, LinkError, LinkStats, Packer, QuantisedAutopilot, UdpEndpoint, command_from_message,
-    command_message, frame_from_messages, frame_messages, heartbeat_message, notice_messages, parse_cpus, pin_cpus,
-    SPIN_AUTO_S, format_spin, parse_spin, pymavlink_message, quantise_command, quantise_frame, statustext_text,
-    truth_message,
 )
-from sitl.messages import ActuatorCommand
+from firmware_py.interface.messages import ActuatorCommand
+from firmware_py.interface.process import SPIN_AUTO_S, format_spin, parse_cpus, parse_spin, pin_cpus
+from firmware_py.interface.transport import LinkError, UdpEndpoint
+from sitl.inprocess import InProcessSim
+from sitl.inprocess import QuantisedAutopilot
 from sitl.plant import Plant
 from sitl.sensors import SensorSuite
 from sitl.vehicle_main import InProcessPeer, TrajectoryLog, build_parser, build_vehicle, read_trajectory
@@ -62,13 +66,13 @@ VEHICLE_ARGS = ["--sensors", "mocap", "--seed", str(SEED), "--duration", "40"]
 SCRIPT_ARGS = ["--script", "takeoff-hover-land", "--script-hover", "1", "--script-give-up", "30"]
 WALL_GUARD_S = 30.0
 #: The framing implementations: Python alone (None), and the compiled one where it is built.
-CODECS = [None] + ([link_module.NATIVE_CODEC] if link_module.NATIVE_CODEC is not None else [])
+CODECS = [None] + ([framing.NATIVE_CODEC] if framing.NATIVE_CODEC is not None else [])
 
 
 @pytest.fixture(params=CODECS, ids=lambda c: "python" if c is None else "compiled")
 def codec(request, monkeypatch):
     """Packers and parsers made in the test use this framing."""
-    monkeypatch.setattr(link_module, "NATIVE_CODEC", request.param)
+    monkeypatch.setattr(framing, "NATIVE_CODEC", request.param)
     return request.param
 
 
@@ -518,16 +522,16 @@ def test_truncated_payloads_unpack_as_zero_padded_ones():
     for msg_id, cls in mavlink2.mavlink_map.items():
         layout = cls.unpacker
         payload = bytes(rng.randrange(256) for _ in range(layout.size))
-        for n, (prefix, rest) in enumerate(link_module._truncated(msg_id)):
+        for n, (prefix, rest) in enumerate(framing._truncated(msg_id)):
             expected = _bits(layout.unpack(payload[:n] + bytes(layout.size - n)))
             if prefix is None:
                 assert _bits(layout.unpack(payload[:n] + rest)) == expected
             else:
                 assert prefix.size == n and _bits(prefix.unpack(payload[:n]) + rest) == expected
-        unpacked = sum(prefix is not None for prefix, _ in link_module._truncated(msg_id))
+        unpacked = sum(prefix is not None for prefix, _ in framing._truncated(msg_id))
         assert unpacked >= len(layout.unpack(bytes(layout.size))) + 1  # at least every end of a field
     # HIL_SENSOR.fields_updated cut to 1 or 2 bytes (the usual lengths on the link) unpacks directly.
-    assert all(link_module._truncated(ID_HIL_SENSOR)[n][0] is not None for n in (61, 62))
+    assert all(framing._truncated(ID_HIL_SENSOR)[n][0] is not None for n in (61, 62))
 
 
 def test_packer_cuts_trailing_zeros_as_pymavlink_when_they_change(codec):
@@ -550,7 +554,7 @@ def test_packer_cuts_trailing_zeros_as_pymavlink_when_they_change(codec):
         seq = packer.seq
         assert packer.pack(messages) == _pymavlink_pack(7, AUTOPILOT_COMPONENT, messages, seq)
     if codec is None:  # the compiled framing keeps no headers
-        assert len(packer._encodings[ID_STATUSTEXT][2]) <= link_module._HEADERS_KEPT
+        assert len(packer._encodings[ID_STATUSTEXT][2]) <= framing._HEADERS_KEPT
     uncached = Packer(7, AUTOPILOT_COMPONENT, cache_headers=False)  # as a ground-station link packs
     for k in range(300):
         messages = [(ID_STATUSTEXT, (6, b"t" * (k % 51), 0, 0)), heartbeat]
@@ -580,7 +584,7 @@ def test_native_codec_is_built_where_a_compiler_exists():
     compiler = (sysconfig.get_config_var("CC") or "cc").split()[0]
     if os.environ.get("MMC_NATIVE") == "0" or shutil.which(compiler) is None:
         pytest.skip("no C compiler, or MMC_NATIVE=0: the Python framing is the one in use")
-    assert link_module.NATIVE_CODEC is not None, "a C compiler exists but sitl._link_native was not built or is stale"
+    assert framing.NATIVE_CODEC is not None, "a C compiler exists but firmware_py.interface._framing_native was not built or is stale"
 
 
 def _pack_outcome(packer: Packer, messages):
@@ -591,7 +595,7 @@ def _pack_outcome(packer: Packer, messages):
         return type(exc), packer.seq
 
 
-@pytest.mark.skipif(link_module.NATIVE_CODEC is None, reason="sitl._link_native is not built here")
+@pytest.mark.skipif(framing.NATIVE_CODEC is None, reason="firmware_py.interface._framing_native is not built here")
 def test_compiled_packer_gives_the_python_packers_result_or_error_on_odd_values():
     """Values the compiled framing does not take go through struct: the same bytes or the same error."""
     fine = (ID_HEARTBEAT, (0, 2, 3, 4, 5, 3))

@@ -20,7 +20,7 @@ import pytest
 
 from proc_util import kill_groups
 
-from sitl.link import EXIT_PEER_TIMEOUT, EXIT_USAGE
+from firmware_py.interface.ids import EXIT_PEER_TIMEOUT, EXIT_USAGE
 from sitl.vehicle_main import read_trajectory
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -249,7 +249,7 @@ def test_a_cpu_that_does_not_exist_is_a_clear_error(launcher, program):
 def test_children_run_the_launchers_code_whatever_the_working_directory(tmp_path):
     """A child started with python_module/child_env imports the same sitl package as its launcher."""
     import sitl
-    from sitl.sitl_main import child_env, python_module
+    from firmware_py.interface.process import child_env, python_module
 
     (tmp_path / "sitl").mkdir()
     (tmp_path / "sitl" / "__init__.py").write_text("raise ImportError('the working directory was imported')\n")

@@ -5,6 +5,7 @@ import time
 
 import pytest
 
+from firmware_py.interface.airframe import reference_airframe
 from firmware_py.navigation import (
     FeasibilityLimits,
     Figure8,
@@ -21,7 +22,6 @@ from firmware_py.navigation import (
     paper_figure8,
     smoothstep9,
 )
-from sitl.airframe import reference_airframe
 
 AIRFRAME = reference_airframe()
 G = AIRFRAME.gravity_m_s2

@@ -13,7 +13,7 @@ Inputs are validated: any NaN or inf gives the safe output (masses centred, roto
 last valid collective speed) and the :data:`INVALID_INPUT` flag, never a NaN command.
 
 The arithmetic is in pure functions (:func:`rotor_speeds`, :func:`allocate_wrench`) in the
-subset :mod:`sitl.codegen` traces, so that the controller's compiled step runs the same
+subset :mod:`firmware_py.codegen` traces, so that the controller's compiled step runs the same
 allocation; :class:`Allocator` calls them on plain floats.
 """
 
@@ -21,7 +21,7 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
-from sitl.codegen import FLOAT_OPS
+from firmware_py.codegen import FLOAT_OPS
 
 __all__ = [
     "AllocationConstants",
@@ -82,7 +82,7 @@ def rotor_speeds(thrust_n, tau_z_n_m, c: AllocationConstants, ops=FLOAT_OPS) -> 
         Collective thrust and yaw torque commands.
     c : AllocationConstants
     ops : namespace, optional
-        :data:`sitl.codegen.FLOAT_OPS` or :data:`sitl.codegen.TRACE_OPS`.
+        :data:`firmware_py.codegen.FLOAT_OPS` or :data:`firmware_py.codegen.TRACE_OPS`.
 
     Returns
     -------
@@ -151,7 +151,7 @@ def allocate_wrench(thrust_n, tau_x_n_m, tau_y_n_m, tau_z_n_m, thrust_est_n, c: 
     last_sum_sq : float
         ``O1^2 + O2^2`` of the last valid allocation, :data:`NO_COLLECTIVE` if none.
     ops : namespace, optional
-        :data:`sitl.codegen.FLOAT_OPS` or :data:`sitl.codegen.TRACE_OPS`.
+        :data:`firmware_py.codegen.FLOAT_OPS` or :data:`firmware_py.codegen.TRACE_OPS`.
     thrust_clipped : bool, optional
         The caller already clipped the thrust (reported as :data:`SAT_THRUST`).
 
@@ -198,7 +198,7 @@ class Allocator:
 
     Parameters
     ----------
-    airframe : sitl.airframe.Airframe
+    airframe : firmware_py.interface.airframe.Airframe
     thrust_floor_frac : float
         Smallest thrust, as a fraction of the weight, used to convert torque into mass
         displacement.

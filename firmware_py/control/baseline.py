@@ -32,7 +32,7 @@ from __future__ import annotations
 import math
 from typing import Mapping
 
-from sitl.messages import ActuatorCommand
+from firmware_py.interface.messages import ActuatorCommand
 
 from .allocation import Allocator
 from .params import defaults
@@ -55,7 +55,7 @@ class PaperBaselineController:
 
     Parameters
     ----------
-    airframe : sitl.airframe.Airframe
+    airframe : firmware_py.interface.airframe.Airframe
         Nominal airframe (mass and rotor constant for ``Omega = sqrt(T / (2 b))``, limits).
     params : mapping, optional
         ``BASE_PITCH_MODE``, ``BASE_YAW_KP``, ``BASE_YAW_KD`` (defaults if omitted).

@@ -32,7 +32,7 @@ import logging
 import math
 from typing import Mapping
 
-from sitl.messages import ActuatorCommand
+from firmware_py.interface.messages import ActuatorCommand
 
 from . import law
 from .allocation import NO_COLLECTIVE, Allocator
@@ -56,7 +56,7 @@ class Controller:
 
     Parameters
     ----------
-    airframe : sitl.airframe.Airframe
+    airframe : firmware_py.interface.airframe.Airframe
         The nominal airframe (the autopilot does not know the plant's perturbations).
     params : ParamStore or mapping, optional
         Values of the parameters of :mod:`firmware_py.control.params` (defaults if

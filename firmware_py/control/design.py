@@ -125,7 +125,7 @@ def channel_models(airframe, integral: bool = True, servo_tau_s: float | None = 
 
     Parameters
     ----------
-    airframe : sitl.airframe.Airframe
+    airframe : firmware_py.interface.airframe.Airframe
         The nominal airframe the autopilot knows.
     integral : bool
         Append the integral of each tracked output as a state.
@@ -264,7 +264,7 @@ def design(airframe, params: Mapping) -> DesignReport:
 
     Parameters
     ----------
-    airframe : sitl.airframe.Airframe
+    airframe : firmware_py.interface.airframe.Airframe
     params : mapping
         ``LQR_*`` weights, ``LQR_SERVO_TAU`` and ``CTL_INT_EN`` (a ParamStore or a name ->
         value dict).

@@ -5,7 +5,7 @@
 feed-forward (drag, flatness, lag compensation), the errors, the nested roll/pitch rows,
 the low-pass, the thrust and yaw rows, the thrust clamp, the allocation
 (:func:`~firmware_py.control.allocation.allocate_wrench`) and the anti-windup integrals.
-It is scalar Python in the subset :mod:`sitl.codegen` traces: the configuration (gains,
+It is scalar Python in the subset :mod:`firmware_py.codegen` traces: the configuration (gains,
 limits, physical constants and the on/off switches) is an input, so one generated C
 function covers every design. ``python -m firmware_py.control.law`` writes
 ``firmware_py/control/_native.c``, which the package build compiles into the extension
@@ -29,8 +29,8 @@ from array import array
 from pathlib import Path
 from typing import NamedTuple
 
+from firmware_py.codegen import FLOAT_OPS, digest, emit_c, load_native, module_definition, write_or_check
 from firmware_py.navigation.flatness import flat_state
-from sitl.codegen import FLOAT_OPS, digest, emit_c, load_native, module_definition, write_or_check
 
 from .allocation import INVALID_INPUT, NO_COLLECTIVE, AllocationConstants, allocate_wrench, safe_speed
 
@@ -222,7 +222,7 @@ def control_step(a: AllocationConstants, c: LawConstants, s: LawState, x, ops=FL
     x : sequence of float
         The inputs, :data:`INPUT_FIELDS`.
     ops : namespace, optional
-        :data:`sitl.codegen.FLOAT_OPS` or :data:`sitl.codegen.TRACE_OPS`.
+        :data:`firmware_py.codegen.FLOAT_OPS` or :data:`firmware_py.codegen.TRACE_OPS`.
 
     Returns
     -------

@@ -59,8 +59,8 @@ from firmware_py.estimation.quaternion import (
     quat_conjugate, quat_from_euler, quat_multiply, quat_rotate, quat_to_rotvec,
 )
 from firmware_py.estimation.state import EstimatorState
-from sitl.geodesy import Home, geodetic_to_ned
-from sitl.messages import GpsFix, PoseFix, SensorFrame, TruthState
+from firmware_py.interface.geodesy import Home, geodetic_to_ned
+from firmware_py.interface.messages import GpsFix, PoseFix, SensorFrame, TruthState
 
 __all__ = ["Estimator", "from_truth"]
 

@@ -12,7 +12,7 @@ levelling), :func:`history_blend` (the attitude at a delayed instant),
 :func:`fuse_h_vel`, :func:`fuse_v_pos`, :func:`fuse_v_vel`, :func:`fuse_baro` (the position
 filter's fusions with their covariance updates); the estimator keeps validation, gating
 decisions, resets, counters and logging. All are scalar Python in the subset
-:mod:`sitl.codegen` traces. ``python -m firmware_py.estimation.kernel`` writes
+:mod:`firmware_py.codegen` traces. ``python -m firmware_py.estimation.kernel`` writes
 ``firmware_py/estimation/_native.c``, which the package build compiles into the extension
 ``firmware_py.estimation._native``; without a C compiler, with a stale build, or with
 ``MMC_NATIVE=0``, the interpreted forms (``*_python``) run instead. Both give bit-identical
@@ -37,9 +37,9 @@ import math
 from array import array
 from pathlib import Path
 
+from firmware_py.codegen import FLOAT_OPS, digest, emit_c, load_native, module_definition, write_or_check
 from firmware_py.estimation.kalman import _MIN_VAR
 from firmware_py.estimation.quaternion import quat_rotate
-from sitl.codegen import FLOAT_OPS, digest, emit_c, load_native, module_definition, write_or_check
 
 __all__ = [
     "ACC_LIMIT", "ACC_PREV", "B", "BG", "CONST_FIELDS", "F_NED", "GYRO_LIMIT", "GYRO_PREV", "NATIVE", "N_CONSTS",
@@ -100,7 +100,7 @@ def imu_step(k, s, x, ops=FLOAT_OPS) -> tuple:
     x : sequence of float
         ``dt`` (s), the accelerometer (m/s^2, FRD) and the gyro (rad/s, FRD).
     ops : namespace, optional
-        :data:`sitl.codegen.FLOAT_OPS` or :data:`sitl.codegen.TRACE_OPS`.
+        :data:`firmware_py.codegen.FLOAT_OPS` or :data:`firmware_py.codegen.TRACE_OPS`.
 
     Returns
     -------

@@ -3,30 +3,31 @@
 :class:`GcsService` serves one autopilot over UDP links; the autopilot's main loop drives
 it with ``service.poll(now_wall_s, frame)`` after every step. See docs/gcs.md for ports,
 modes, mission items, parameters and signing.
+
+The exports are imported on demand: a ground station that needs only :mod:`.dialect` or
+:mod:`.mission_items` (the encoding both sides share) does not load the services.
 """
 
-from .link import LinkConfig, UdpLink
-from .mission_items import MAV_CMD_MMC_FIGURE8, MissionError, MissionItem, plan_mission
-from .service import API_PORT, GCS_PORT, GcsService, default_links
-from .signing import Signing, key_from_passphrase, load_key, save_key
+_EXPORTS = {
+    "LinkConfig": ".link",
+    "UdpLink": ".link",
+    "MAV_CMD_MMC_FIGURE8": ".mission_items",
+    "MissionError": ".mission_items",
+    "MissionItem": ".mission_items",
+    "GcsService": ".service",
+    "default_links": ".service",
+    "Signing": ".signing",
+    "key_from_passphrase": ".signing",
+    "load_key": ".signing",
+    "save_key": ".signing",
+}
 
-#: Modules whose PARAMS the ground-station side adds to the autopilot's parameters.
-PARAM_MODULES = ("firmware_py.battery",)
+__all__ = sorted(_EXPORTS)
 
-__all__ = [
-    "API_PORT",
-    "GCS_PORT",
-    "GcsService",
-    "LinkConfig",
-    "MAV_CMD_MMC_FIGURE8",
-    "MissionError",
-    "MissionItem",
-    "PARAM_MODULES",
-    "Signing",
-    "UdpLink",
-    "default_links",
-    "key_from_passphrase",
-    "load_key",
-    "plan_mission",
-    "save_key",
-]
+
+def __getattr__(name):
+    if name in _EXPORTS:
+        import importlib
+
+        return getattr(importlib.import_module(_EXPORTS[name], __name__), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

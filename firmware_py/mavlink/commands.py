@@ -19,7 +19,7 @@ import math
 from dataclasses import dataclass
 
 from firmware_py.commander import Mode, Result
-from sitl.geodesy import geodetic_to_ned
+from firmware_py.interface.geodesy import geodetic_to_ned
 
 from .dialect import mavlink
 from .modes import MODES, decode_custom_mode, decode_standard_mode

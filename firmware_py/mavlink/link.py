@@ -20,7 +20,7 @@ import socket
 import time
 from dataclasses import dataclass, field
 
-from sitl.link import WIRE_MESSAGE_IDS, Packer, pymavlink_message
+from firmware_py.interface.framing import WIRE_MESSAGE_IDS, Packer, pymavlink_message
 
 from .dialect import mavlink
 from .signing import Signing
@@ -41,7 +41,7 @@ _WIRE_LAYOUTS: dict[type, object] = {}
 
 
 def wire_values(msg) -> tuple | None:
-    """The wire values (:class:`sitl.link.Packer`) of a pymavlink message, or None.
+    """The wire values (:class:`firmware_py.interface.framing.Packer`) of a pymavlink message, or None.
 
     None for a message outside the common dialect or with a character field (those go
     through pymavlink). The layout of each message class is worked out once.
@@ -291,7 +291,7 @@ class UdpLink:
         self._send_frame(self.pack(msg), addr)
 
     def send_wire(self, msg_id: int, values: tuple, msg=None) -> None:
-        """Send a message given as wire values (:class:`sitl.link.Packer`) to every destination.
+        """Send a message given as wire values (:class:`firmware_py.interface.framing.Packer`) to every destination.
 
         Unsigned, it is framed directly (about 1 us, against about 10 us through a
         pymavlink object); a signing link goes through pymavlink (``msg`` if given, else an

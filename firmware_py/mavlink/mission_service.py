@@ -24,10 +24,11 @@ import logging
 from dataclasses import dataclass
 
 from firmware_py.commander import Mode
+from firmware_py.navigation.mission_plan import PlanContext, plan_mission
 from firmware_py.navigation.trajectory import Land, TrajectoryPoint
 
 from .dialect import mavlink
-from .mission_items import MAX_ITEMS, MissionError, MissionItem, PlanContext, plan_mission
+from .mission_items import MAX_ITEMS, MissionError, MissionItem
 
 __all__ = ["MissionService"]
 

@@ -7,9 +7,8 @@ drift from what QGroundControl, MAVSDK or MAVProxy will list.
 
 from __future__ import annotations
 
-from firmware_py.params import PARAM_MODULES, ParamStore, all_param_defs
+from firmware_py.params import ParamStore, all_param_defs
 
-from . import PARAM_MODULES as GCS_PARAM_MODULES
 from .param_service import param_table_markdown
 
 __all__ = ["main"]
@@ -17,7 +16,7 @@ __all__ = ["main"]
 
 def main() -> None:
     """Write the table to standard output."""
-    print(param_table_markdown(ParamStore(all_param_defs(PARAM_MODULES + GCS_PARAM_MODULES))), end="")
+    print(param_table_markdown(ParamStore(all_param_defs())), end="")
 
 
 if __name__ == "__main__":

@@ -26,6 +26,7 @@ import time
 from typing import Callable, Sequence
 
 from firmware_py.battery import SimulatedBattery
+from firmware_py.interface.ids import API_LOCAL_PORT, API_PORT, GCS_LOCAL_PORT, GCS_PORT
 
 from .commands import CommandService
 from .dialect import mavlink
@@ -41,13 +42,6 @@ __all__ = ["GcsService", "default_links", "GCS_PORT", "API_PORT"]
 
 log = logging.getLogger(__name__)
 
-#: QGroundControl's UDP port (the GCS link sends there first).
-GCS_PORT = 14550
-#: MAVSDK's "SDK port" (the API link sends to API_PORT + instance first).
-API_PORT = 14540
-#: Local ports, as PX4 SITL binds them: GCS link 18570 + instance, API link 14580 + instance.
-GCS_LOCAL_PORT = 18570
-API_LOCAL_PORT = 14580
 
 _SEVERITY = {"info": mavlink.MAV_SEVERITY_INFO, "warning": mavlink.MAV_SEVERITY_WARNING,
              "critical": mavlink.MAV_SEVERITY_CRITICAL}

@@ -20,9 +20,9 @@ import math
 import time
 
 from firmware_py.commander import Mode
+from firmware_py.interface.framing import pymavlink_message
+from firmware_py.interface.geodesy import ned_to_geodetic
 from firmware_py.navigation.trajectory import Land
-from sitl.geodesy import ned_to_geodetic
-from sitl.link import pymavlink_message
 
 from .dialect import mavlink
 from .link import wire_values
@@ -107,7 +107,7 @@ class Telemetry:
             M.MAVLINK_MSG_ID_CURRENT_MODE: self.current_mode,
             M.MAVLINK_MSG_ID_SYSTEM_TIME: self.system_time,
         }
-        #: The streams at 10-20 Hz, built straight as wire values (:class:`sitl.link.Packer`
+        #: The streams at 10-20 Hz, built straight as wire values (:class:`firmware_py.interface.framing.Packer`
         #: order): no pymavlink object on the way to an unsigned link.
         self.wire_builders = {
             M.MAVLINK_MSG_ID_ATTITUDE: self._attitude_wire,

@@ -164,7 +164,7 @@ def check_feasibility(reference: Reference, airframe, limits: FeasibilityLimits 
     ----------
     reference : Reference
         Anything with ``sample(t_s)`` and ``duration_s``.
-    airframe : sitl.airframe.Airframe
+    airframe : firmware_py.interface.airframe.Airframe
         The nominal airframe (mass, inertia, mass ratio, rotor and servo limits).
     limits : FeasibilityLimits, optional
         Margins; the defaults of :class:`FeasibilityLimits` if omitted.

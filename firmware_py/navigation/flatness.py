@@ -13,13 +13,13 @@ attitude, the body rates and the body angular acceleration the reference demands
   - n (w x (w x e3) + w' x e3)``, so ``w'_x = (s_by - 2 n' w_x) / n + w_y w_z`` and
   ``w'_y = -(s_bx + 2 n' w_y) / n - w_x w_z``; ``w'_z`` from the yaw acceleration.
 
-Scalar arithmetic on plain floats, in the subset :mod:`sitl.codegen` traces (branches through
+Scalar arithmetic on plain floats, in the subset :mod:`firmware_py.codegen` traces (branches through
 ``ops.cond``, no ``hypot``), so that the controller's compiled step includes it.
 """
 
 from __future__ import annotations
 
-from sitl.codegen import FLOAT_OPS
+from firmware_py.codegen import FLOAT_OPS
 
 __all__ = ["flat_state", "FLAT_FIELDS"]
 
@@ -46,8 +46,8 @@ def flat_state(ax: float, ay: float, az: float, jx: float, jy: float, jz: float,
         ZYX yaw and its derivatives.
     gravity : float
     ops : namespace, optional
-        :data:`sitl.codegen.FLOAT_OPS` (plain floats, the default) or
-        :data:`sitl.codegen.TRACE_OPS` (to generate C).
+        :data:`firmware_py.codegen.FLOAT_OPS` (plain floats, the default) or
+        :data:`firmware_py.codegen.TRACE_OPS` (to generate C).
 
     Returns
     -------

@@ -3,7 +3,7 @@
 :func:`smoothstep9` (the degree-9 rest-to-rest step of every smooth reference) and
 :func:`figure8_point` (one sample of :class:`~firmware_py.navigation.trajectory.Figure8`:
 position and its first four derivatives) are plain scalar Python with their branches
-written through ``ops``; :mod:`sitl.codegen` traces them into
+written through ``ops``; :mod:`firmware_py.codegen` traces them into
 ``firmware_py/navigation/_native.c``, which the package build compiles into the extension
 ``firmware_py.navigation._native``. Both paths perform the same floating-point operations
 in the same order and give bit-identical samples; without a C compiler, or with
@@ -20,7 +20,7 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
-from sitl.codegen import FLOAT_OPS, digest, emit_c, load_native, module_definition, write_or_check
+from firmware_py.codegen import FLOAT_OPS, digest, emit_c, load_native, module_definition, write_or_check
 
 __all__ = ["FIGURE8_CONSTS", "N_CONSTS", "NATIVE", "figure8", "figure8_envelope", "figure8_point", "figure8_python",
            "generate_c", "smoothstep9"]
@@ -67,7 +67,7 @@ def smoothstep9(tau: float, ops=FLOAT_OPS) -> tuple[float, float, float, float, 
 
     ``s = 126 tau^5 - 420 tau^6 + 540 tau^7 - 315 tau^8 + 70 tau^9`` on [0, 1]; it is clamped
     to 0 / 1 outside. Its first derivative is ``630 (tau (1 - tau))^4``, so derivatives 1-4
-    vanish at both ends. On floats (``ops`` :data:`~sitl.codegen.FLOAT_OPS`) the clamps are
+    vanish at both ends. On floats (``ops`` :data:`~firmware_py.codegen.FLOAT_OPS`) the clamps are
     plain ``if`` tests: the take-off, landing and waypoint references call it every control
     step in Python.
 

@@ -1,4 +1,4 @@
-"""Compile the plant's scalar Python equations into C, by tracing them.
+"""Compile scalar Python kernels into C, by tracing them.
 
 The equations of motion are written once, in Python (:mod:`sitl.dynamics`,
 :mod:`sitl.actuators`, :mod:`sitl.kernel`), with scalar arithmetic and a few operations
@@ -7,29 +7,24 @@ taken from an ``ops`` namespace. Running them on :class:`Value` objects with
 :func:`emit_c` writes that record as straight-line C. The C therefore performs the same
 IEEE operations in the same order as the interpreted code and gives bit-identical
 results (compiled without contraction into fused multiply-adds), while running about a
-hundred times faster. ``python -m sitl.codegen`` regenerates ``sitl/_native.c``; a test
-checks that the committed file is what the current equations generate.
+hundred times faster. ``python -m firmware_py.codegen`` regenerates every kernel's C; a
+test checks that the committed files are what the current code generates.
 
 Branches that would need a Python ``if`` on a traced value are written with
 ``ops.where`` (both sides evaluated, one selected) or ``ops.cond`` (only the chosen
 branch evaluated: a C ``if``/``else`` block). :data:`FLOAT_OPS` runs the same functions
-on Python floats. The controller's law (:mod:`firmware_py.control.law`) is compiled the
-same way.
+on Python floats. The kernels are listed in :data:`firmware_py.codegen.KERNELS`.
 """
 
 from __future__ import annotations
 
-import hashlib
-import importlib
 import logging
 import math
-import os
 import struct
-from pathlib import Path
 from types import SimpleNamespace
 from typing import Callable, Sequence
 
-__all__ = ["FLOAT_OPS", "TRACE_OPS", "Trace", "Value", "digest", "emit_c", "load_native", "trace", "write_or_check"]
+__all__ = ["FLOAT_OPS", "TRACE_OPS", "Trace", "TraceError", "Value", "emit_c", "float32", "module_definition", "trace"]
 
 log = logging.getLogger(__name__)
 
@@ -415,58 +410,3 @@ def module_definition(module: str, doc: str, methods: Sequence[tuple[str, str, s
             f"    PyObject *m = PyModule_Create(&module);\n"
             f"    if (m != NULL && PyModule_AddStringConstant(m, \"{digest_attr}\", {digest_constant}) < 0)\n"
             f"        Py_CLEAR(m);\n    return m;\n}}\n")
-
-
-def digest(text: str) -> str:
-    """Short SHA-256 of generated C: compiled into the module, checked against the file at import."""
-    return hashlib.sha256(text.encode()).hexdigest()[:32]
-
-
-def load_native(name: str, source: Path, digest_attr: str, what: str):
-    """Import a compiled module, or None (the caller then runs interpreted).
-
-    None when ``MMC_NATIVE=0`` is set, when the module was not built (no C compiler at
-    install), or when its ``digest_attr`` does not appear in ``source``, the C file it is
-    built from (an old build, e.g. an editable install not reinstalled after regeneration).
-    """
-    if os.environ.get("MMC_NATIVE", "1") == "0":
-        log.info("MMC_NATIVE=0: %s runs interpreted", what)
-        return None
-    try:
-        module = importlib.import_module(name)
-    except ImportError:
-        log.info("%s is not built (no C compiler at install?): %s runs interpreted", name, what)
-        return None
-    if source.exists() and getattr(module, digest_attr, "") not in source.read_text():
-        log.warning("%s was built from another version of %s: reinstall the package to rebuild it; %s runs "
-                    "interpreted meanwhile", name, source.name, what)
-        return None
-    return module
-
-
-def write_or_check(path: Path, text: str, argv=None, description: str = "") -> int:
-    """Command line of a generator: write ``text`` to ``path``, or with ``--check`` compare (exit 1 if stale)."""
-    import argparse
-
-    parser = argparse.ArgumentParser(description=description or f"Regenerate {path.name}.")
-    parser.add_argument("--check", action="store_true", help="exit 1 if the committed file is out of date")
-    args = parser.parse_args(argv)
-    if args.check:
-        if (path.read_text() if path.exists() else "") != text:
-            print(f"{path} is out of date: regenerate it")
-            return 1
-        return 0
-    path.write_text(text)
-    print(f"wrote {path} ({len(text.splitlines())} lines)")
-    return 0
-
-
-def _main(argv=None) -> int:
-    from . import kernel
-
-    return write_or_check(Path(__file__).with_name("_native.c"), kernel.generate_c(), argv,
-                          "Regenerate sitl/_native.c from the plant's Python equations.")
-
-
-if __name__ == "__main__":
-    raise SystemExit(_main())

@@ -241,8 +241,8 @@ def load_airframe(path: str | Path) -> Airframe:
 
 
 def reference_airframe() -> Airframe:
-    """The authors' airframe (``sitl/airframes/reference.toml``)."""
-    text = resources.files("sitl").joinpath("airframes/reference.toml").read_text(encoding="utf-8")
+    """The authors' airframe (``firmware_py/interface/airframes/reference.toml``)."""
+    text = resources.files("firmware_py.interface").joinpath("airframes/reference.toml").read_text(encoding="utf-8")
     return _parse(tomllib.loads(text), "reference.toml")
 
 

@@ -1,5 +1,5 @@
-/* The sim link's MAVLink 2 framing in C: sitl.link.Packer.pack and the fast path of
- * sitl.link.DatagramParser.parse.
+/* The sim link's MAVLink 2 framing in C: firmware_py.interface.framing.Packer.pack and the
+ * fast path of firmware_py.interface.framing.DatagramParser.parse.
  *
  * The message layouts are the dialect's (pymavlink's struct formats), handed over once by
  * init(). pack() gives the bytes Packer's Python code gives; parse() takes a datagram only
@@ -9,7 +9,7 @@
  * exactly as struct would (an unusual value type, an out-of-range value) raises, and the
  * caller repeats the work in Python, which gives struct's result or error.
  *
- * Hand-written, not generated. Change CODEC_VERSION with any change to this file: sitl.link
+ * Hand-written, not generated. Change CODEC_VERSION with any change to this file: the framing
  * uses a build only if its version string appears here (an old build runs the Python code).
  */
 #define PY_SSIZE_T_CLEAN
@@ -18,7 +18,7 @@
 #include <stdint.h>
 #include <string.h>
 
-#define CODEC_VERSION "sitl-link-codec-1"
+#define CODEC_VERSION "mmc-framing-codec-2"
 #define MAGIC_V2 0xFD
 #define HEADER_LEN 10
 #define MAX_PAYLOAD 255
@@ -481,11 +481,11 @@ static PyMethodDef methods[] = {
 };
 
 static struct PyModuleDef module = {
-    PyModuleDef_HEAD_INIT, "sitl._link_native", "The sim link's MAVLink 2 framing in C (see sitl.link).", -1,
+    PyModuleDef_HEAD_INIT, "firmware_py.interface._framing_native", "The sim link's MAVLink 2 framing in C (see firmware_py.interface.framing).", -1,
     methods,
 };
 
-PyMODINIT_FUNC PyInit__link_native(void)
+PyMODINIT_FUNC PyInit__framing_native(void)
 {
     PyObject *m = PyModule_Create(&module);
     if (m != NULL && PyModule_AddStringConstant(m, "codec_version", CODEC_VERSION) < 0)

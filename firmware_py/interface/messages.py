@@ -8,15 +8,16 @@ NED (north, east, down) for the world, FRD (forward, right, down) for the body, 
 origin at the frame centre where the thrust acts. Quaternions are scalar-first
 ``(w, x, y, z)`` and rotate body vectors into NED.
 
-The autopilot (``firmware_py``) may import this module, :mod:`sitl.geodesy`, :mod:`sitl.link`
-and the code generator :mod:`sitl.codegen`; it never imports the plant.
+They live in :mod:`firmware_py.interface`, under both the simulator (``sitl``) and the flight
+software, which never imports the simulator (docs/architecture.md).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Protocol
 
-__all__ = ["ActuatorCommand", "GpsFix", "PoseFix", "SensorFrame", "TruthState"]
+__all__ = ["ActuatorCommand", "AutopilotLike", "GpsFix", "PoseFix", "SensorFrame", "TruthState"]
 
 
 @dataclass(slots=True)
@@ -115,3 +116,9 @@ class TruthState:
     wind_ned_m_s: tuple[float, float, float]
     on_ground: bool
     extra: dict = field(default_factory=dict, compare=False)
+
+
+class AutopilotLike(Protocol):
+    """Anything that answers a sensor frame with an actuator command: the autopilot's side of the contract."""
+
+    def step(self, frame: SensorFrame) -> ActuatorCommand: ...

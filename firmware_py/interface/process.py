@@ -1,0 +1,205 @@
+"""What the programs share at their edges: command-line types and options, signals, CPUs, children.
+
+:func:`python_module` and :func:`child_env` start a child Python on the launcher's own
+packages; :func:`die_with_parent` makes a child end with its launcher (Linux).
+"""
+
+from __future__ import annotations
+
+import argparse
+import ctypes
+import json
+import logging
+import math
+import os
+import signal
+import sys
+from pathlib import Path
+from typing import Iterable
+
+from .geodesy import Home
+from .transport import LinkError
+
+__all__ = [
+    "SPIN_AUTO_S", "StopRequested", "add_link_options", "child_env", "die_with_parent", "format_spin",
+    "install_stop_handlers", "nonnegative_float", "parse_cpus", "parse_home", "parse_spin", "pin_cpus",
+    "positive_float", "python_module", "write_stats",
+]
+
+log = logging.getLogger(__name__)
+
+
+def parse_home(spec: str) -> Home:
+    """``"lat,lon,alt"`` (degrees, degrees, metres AMSL) as a :class:`Home`."""
+    try:
+        lat, lon, alt = (float(v) for v in spec.split(","))
+    except ValueError:
+        raise ValueError(f"home must be 'lat,lon,alt', got {spec!r}") from None
+    return Home(lat, lon, alt)
+
+
+def positive_float(text: str) -> float:
+    """argparse type: a finite positive number."""
+    value = float(text)
+    if not (math.isfinite(value) and value > 0.0):
+        raise argparse.ArgumentTypeError(f"must be positive, got {text}")
+    return value
+
+
+def nonnegative_float(text: str) -> float:
+    """argparse type: a finite number >= 0."""
+    value = float(text)
+    if not (math.isfinite(value) and value >= 0.0):
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {text}")
+    return value
+
+
+def parse_cpus(text: str) -> frozenset[int]:
+    """argparse type: a CPU list such as ``0``, ``0,1`` or ``0-3`` (as ``taskset -c`` takes it)."""
+    cpus = set()
+    try:
+        for part in text.split(","):
+            first, _, last = part.partition("-")
+            low, high = int(first), int(last or first)
+            if not 0 <= low <= high:
+                raise ValueError
+            cpus.update(range(low, high + 1))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a CPU list such as 0, 0,1 or 0-3, got {text!r}") from None
+    return frozenset(cpus)
+
+
+def pin_cpus(cpus: Iterable[int] | None) -> None:
+    """Restrict this process to ``cpus`` (None: leave the placement to the scheduler).
+
+    The lockstep hands over twice per frame; within one CPU a hand-over is a context
+    switch, across two it is the wake-up of an idle virtual CPU, which on the project's
+    VMs goes through the host (vehicle and autopilot pinned to different CPUs ran 30-40 %
+    slower). Left alone, the scheduler mostly keeps the two together by itself; pinning
+    pays when several simulations share the machine: give each pair its own CPU.
+
+    Raises
+    ------
+    LinkError
+        If the CPUs do not exist, are not allowed to this process or the platform cannot pin.
+    """
+    if cpus is None:
+        return
+    wanted = sorted(cpus)
+    try:
+        os.sched_setaffinity(0, wanted)
+    except (OSError, ValueError, AttributeError) as exc:
+        raise LinkError(f"cannot pin to CPU {','.join(map(str, wanted))}: {getattr(exc, 'strerror', None) or exc}"
+                        f" (CPUs allowed: {_allowed_cpus()})") from exc
+    log.debug("pinned to CPU %s", ",".join(map(str, wanted)))
+
+
+#: The busy-poll of ``--spin auto`` (the default): longer than a lockstep round trip at
+#: ``--speedup 0`` (about 100 µs), short against a 4 ms frame.
+SPIN_AUTO_S = 0.0002
+
+
+def parse_spin(text: str) -> tuple[float, bool]:
+    """argparse type of ``--spin``: ``auto`` or seconds >= 0, as ``(seconds, adaptive)``.
+
+    ``auto`` busy-polls :data:`SPIN_AUTO_S` while the peer answers within it (see
+    :class:`UdpEndpoint`); seconds busy-poll that long before every blocking receive.
+    """
+    if text.strip().lower() == "auto":
+        return SPIN_AUTO_S, True
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not (math.isfinite(value) and 0.0 <= value <= 1.0):
+        raise argparse.ArgumentTypeError(f"must be 'auto' or seconds within [0, 1], got {text!r}")
+    return value, False
+
+
+def format_spin(spin: tuple[float, bool]) -> str:
+    """The ``--spin`` text of a :func:`parse_spin` value."""
+    return "auto" if spin[1] else repr(spin[0])
+
+
+def _allowed_cpus() -> str:
+    try:
+        return ",".join(map(str, sorted(os.sched_getaffinity(0))))
+    except (OSError, AttributeError):
+        return "unknown"
+
+
+def add_link_options(parser: argparse.ArgumentParser) -> None:
+    """Sim-link options shared by ``mmc-vehicle`` and ``mmc-autopilot``."""
+    parser.add_argument("-i", "--instance", type=int, default=0,
+                        help="instance N: sim port 4560+N, system id 1+N")
+    parser.add_argument("--peer-timeout", type=positive_float, default=1.5,
+                        help="wall-clock seconds without the peer before giving up with an error (default 1.5)")
+    parser.add_argument("--start-timeout", type=positive_float, default=30.0,
+                        help="wall-clock seconds to wait for the peer to appear")
+    parser.add_argument("--spin", type=parse_spin, default=(SPIN_AUTO_S, True), metavar="auto|S",
+                        help="busy-poll the socket before blocking: auto (default: 0.2 ms while the peer answers "
+                             "within it, as at --speedup 0), S seconds before every receive, 0 never")
+    parser.add_argument("--cpu", type=parse_cpus,
+                        help="pin the program to these CPUs, e.g. 0 (give both programs the same ones: a hand-over "
+                             "between two CPUs costs a wake-up; default: the scheduler places them)")
+    parser.add_argument("--stats-json", help="write the link counters and the outcome to this JSON file at exit")
+    parser.add_argument("--test-drop-rate", type=float, default=0.0,
+                        help="TEST ONLY: drop this fraction of outgoing sim-link datagrams")
+    parser.add_argument("--test-drop-seed", type=int, default=1, help="TEST ONLY: seed of the dropped datagrams")
+
+
+def write_stats(path: str | None, payload: dict) -> None:
+    """Write the outcome of a run as JSON (no-op without a path)."""
+    if path:
+        try:
+            Path(path).write_text(json.dumps(payload, indent=1, sort_keys=True), encoding="utf-8")
+        except OSError as exc:
+            log.error("cannot write %s: %s", path, exc)
+
+
+class StopRequested(Exception):
+    """SIGTERM or SIGINT asked the program to stop (raised in the main thread)."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+def install_stop_handlers() -> None:
+    """Make SIGTERM and SIGINT raise :class:`StopRequested` in the main thread."""
+    def handler(signum, _frame):
+        raise StopRequested(signum)
+
+    signal.signal(signal.SIGTERM, handler)
+    signal.signal(signal.SIGINT, handler)
+
+
+
+def python_module(module: str) -> list[str]:
+    """Command line that runs ``module`` in a child Python (with :func:`child_env`).
+
+    ``-P``: the child does not put its working directory first on its path, so a source
+    tree that happens to be the working directory (without the compiled kernels) is not
+    imported in place of the launcher's package.
+    """
+    return [sys.executable, "-P", "-m", module]
+
+
+def child_env() -> dict[str, str]:
+    """This environment, with the folder the launcher's packages came from first on PYTHONPATH.
+
+    A child then runs the same code as its launcher: the installed package, an editable
+    install, or a source tree run without installing.
+    """
+    root = str(Path(__file__).resolve().parents[2])
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([root, *(p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p)])
+    return env
+
+
+def die_with_parent() -> None:
+    """In a child before exec: get SIGTERM when the launcher dies (Linux; elsewhere nothing)."""
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass

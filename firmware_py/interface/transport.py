@@ -1,0 +1,155 @@
+"""The sim link's transport: a loopback UDP socket with a spin-then-block receive, and its errors."""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import random
+import socket
+import struct
+import time
+
+from .framing import LinkStats
+from .ids import HOST
+
+__all__ = ["LinkError", "LinkTimeout", "PeerAborted", "UdpEndpoint"]
+
+log = logging.getLogger(__name__)
+
+_RECV_BUFFER = 2048
+_TIMEVAL = struct.Struct("@ll")  # struct timeval of SO_RCVTIMEO
+
+
+class LinkError(RuntimeError):
+    """The sim link cannot go on (the message says why, for the log and the user)."""
+
+
+class LinkTimeout(LinkError):
+    """The peer stopped answering within the configured wall-clock timeout."""
+
+
+class PeerAborted(LinkError):
+    """The peer announced that it is stopping before the end of the run."""
+
+
+
+class UdpEndpoint:
+    """A loopback UDP socket with a spin-then-block receive and test-only loss injection.
+
+    A waiting receive is one blocking ``recvfrom`` bounded by the kernel's receive
+    timeout (``SO_RCVTIMEO``, set in whole milliseconds and only when it changes), not a
+    ``poll`` and then a ``recvfrom``: one system call instead of two or three per frame
+    and end, which the lockstep pays twice per frame.
+
+    Parameters
+    ----------
+    port : int
+        Local port to bind on 127.0.0.1 (0: any free port).
+    stats : LinkStats
+    spin_s : float
+        Busy-poll this long before blocking (cuts the wake-up latency when the peer
+        answers quickly; 0 disables spinning).
+    spin_adaptive : bool
+        Spin only while the peer answers within ``spin_s``: a receive that waited longer
+        (real-time pacing, a paused peer) turns spinning off until one completes within
+        ``spin_s`` again, so a program waiting out a 4 ms frame does not busy-poll.
+    drop_rate : float
+        Test only: probability of dropping each outgoing datagram.
+    drop_seed : int
+        Test only: seed of the drop decisions (they do not depend on wall time).
+    """
+
+    def __init__(self, port: int, stats: LinkStats, spin_s: float = 0.0, drop_rate: float = 0.0,
+                 drop_seed: int = 0, spin_adaptive: bool = False) -> None:
+        if not 0.0 <= drop_rate < 1.0:
+            raise ValueError(f"drop rate must be within [0, 1), got {drop_rate!r}")
+        if not 0.0 <= spin_s <= 1.0:
+            raise ValueError(f"spin time must be within [0, 1] s, got {spin_s!r}")
+        self.stats = stats
+        self.spin_s = spin_s
+        self.spin_adaptive = spin_adaptive
+        #: Whether the next waiting receive spins first (adaptive: the last one was quick).
+        self.spinning = spin_s > 0.0
+        self.drop_rate = drop_rate
+        self._drop = random.Random(drop_seed) if drop_rate > 0.0 else None
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            self.sock.bind((HOST, port))
+        except OSError as exc:
+            self.sock.close()
+            raise LinkError(f"cannot bind udp {HOST}:{port}: {exc.strerror or exc} "
+                            f"(another instance running? use -i N for another port)") from exc
+        self.sock.setblocking(True)
+        self.address = self.sock.getsockname()
+        self._timeout_ms = 0  # the SO_RCVTIMEO set; 0 (block forever) is never set
+
+    def send(self, data: bytes, address: tuple[str, int]) -> None:
+        """Send one datagram (or drop it, when loss injection is on)."""
+        if self._drop is not None and self._drop.random() < self.drop_rate:
+            self.stats.injected_drops += 1
+            return
+        try:
+            self.sock.sendto(data, socket.MSG_DONTWAIT, address)
+            self.stats.datagrams_out += 1
+        except OSError as exc:
+            self.stats.send_errors += 1
+            log.debug("sim link: send to %s:%d failed: %s", address[0], address[1], exc)
+
+    def _try_recv(self, flags: int = socket.MSG_DONTWAIT):
+        """One datagram: at once (``MSG_DONTWAIT``) or within ``SO_RCVTIMEO`` (flags 0), else None."""
+        try:
+            data, address = self.sock.recvfrom(_RECV_BUFFER, flags)  # bytes at once: cheaper than recvfrom_into
+        except (BlockingIOError, InterruptedError):
+            return None
+        except OSError as exc:  # e.g. an ICMP error reported on the socket
+            log.debug("sim link: receive error ignored: %s", exc)
+            return None
+        self.stats.datagrams_in += 1
+        if len(data) >= _RECV_BUFFER:
+            self.stats.malformed += 1  # oversized: truncated by the kernel
+            return None
+        return data, address
+
+    def receive(self, timeout_s: float):
+        """One datagram as ``(bytes, address)``, or None after ``timeout_s`` wall-clock seconds.
+
+        Always tries once, even with a zero timeout; may wait up to a millisecond longer
+        than ``timeout_s`` (the kernel's timeout is set in whole milliseconds).
+        """
+        if timeout_s <= 0.0:
+            return self._try_recv()
+        clock = time.perf_counter
+        start = clock()
+        deadline = start + timeout_s
+        if self.spinning:
+            spin_end = start + min(self.spin_s, timeout_s)
+            yield_cpu = os.sched_yield
+            while clock() < spin_end:
+                got = self._try_recv()
+                if got is not None:
+                    return got
+                yield_cpu()  # let ksoftirqd deliver loopback packets when both ends spin
+        got = self._blocking_receive(deadline)
+        if self.spin_adaptive:
+            self.spinning = got is not None and clock() - start <= self.spin_s
+        return got
+
+    def _blocking_receive(self, deadline: float):
+        clock = time.perf_counter
+        remaining = deadline - clock()
+        while remaining > 0.0:
+            timeout_ms = math.ceil(remaining * 1000.0)
+            if timeout_ms != self._timeout_ms:
+                self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVTIMEO,
+                                     _TIMEVAL.pack(timeout_ms // 1000, timeout_ms % 1000 * 1000))
+                self._timeout_ms = timeout_ms
+            got = self._try_recv(0)
+            if got is not None:
+                return got
+            remaining = deadline - clock()
+        return self._try_recv()
+
+    def close(self) -> None:
+        """Close the socket."""
+        self.sock.close()

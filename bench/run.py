@@ -119,6 +119,65 @@ def bench_closed_loop(frames: int = 2500) -> list[tuple[str, float, str]]:
     ]
 
 
+def bench_components(repeats: int) -> list[tuple[str, float, str]]:
+    """The per-call costs the unit tests used to bound: LQR design, controller, estimator, sensor suite."""
+    import math
+
+    from firmware_py.control.controller import Controller
+    from firmware_py.control.design import design
+    from firmware_py.control.params import PARAMS
+    from firmware_py.estimation.estimator import Estimator
+    from firmware_py.estimation.state import EstimatorState
+    from firmware_py.interface.geodesy import Home
+    from firmware_py.navigation.trajectory import paper_figure8
+    from firmware_py.params import ParamStore
+    from sitl.sensors import SensorSuite, preset
+
+    airframe = reference_airframe()
+    store = ParamStore(PARAMS)
+    design_s = _median_time(lambda: design(airframe, store), repeats)
+    ctrl = Controller(airframe)
+    point = paper_figure8(0.4).sample(60.0)
+    est = EstimatorState(0, (0.01, 0.9, -1.6), (0.0, 0.1, 0.0), (0.9999, 0.01, 0.002, 0.003), (0.02, 0.004, 0.006),
+                         (0.01, 0.02, 0.0), (0.001, 0.002), (198.0, 199.0))
+
+    def controller_calls():
+        for _ in range(500):
+            ctrl.update(est, point, 0.004)
+
+    controller_s = _median_time(controller_calls, repeats) / 500
+    plant = Plant(on_ground=False, position_ned_m=(0.0, 0.0, -2.0))
+    hover = plant.airframe.hover_rotor_speed_rad_s
+    suite = SensorSuite(preset("rtk"), plant.nominal_airframe, Home(), seed=1)
+    frames = []
+    for k in range(7500):
+        frames.append(suite.sample(plant.truth))
+        plant.step(ActuatorCommand((hover, hover), (0.002 * math.sin(0.01 * k), 0.0)), 0.004)
+    best = math.inf
+    for _ in range(max(1, repeats // 2)):
+        estimator = Estimator(None, Home())
+        for f in frames[:2500]:
+            estimator.update(f)
+        t0 = time.perf_counter()
+        for f in frames[2500:]:
+            estimator.update(f)
+        best = min(best, (time.perf_counter() - t0) / 5000)
+    truths = [plant.truth] * 2000
+    sensors = SensorSuite(preset("mocap_gps"), plant.nominal_airframe, Home(), seed=1)
+
+    def sample_all():
+        for t in truths:
+            sensors.sample(t)
+
+    sample_s = _median_time(sample_all, repeats) / len(truths)
+    return [
+        ("LQR design (both lateral channels, yaw and height)", design_s * 1e3, "ms"),
+        ("Controller.update, figure-8 point", controller_s * 1e6, "us/call"),
+        ("Estimator.update, rtk preset, hover", best * 1e6, "us/frame"),
+        ("SensorSuite.sample, mocap_gps preset", sample_s * 1e6, "us/frame"),
+    ]
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--repeats", type=int, default=5)
@@ -132,6 +191,7 @@ def main(argv=None) -> int:
         with _interpreted():
             rows += [bench_plant_step(args.repeats, label=" (interpreted)"),
                      bench_batch(args.repeats, label=" (interpreted, numpy)")]
+    rows += bench_components(args.repeats)
     rows += bench_closed_loop()
     print(f"| {'benchmark':76s} | {'value':>12s} | unit |")
     print(f"|{'-' * 78}|{'-' * 14}|------|")

@@ -91,6 +91,7 @@ def _loaded_after(statement: str) -> list[str]:
     return json.loads(out.stdout)
 
 
+@pytest.mark.process
 @pytest.mark.parametrize("statement", ["import gcs.connection", "import gcs.missions", "import gcs.recorder"])
 def test_the_ground_station_client_loads_no_estimator_control_law_or_simulator(statement):
     loaded = _loaded_after(statement)
@@ -100,6 +101,7 @@ def test_the_ground_station_client_loads_no_estimator_control_law_or_simulator(s
     assert heavy == []
 
 
+@pytest.mark.process
 def test_the_autopilot_program_loads_no_simulator_module():
     loaded = _loaded_after("import firmware_py.autopilot_main, firmware_py.autopilot, firmware_py.mavlink.service")
     assert [m for m in loaded if _top(m) in ("sitl", "gcs")] == []

@@ -14,7 +14,7 @@ from firmware_py.navigation.feasibility import InfeasibleTrajectoryError, check_
 from firmware_py.navigation.trajectory import Hover, TrajectoryError, paper_figure8
 from sitl.environment import Gust, WindConfig
 
-from flight import CENTRE, fly_figure8, horizontal_error_stats, make_flight, paper_case, take_off_to_centre
+from support.flight import CENTRE, fly_figure8, horizontal_error_stats, make_flight, paper_case, take_off_to_centre
 
 log = logging.getLogger(__name__)
 RESULTS = {}
@@ -35,6 +35,7 @@ def nominal():
     return _fly()
 
 
+@pytest.mark.slow
 def test_nominal_figure8_tracks_within_2cm_rms(nominal):
     assert nominal["samples"] > 1000
     assert nominal["rmse_m"] <= 0.02
@@ -43,12 +44,14 @@ def test_nominal_figure8_tracks_within_2cm_rms(nominal):
     assert nominal["on_stops_share"] == 0.0
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("condition", ["cond1", "cond2", "cond3", "cond4"])
 def test_table1_conditions_track_within_5cm_rms(condition):
     stats = _fly(condition=condition)
     assert stats["rmse_m"] <= 0.05
 
 
+@pytest.mark.slow
 def test_paper_baseline_is_an_order_of_magnitude_worse(nominal):
     baseline = _fly(controller="paper")
     ratio = baseline["rmse_m"] / nominal["rmse_m"]
@@ -57,12 +60,14 @@ def test_paper_baseline_is_an_order_of_magnitude_worse(nominal):
     assert ratio >= 5.0
 
 
+@pytest.mark.slow
 def test_faster_figure8_within_10cm_without_stops():
     stats = _fly(omega=1.0)
     assert stats["rmse_m"] <= 0.10
     assert stats["on_stops_share"] == 0.0
 
 
+@pytest.mark.slow
 def test_ordinary_gps_figure8_error_is_reported():
     stats = _fly(sensors="gps")
     # Metre-level GPS: the estimate, and so the flight, wanders by about its noise.

@@ -7,8 +7,12 @@ import subprocess
 import sys
 import time
 
+import pytest
+
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
+
+pytestmark = pytest.mark.process
 
 INSTANCE = 9
 

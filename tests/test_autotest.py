@@ -29,6 +29,8 @@ from gcs.paper import PAPER_PARAMS, PaperConfig, SitlProcess, free_instance, run
 from gcs.recorder import Recorder, load_table
 from gcs.report import validate_summary
 
+pytestmark = pytest.mark.process
+
 #: Bounds of the autopilot-core issue (metres, RMS over the full-amplitude loop).
 NOMINAL_RMS_M = 0.02
 CONDITION_RMS_M = 0.05

@@ -8,7 +8,6 @@ Closed-loop tests use truth feedback on three plants: a small planar model of th
 import dataclasses
 import math
 import random
-import time
 
 import numpy as np
 import pytest
@@ -170,10 +169,7 @@ def test_design_report_ranks_poles_and_gains():
     assert "roll" in text and "ctrb rank 6/6" in text
 
 
-def test_design_is_cheap_and_recomputes_on_weight_and_airframe_changes():
-    start = time.perf_counter()
-    design(AIRFRAME, defaults())
-    assert time.perf_counter() - start < 0.5  # about 2 ms per channel
+def test_design_recomputes_on_weight_and_airframe_changes():
     store = ParamStore(PARAMS)
     ctrl = Controller(AIRFRAME, store)
     before = ctrl.design_report().gains["roll"]
@@ -323,25 +319,10 @@ def test_controller_outputs_stay_in_range_under_random_states():
         assert all(abs(m) <= AIRFRAME.mass_travel_m for m in mass)
 
 
-def test_per_call_cost():
-    ctrl = Controller(AIRFRAME)
-    ref = paper_figure8(0.4)
-    point = ref.sample(60.0)
-    est = EstimatorState(0, (0.01, 0.9, -1.6), (0.0, 0.1, 0.0), (0.9999, 0.01, 0.002, 0.003), (0.02, 0.004, 0.006),
-                         (0.01, 0.02, 0.0), (0.001, 0.002), (198.0, 199.0))
-    best = math.inf
-    for _ in range(20):
-        start = time.perf_counter()
-        for _ in range(500):
-            ctrl.update(est, point, DT)
-        best = min(best, (time.perf_counter() - start) / 500)
-    print(f"\nController.update: {best * 1e6:.1f} us per call")
-    assert best < 100e-6  # about 20 us on an idle machine; generous for shared CI
-
-
 # ---------------------------------------------------------------------------------------
 # Tracking on the small 3-D model
 # ---------------------------------------------------------------------------------------
+@pytest.mark.slow
 def test_paper_figure8_tracks_far_under_2cm_on_the_3d_model():
     ref = paper_figure8(0.4, loops=1, ramp_s=2 * math.pi / 0.4)
     times, errors, _ = _fly_simple(Controller(AIRFRAME), ref, AIRFRAME, ref.ramp_s + ref.period_s)
@@ -350,6 +331,7 @@ def test_paper_figure8_tracks_far_under_2cm_on_the_3d_model():
     assert rms < 0.005 and worst < 0.01
 
 
+@pytest.mark.slow
 def test_omega_one_tracks_under_10cm_on_the_3d_model():
     ref = paper_figure8(1.0, loops=1)
     times, errors, _ = _fly_simple(Controller(AIRFRAME), ref, AIRFRAME, ref.ramp_s + ref.period_s)
@@ -358,6 +340,7 @@ def test_omega_one_tracks_under_10cm_on_the_3d_model():
     assert rms < 0.02 and worst < 0.04
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("condition", ["cond1", "cond2", "cond3", "cond4", "cond1+cond2+cond3+cond4"])
 def test_table1_conditions_are_rejected_by_the_integrators(condition):
     ref = paper_figure8(0.4, loops=1, ramp_s=2 * math.pi / 0.4)
@@ -368,6 +351,7 @@ def test_table1_conditions_are_rejected_by_the_integrators(condition):
     assert rms < 0.02
 
 
+@pytest.mark.slow
 def test_without_integral_action_the_tilted_thrust_leaves_an_offset():
     ref = Hover((0.0, 0.0, -1.5))
     params = defaults()
@@ -378,6 +362,7 @@ def test_without_integral_action_the_tilted_thrust_leaves_an_offset():
     assert errors[-1] < 0.01
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("offset, roll", [((0.0, 1.0, 0.0), 0.0), ((3.0, 3.0, -1.0), 0.0), ((0.0, 0.0, 0.0), 0.15)])
 def test_recovers_from_large_errors(offset, roll):
     """Position steps and a tilt disturbance stay within the slew-limited masses' reach."""
@@ -425,6 +410,7 @@ def _planar_baseline_run(duration_s=60.0, dt=1e-3, servo_tau_s=0.04):
     return np.array(out)
 
 
+@pytest.mark.slow
 def test_paper_baseline_reproduces_about_30cm_rms_on_the_planar_model():
     res = _planar_baseline_run()
     after = res[res[:, 0] >= 5.0]  # after the take-off transient from the ground
@@ -457,6 +443,7 @@ def test_paper_baseline_gain_and_frame_mapping():
     assert cmd.mass_position_m[1] < 0.0
 
 
+@pytest.mark.slow
 def test_published_pitch_pid_is_unstable_with_the_servo_lag():
     """Documented defect: the authors' pitch PID only works with an ideal mass actuator."""
     import control
@@ -483,6 +470,7 @@ def test_published_pitch_pid_is_unstable_with_the_servo_lag():
     assert tilt > 0.1  # the published PID limit-cycles, the masses slewing end to end
 
 
+@pytest.mark.slow
 def test_baseline_on_the_3d_model_is_an_order_of_magnitude_worse_than_ours():
     ref = paper_figure8(0.4, loops=1, ramp_s=2 * math.pi / 0.4)
     t_end = ref.ramp_s + ref.period_s

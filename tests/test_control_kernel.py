@@ -23,7 +23,7 @@ from firmware_py.interface.airframe import reference_airframe
 from firmware_py.navigation import Hover, TrajectoryPoint, paper_figure8
 from sitl import kernel
 
-from flight import fly_figure8, make_flight, paper_case, take_off_to_centre
+from support.flight import fly_figure8, make_flight, paper_case, take_off_to_centre
 
 AF = reference_airframe()
 native = pytest.mark.skipif(law.NATIVE is None, reason="firmware_py.control._native is not built here")
@@ -96,6 +96,7 @@ def flights():
     return compiled, interpreted
 
 
+@pytest.mark.slow
 @native
 def test_compiled_and_interpreted_controller_are_bit_identical_in_flight(flights):
     compiled, interpreted = flights

@@ -62,6 +62,7 @@ def spinning_rotor_kinematics(t):
     return profile_kinematics(t)[:6] + (om1, om1d, om2, om2d)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("case", ["rotors off", "z offsets, spinning rotors"])
 def test_free_fall_with_moving_masses_conserves_momentum(case):
     dt, steps = 1e-3, 5000

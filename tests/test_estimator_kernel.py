@@ -19,7 +19,7 @@ from firmware_py.commander import MissionLeg
 from firmware_py.estimation import Estimator, kernel
 from firmware_py.navigation import Hover
 
-from flight import make_flight, take_off_to_centre
+from support.flight import make_flight, take_off_to_centre
 
 native = pytest.mark.skipif(kernel.NATIVE is None, reason="firmware_py.estimation._native is not built here")
 
@@ -124,6 +124,7 @@ def _garbage(frames: list) -> list:
     return out
 
 
+@pytest.mark.slow
 @native
 @pytest.mark.parametrize("sensors, params, damaged", [
     ("gps", None, False), ("mocap", None, False), ("gps", {"EKF_IMU_POS_Z": 0.0}, False), ("mocap", None, True),
@@ -165,6 +166,7 @@ def _random_state(rng: random.Random) -> array:
     return s
 
 
+@pytest.mark.slow
 @native
 def test_every_kernel_function_is_bit_identical_on_random_inputs():
     rng = random.Random(7)

@@ -121,6 +121,7 @@ def test_tlog_round_trip_through_mavutil(tmp_path, mavutil_v2):
     assert back[-1]._link == 3 and back[0]._link == 0
 
 
+@pytest.mark.process
 def test_tlog_readable_by_mavlogdump(tmp_path):
     tool = Path(sys.executable).parent / "mavlogdump.py"
     if not tool.exists():
@@ -191,6 +192,8 @@ def test_csv_flushed_while_open(tmp_path):
     assert load_table(rec.csv_path)["time_s"][-1] == pytest.approx(3.0)
 
 
+@pytest.mark.slow
+@pytest.mark.process
 def test_crash_loses_at_most_the_last_second(tmp_path):
     script = textwrap.dedent(f"""
         import os, sys
@@ -362,6 +365,7 @@ def test_plane_detection(plane):
     assert detect_plane(synthetic_table(plane=plane)) == plane
 
 
+@pytest.mark.slow
 def test_run_plots_have_axes_units_and_are_written(tmp_path):
     tab = synthetic_table()
     texts = _figure_texts(states_figure(tab))
@@ -405,6 +409,7 @@ def _runs(tmp_path):
     return runs
 
 
+@pytest.mark.slow
 def test_summary_and_reports(tmp_path):
     runs = _runs(tmp_path)
     overlays = plot_overlays({r.condition: synthetic_table() for r in runs if r.controller == "lqr"}, tmp_path)

@@ -31,6 +31,8 @@ from gcs.paper import SitlProcess, free_instance
 from gcs.recorder import COLUMNS, load_table
 from gcs.report import validate_summary
 
+pytestmark = pytest.mark.process
+
 GCS = [sys.executable, "-m", "gcs.cli"]
 
 

@@ -10,7 +10,7 @@ import sysconfig
 from pathlib import Path
 
 import pytest
-from bit_util import bits
+from support.bits import bits
 
 from firmware_py.codegen import load_native
 from firmware_py.navigation import kernel

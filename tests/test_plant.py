@@ -148,6 +148,7 @@ def test_conditions_perturb_the_plant_only():
     assert sink.velocity_ned_m_s[2] == pytest.approx(0.5 * 0.1 * 9.81, rel=0.1)
 
 
+@pytest.mark.slow
 def test_wind_is_seeded_and_has_the_configured_statistics():
     cfg = WindConfig(steady_ned_m_s=(2.0, 0.0, 0.0), turbulence_sigma_m_s=(1.0, 0.5, 0.2), turbulence_length_m=4.0)
     a = [Wind(cfg, seed=7).at(t) for t in np.arange(0.0, 1.0, 0.01)]

@@ -5,7 +5,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import time
 
 import numpy as np
 import pytest
@@ -152,6 +151,7 @@ def test_perfect_mode_reproduces_truth(name):
 
 
 # ----------------------------------------------------------------------------- statistics
+@pytest.mark.slow
 def test_imu_servo_esc_noise_statistics():
     config = preset("gps", gyro_bias_walk_rad_s2_rthz=0.0, accel_bias_walk_m_s3_rthz=0.0)
     rate = 250.0
@@ -175,6 +175,7 @@ def test_imu_servo_esc_noise_statistics():
     assert np.all(np.abs(servo.mean(axis=0)) < 5 * config.servo_noise_m / math.sqrt(n))
 
 
+@pytest.mark.slow
 def test_turn_on_biases_follow_configured_spread():
     config = preset("gps")
     suites = [SensorSuite(config, home=HOME, seed=s) for s in range(600)]
@@ -188,6 +189,7 @@ def test_turn_on_biases_follow_configured_spread():
     assert abs(gyro.mean()) < 4 * config.gyro_bias_std_rad_s / math.sqrt(gyro.size)
 
 
+@pytest.mark.slow
 def test_bias_random_walk_grows_with_sqrt_time():
     config = preset("gps", accel_bias_walk_m_s3_rthz=0.01, gyro_bias_walk_rad_s2_rthz=0.001)
     duration, rate = 100.0, 2.0  # the sample period is the caller's: 2 Hz frames here
@@ -205,6 +207,7 @@ def test_bias_random_walk_grows_with_sqrt_time():
     assert np.std(drift_a) == pytest.approx(0.01 * math.sqrt(t), rel=0.06)
 
 
+@pytest.mark.slow
 def test_gnss_error_is_time_correlated_with_configured_spread():
     for name in ("gps", "rtk"):
         g = preset(name).gnss
@@ -294,6 +297,7 @@ def test_mag_and_baro_rates_and_noise():
             assert f.mag_frd_gauss == prev.mag_frd_gauss
 
 
+@pytest.mark.slow
 def test_baro_drift_is_a_random_walk():
     config = preset("gps", baro_drift_pa_rts=2.0, baro_bias_std_pa=0.0)
     ends = []
@@ -341,16 +345,3 @@ def test_rotor_speed_telemetry_never_negative():
     assert min(min(s) for s in speeds) == 0.0 and max(max(s) for s in speeds) > 0.0
 
 
-def test_sample_cost_is_microseconds():
-    suite = SensorSuite(preset("mocap_gps"), home=HOME, seed=1)
-    truths = [_truth(i / 250.0) for i in range(5000)]
-    best = math.inf
-    for _ in range(3):
-        suite.reset()
-        t0 = time.perf_counter()
-        for t in truths:
-            suite.sample(t)
-        best = min(best, (time.perf_counter() - t0) / len(truths))
-    # measured about 4-5 us per frame with sitl._sensors_native, 11-14 us interpreted (MMC_NATIVE=0);
-    # the bound only catches a regression to small-numpy-array code (about 20x slower)
-    assert best < 60e-6

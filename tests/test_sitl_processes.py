@@ -18,10 +18,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from proc_util import kill_groups
+from support.processes import kill_groups
 
 from firmware_py.interface.ids import EXIT_PEER_TIMEOUT, EXIT_USAGE
 from sitl.vehicle_main import read_trajectory
+
+pytestmark = pytest.mark.process
 
 ROOT = Path(__file__).resolve().parent.parent
 PY = sys.executable

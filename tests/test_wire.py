@@ -7,7 +7,7 @@ import math
 from array import array
 
 import pytest
-from bit_util import bits as _bits
+from support.bits import bits as _bits
 
 from firmware_py.codegen import plain_slotted
 from firmware_py.interface import wire

@@ -22,10 +22,11 @@ from firmware_py.commander import Mode
 from firmware_py.interface.geodesy import ned_to_geodetic
 from firmware_py.mavlink import GcsService, LinkConfig
 
-from test_gcs_support import LOOPBACK, Runner, Vehicle, free_udp_port, make_vehicle
+from support.gcs_harness import LOOPBACK, Runner, Vehicle, free_udp_port, make_vehicle
 
 MAVPROXY = shutil.which("mavproxy.py") or str(Path(sys.executable).with_name("mavproxy.py"))
-pytestmark = pytest.mark.skipif(not Path(MAVPROXY).exists(), reason="MAVProxy is not installed")
+pytestmark = [pytest.mark.process, pytest.mark.client,
+              pytest.mark.skipif(not Path(MAVPROXY).exists(), reason="MAVProxy is not installed")]
 
 
 class MavProxy:

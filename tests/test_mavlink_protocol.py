@@ -20,7 +20,7 @@ from firmware_py.mavlink.mission_items import MAV_CMD_MMC_FIGURE8, MissionItem
 from firmware_py.mavlink.modes import MODES
 from firmware_py.mavlink.telemetry import CAPABILITIES
 
-from test_gcs_support import Client, make_vehicle, param_store
+from support.gcs_harness import Client, make_vehicle, param_store
 
 NAN = float("nan")
 
@@ -445,6 +445,7 @@ def test_takeoff_default_altitude_and_geofence_ceiling(vehicle):
     assert c.point.position[2] == pytest.approx(c.home_ned_m[2] - 1.2, abs=1e-6)
 
 
+@pytest.mark.slow
 def test_rtl_reposition_speed_home_and_command_int(flying):
     v = flying
     g = v.clients["gcs"]
@@ -560,6 +561,7 @@ def test_param_set_rejections_echo_unchanged_value(vehicle):
     assert vehicle.service.params.rejected == 5
 
 
+@pytest.mark.slow
 def test_lqr_weight_change_redesigns_gains_in_flight(flying):
     v = flying
     g = v.clients["gcs"]
@@ -779,6 +781,7 @@ def test_mission_protocol_errors(vehicle):
     assert vehicle.service.missions.upload is None
 
 
+@pytest.mark.slow
 def test_mission_flight_progress_set_current_and_denied_while_running(flying):
     v = flying
     g = v.clients["gcs"]

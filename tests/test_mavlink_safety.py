@@ -25,7 +25,7 @@ from firmware_py.mavlink.dialect import mavlink as M
 from firmware_py.mavlink.link import MAX_DATAGRAM
 from firmware_py.mavlink.signing import SigningError, signing_timestamp
 
-from test_gcs_support import Client, Runner, make_vehicle, param_store
+from support.gcs_harness import Client, Runner, make_vehicle, param_store
 
 KEY = key_from_passphrase("moving mass")
 OTHER_KEY = key_from_passphrase("not the key")
@@ -207,7 +207,7 @@ def test_key_files_and_unsigned_remote_link_refused(tmp_path):
     assert load_key(hex_file) == KEY and load_key(raw_file) == KEY
     with pytest.raises(SigningError):
         load_key(bad_file)
-    from test_gcs_support import Autopilot
+    from support.gcs_harness import Autopilot
 
     autopilot = Autopilot(params=param_store())
     links = [LinkConfig("gcs", ("127.0.0.1", 0), signing=Signing(key=KEY)), LinkConfig("api", ("0.0.0.0", 0))]
@@ -230,6 +230,7 @@ class FakeWall:
         return self.vehicle.time_s / self.speedup + self.offset
 
 
+@pytest.mark.slow
 def test_gcs_heartbeat_loss_is_timed_by_the_wall_clock_at_30x():
     v = make_vehicle(clients=("gcs",))
     wall = FakeWall(v, 30.0)
@@ -423,6 +424,8 @@ print(n)
 """
 
 
+@pytest.mark.slow
+@pytest.mark.process
 def test_flood_of_10000_messages_per_second_on_both_ports():
     v = make_vehicle()
     try:

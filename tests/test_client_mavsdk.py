@@ -29,7 +29,9 @@ from firmware_py.commander import Mode  # noqa: E402
 from firmware_py.interface.geodesy import ned_to_geodetic
 from firmware_py.mavlink import GcsService, LinkConfig  # noqa: E402
 
-from test_gcs_support import LOOPBACK, Runner, Vehicle, free_udp_port, make_vehicle  # noqa: E402
+from support.gcs_harness import LOOPBACK, Runner, Vehicle, free_udp_port, make_vehicle  # noqa: E402
+
+pytestmark = [pytest.mark.process, pytest.mark.client]
 
 NAN = float("nan")
 

@@ -58,6 +58,7 @@ def _plant() -> Plant:
     return Plant(wind=wind, seed=7, condition=["cond3"])
 
 
+@pytest.mark.slow
 @native
 def test_compiled_and_interpreted_plant_are_bit_identical(monkeypatch):
     compiled = _fly(_plant())

@@ -32,7 +32,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Any, Callable, Iterable, Mapping, Sequence
 
-from firmware_py.mavlink.dialect import mavlink
+from firmware_py.mavlink.dialect import FORCE_MAGIC, mavlink, reset_parser
 from firmware_py.mavlink.mission_items import MissionItem
 
 __all__ = [
@@ -70,7 +70,6 @@ MODES: dict[str, tuple[int, int]] = {
 }
 _MODE_NAMES = {v: k for k, v in MODES.items()}
 
-_FORCE_MAGIC = 21196.0
 _MAX_DATAGRAM = 8192
 _TEXTS_KEPT = 500
 _PARAM_INT_FORMATS = {
@@ -408,13 +407,9 @@ class Connection:
                 break
             if len(data) > _MAX_DATAGRAM:
                 continue
-            rx = self._rx
-            rx.buf = bytearray()
-            rx.buf_index = 0
-            rx.expected_length = mavlink.HEADER_LEN_V1 + 2
-            rx.have_prefix_error = False
+            reset_parser(self._rx)
             try:
-                msgs = rx.parse_buffer(data) or []
+                msgs = self._rx.parse_buffer(data) or []
             except Exception:  # a malformed datagram must not end the session
                 log.debug("unparsable datagram from %s", addr)
                 continue
@@ -833,11 +828,11 @@ class Connection:
     # ------------------------------------------------------------------ commands
     def arm(self, force: bool = False) -> None:
         """Arm (``force``: skip the pre-arm checks)."""
-        self.command_long(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0, _FORCE_MAGIC if force else 0.0)
+        self.command_long(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0, FORCE_MAGIC if force else 0.0)
 
     def disarm(self, force: bool = False) -> None:
         """Disarm (``force``: also in flight)."""
-        self.command_long(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0.0, _FORCE_MAGIC if force else 0.0)
+        self.command_long(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0.0, FORCE_MAGIC if force else 0.0)
 
     def takeoff(self, altitude_m: float = math.nan) -> None:
         """Take off to ``altitude_m`` above home (NaN: the MIS_TAKEOFF_ALT parameter)."""

@@ -39,6 +39,7 @@ from typing import Any, Callable, Mapping, Sequence
 
 from firmware_py.interface.ids import API_LOCAL_PORT, GCS_LOCAL_PORT, SIM_PORT
 from firmware_py.interface.process import child_env, die_with_parent, python_module
+from firmware_py.mavlink.dialect import mavlink
 
 from .connection import Connection, FlightAborted, GcsError, VehicleLost, WaitTimeout
 from .metrics import MetricsError, compute_metrics
@@ -80,7 +81,6 @@ CONTROLLER_MODES = {"lqr": 0, "paper": 1}
 _RECORDING_RATES = {"POSITION_TARGET_LOCAL_NED": 50.0, "LOCAL_POSITION_NED": 50.0, "SYS_STATUS": 10.0}
 
 _LOOPBACK = "127.0.0.1"
-_DO_FIGURE_EIGHT = 35
 
 
 def paper_spec(omega_rad_s: float = 0.4, loops: int = 1, ramp_periods: float = 1.0) -> Figure8Spec:
@@ -188,7 +188,7 @@ def fly_mission(conn: Connection, spec: Figure8Spec, *, params: Mapping[str, flo
     if controller is not None:
         params["SYS_CTRL_MODE"] = CONTROLLER_MODES[controller]
     items = figure8_items(spec)
-    figure_seq = next(i.seq for i in items if i.command in (MAV_CMD_MMC_FIGURE8, _DO_FIGURE_EIGHT))
+    figure_seq = next(i.seq for i in items if i.command in (MAV_CMD_MMC_FIGURE8, mavlink.MAV_CMD_DO_FIGURE_EIGHT))
     ramp, steady, total = figure8_timing(spec)
     # The MMC item with the current heading starts its manoeuvre at once; otherwise a turn or
     # an approach comes first and only the item's end fixes the timing.

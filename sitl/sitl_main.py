@@ -26,8 +26,8 @@ from firmware_py.interface.ids import (
     API_PORT, EXIT_ERROR, EXIT_OK, EXIT_PEER_ABORTED, EXIT_USAGE, GCS_PORT, sim_port, system_id,
 )
 from firmware_py.interface.process import (
-    SPIN_AUTO_S, child_env, die_with_parent, format_spin, nonnegative_float, parse_cpus, parse_home, parse_spin,
-    pin_cpus, positive_float, python_module,
+    add_lockstep_options, child_env, die_with_parent, format_spin, nonnegative_float, parse_home, pin_cpus,
+    positive_float, python_module,
 )
 from firmware_py.interface.transport import PeerAborted
 from .vehicle_main import add_vehicle_options
@@ -51,16 +51,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--speedup", type=nonnegative_float, default=1.0,
                         help="1: real time (default), N: N times faster, 0: as fast as possible")
     parser.add_argument("--duration", type=positive_float, help="stop after this many seconds of vehicle time")
-    parser.add_argument("--peer-timeout", type=positive_float, default=1.5,
-                        help="wall-clock seconds without the peer before either program gives up")
-    parser.add_argument("--start-timeout", type=positive_float, default=30.0,
-                        help="wall-clock seconds the programs wait for each other at start")
-    parser.add_argument("--spin", type=parse_spin, default=(SPIN_AUTO_S, True), metavar="auto|S",
-                        help="busy-poll of each program's socket before blocking: auto (default: 0.2 ms while the "
-                             "peer answers within it, as at --speedup 0), S seconds before every receive, 0 never")
-    parser.add_argument("--cpu", type=parse_cpus,
-                        help="pin both programs to these CPUs, e.g. 0 (a CPU of its own for each of several "
-                             "simulations running side by side; default: the scheduler places them)")
+    add_lockstep_options(parser, launcher=True)
     parser.add_argument("--split-cpus", type=_cpu_pair, metavar="V,A",
                         help="pin the vehicle to CPU V and the autopilot to CPU A (with --spin 0.002 the fastest "
                              "lockstep at --speedup 0 on a machine with two free cores, which stay fully busy)")

@@ -21,7 +21,7 @@ from .geodesy import Home
 from .transport import LinkError
 
 __all__ = [
-    "SPIN_AUTO_S", "StopRequested", "add_link_options", "child_env", "die_with_parent", "format_spin",
+    "SPIN_AUTO_S", "StopRequested", "add_link_options", "add_lockstep_options", "child_env", "die_with_parent", "format_spin",
     "install_stop_handlers", "nonnegative_float", "parse_cpus", "parse_home", "parse_spin", "pin_cpus",
     "positive_float", "python_module", "write_stats",
 ]
@@ -128,20 +128,47 @@ def _allowed_cpus() -> str:
         return "unknown"
 
 
+#: The options of the lockstep between vehicle and autopilot, declared once for the two
+#: programs and for the launcher that passes them on (``mmc-sitl``): name, argparse
+#: keywords, and the help as each program says it and as the launcher says it.
+_LOCKSTEP_OPTIONS = (
+    ("--peer-timeout", {"type": positive_float, "default": 1.5},
+     "wall-clock seconds without the peer before giving up with an error (default 1.5)",
+     "wall-clock seconds without the peer before either program gives up"),
+    ("--start-timeout", {"type": positive_float, "default": 30.0},
+     "wall-clock seconds to wait for the peer to appear",
+     "wall-clock seconds the programs wait for each other at start"),
+    ("--spin", {"type": parse_spin, "default": (SPIN_AUTO_S, True), "metavar": "auto|S"},
+     ("busy-poll the socket before blocking: auto (default: 0.2 ms while the peer answers within it, as at "
+      "--speedup 0), S seconds before every receive, 0 never"),
+     ("busy-poll of each program's socket before blocking: auto (default: 0.2 ms while the peer answers within "
+      "it, as at --speedup 0), S seconds before every receive, 0 never")),
+    ("--cpu", {"type": parse_cpus},
+     ("pin the program to these CPUs, e.g. 0 (give both programs the same ones: a hand-over between two CPUs "
+      "costs a wake-up; default: the scheduler places them)"),
+     ("pin both programs to these CPUs, e.g. 0 (a CPU of its own for each of several simulations running side "
+      "by side; default: the scheduler places them)")),
+)
+
+
+def add_lockstep_options(parser: argparse.ArgumentParser, *, launcher: bool = False) -> None:
+    """``--peer-timeout``, ``--start-timeout``, ``--spin`` and ``--cpu``.
+
+    Parameters
+    ----------
+    parser : argparse.ArgumentParser
+    launcher : bool
+        Word the help for ``mmc-sitl``, which passes the options on to both programs.
+    """
+    for name, keywords, program_help, launcher_help in _LOCKSTEP_OPTIONS:
+        parser.add_argument(name, **keywords, help=launcher_help if launcher else program_help)
+
+
 def add_link_options(parser: argparse.ArgumentParser) -> None:
     """Sim-link options shared by ``mmc-vehicle`` and ``mmc-autopilot``."""
     parser.add_argument("-i", "--instance", type=int, default=0,
                         help="instance N: sim port 4560+N, system id 1+N")
-    parser.add_argument("--peer-timeout", type=positive_float, default=1.5,
-                        help="wall-clock seconds without the peer before giving up with an error (default 1.5)")
-    parser.add_argument("--start-timeout", type=positive_float, default=30.0,
-                        help="wall-clock seconds to wait for the peer to appear")
-    parser.add_argument("--spin", type=parse_spin, default=(SPIN_AUTO_S, True), metavar="auto|S",
-                        help="busy-poll the socket before blocking: auto (default: 0.2 ms while the peer answers "
-                             "within it, as at --speedup 0), S seconds before every receive, 0 never")
-    parser.add_argument("--cpu", type=parse_cpus,
-                        help="pin the program to these CPUs, e.g. 0 (give both programs the same ones: a hand-over "
-                             "between two CPUs costs a wake-up; default: the scheduler places them)")
+    add_lockstep_options(parser)
     parser.add_argument("--stats-json", help="write the link counters and the outcome to this JSON file at exit")
     parser.add_argument("--test-drop-rate", type=float, default=0.0,
                         help="TEST ONLY: drop this fraction of outgoing sim-link datagrams")

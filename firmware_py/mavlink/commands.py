@@ -21,15 +21,13 @@ from dataclasses import dataclass
 from firmware_py.commander import Mode, Result
 from firmware_py.interface.geodesy import geodetic_to_ned
 
-from .dialect import mavlink
+from .dialect import FORCE_MAGIC, mavlink
 from .modes import MODES, decode_custom_mode, decode_standard_mode
 
 __all__ = ["CommandService", "FORCE_MAGIC"]
 
 log = logging.getLogger(__name__)
 
-#: MAV_CMD_COMPONENT_ARM_DISARM param2 that forces (arm without checks, disarm in flight).
-FORCE_MAGIC = 21196
 _RETRY_WINDOW_S = 1.5
 _INT32_MAX = 2**31 - 1
 _CONFIRMATION_WINDOW_S = 5.0

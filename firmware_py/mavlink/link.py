@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 
 from firmware_py.interface.framing import WIRE_MESSAGE_IDS, Packer, pymavlink_message
 
-from .dialect import mavlink
+from .dialect import mavlink, reset_parser
 from .signing import Signing
 
 __all__ = ["BUNDLE_BYTES", "LinkConfig", "LinkCounters", "UdpLink", "MAX_DATAGRAM"]
@@ -214,10 +214,7 @@ class UdpLink:
         """Parse one datagram; return True if it held at least one accepted message."""
         c = self.counters
         rx = self._rx
-        rx.buf = bytearray()
-        rx.buf_index = 0
-        rx.expected_length = mavlink.HEADER_LEN_V1 + 2
-        rx.have_prefix_error = False
+        reset_parser(rx)
         try:
             msgs = rx.parse_buffer(data) or []
         except Exception as exc:  # a parser bug must not take the autopilot down

@@ -230,7 +230,7 @@ def _summary_table(runs) -> str:
 def _fly(args: argparse.Namespace) -> int:
     from .connection import Connection, GcsError, VehicleLost, parse_endpoint
     from .missions import MissionOptionError, check_mission, describe_items, figure8_items, figure8_spec
-    from .paper import analyse_run, controller_of, expected_flight_s, fly_mission
+    from .flight import analyse_run, controller_of, expected_flight_s, fly_mission
     from .progress import ProgressBar
     from .recorder import Recorder, RecorderError
     from .report import write_summary

@@ -25,9 +25,10 @@ from pymavlink import mavutil
 
 from gcs.metrics import compute_metrics
 from gcs.missions import describe_items, figure8_spec, square_items
-from gcs.paper import PAPER_PARAMS, PaperConfig, SitlProcess, free_instance, run_paper
+from gcs.paper import PAPER_PARAMS, PaperConfig, run_paper
 from gcs.recorder import Recorder, load_table
 from gcs.report import validate_summary
+from gcs.sitl_process import SitlProcess, free_instance
 
 pytestmark = pytest.mark.process
 

@@ -27,9 +27,9 @@ import pytest
 from gcs import cli
 from gcs.metrics import compute_metrics
 from gcs.missions import MissionOptionError, check_mission, figure8_items, figure8_spec
-from gcs.paper import SitlProcess, free_instance
 from gcs.recorder import COLUMNS, load_table
 from gcs.report import validate_summary
+from gcs.sitl_process import SitlProcess, free_instance
 
 pytestmark = pytest.mark.process
 

@@ -184,7 +184,7 @@ def bench_inprocess(sim_s: float, autopilot: str, gcs: bool = True) -> float:
 
 def bench_parts(frames: int, autopilot: str) -> tuple[float, float]:
     """Per-frame cost in microseconds of the vehicle alone (plant + sensors) and of the autopilot step."""
-    from firmware_py.autopilot_main import StandInAutopilot
+    from firmware_py.standin import StandInAutopilot
     from firmware_py.interface.hil_codec import quantise_frame
     from firmware_py.interface.messages import ActuatorCommand
     from sitl.plant import Plant

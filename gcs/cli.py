@@ -229,9 +229,9 @@ def _summary_table(runs) -> str:
 # ---------------------------------------------------------------------------------- fly
 def _fly(args: argparse.Namespace) -> int:
     from .connection import Connection, GcsError, VehicleLost, parse_endpoint
+    from .console import Progress
     from .missions import MissionOptionError, check_mission, describe_items, figure8_items, figure8_spec
     from .flight import analyse_run, controller_of, expected_flight_s, fly_mission
-    from .progress import ProgressBar
     from .recorder import Recorder, RecorderError
     from .report import write_summary
 
@@ -265,14 +265,13 @@ def _fly(args: argparse.Namespace) -> int:
     outcome = None
     controller = args.controller
     expected = expected_flight_s(spec, params)
-    bar = ProgressBar(expected, "fly", enabled=not args.no_progress)
     phase = {"name": "connecting"}
     try:
         try:
             conn = Connection(endpoint, recorder=recorder, stall_timeout_s=args.link_timeout)
         except GcsError as exc:
             return _error(str(exc), EXIT_VEHICLE)
-        with conn:
+        with conn, Progress(expected, "fly", unit="s", precision=1, enabled=not args.no_progress) as bar:
             t0 = {"t": None}
 
             def tick(state) -> None:
@@ -281,13 +280,14 @@ def _fly(args: argparse.Namespace) -> int:
                 if t0["t"] is None:
                     t0["t"] = state.time_s
                 elapsed = state.time_s - t0["t"]
-                bar.update(elapsed, f"t {state.time_s:6.1f} s  {phase['name']}", phase=phase["name"])
+                bar.update(elapsed, f"t {state.time_s:6.1f} s  {phase['name']}")
 
             def on_phase(name: str) -> None:
                 phase["name"] = name
                 tick(conn.state)
 
             conn.on_tick = tick
+            bar.update(0.0, phase["name"])
             try:
                 conn.connect(args.connect_timeout)
                 if controller is None:

@@ -22,20 +22,21 @@ from __future__ import annotations
 import concurrent.futures
 import contextlib
 import logging
+import logging.handlers
 import math
 import multiprocessing
 import os
+import queue
 import signal
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 from .connection import FlightAborted, GcsError
+from .console import Progress
 from .flight import PARAM_DEFAULTS, FlightOutcome, analyse_run, expected_flight_s, fly_mission
 from .missions import Figure8Spec, check_mission, figure8_items, figure8_spec, figure8_timing
-from .progress import ProgressBar
 from .recorder import Recorder, RecorderError, load_table
 from .report import CONDITION_NAMES, CONTROLLER_NAMES, RunResult, write_summary
 from .sitl_process import SitlProcess, free_instance
@@ -143,16 +144,16 @@ class _Case:
 
 def _fly_case(case: _Case, out_dir: str, config: PaperConfig, spec: Figure8Spec) -> dict[str, Any]:
     """One run in a worker process: SITL, session, recording, analysis. Returns a picklable summary."""
-    queue = _progress_queue
+    reports = _progress_queue
     started = time.monotonic()
     run_dir = Path(out_dir) / case.key
     run_dir.mkdir(parents=True, exist_ok=True)
     expected = expected_flight_s(spec, {**PARAM_DEFAULTS, **config.params}, config.stop_after_window)
 
     def report(t: float | None, text: str) -> None:
-        if queue is not None:
+        if reports is not None:
             with contextlib.suppress(Exception):
-                queue.put((case.key, t if t is not None else 0.0, expected, text))
+                reports.put((case.key, t if t is not None else 0.0, expected, text))
 
     options = ["--condition", case.condition, "--controller", case.controller, "--sensors", config.sensors,
                "--seed", str(config.seed)]
@@ -205,12 +206,28 @@ def _fly_case(case: _Case, out_dir: str, config: PaperConfig, spec: Figure8Spec)
 _progress_queue = None
 
 
-def _worker_init(level: int, queue) -> None:
+def _worker_init(level: int, progress_queue, log_queue) -> None:
+    """In each worker: progress reports to ``progress_queue``, log records to ``log_queue``.
+
+    The records are written by the parent (:func:`_relay_logs`), with its handlers, so that
+    they go above its progress bar instead of through it.
+    """
     global _progress_queue
-    _progress_queue = queue
-    logging.basicConfig(level=level, format="%(asctime)s %(processName)s %(name)s %(levelname)s: %(message)s",
-                        stream=sys.stderr)
+    _progress_queue = progress_queue
+    root = logging.getLogger()
+    root.handlers = [logging.handlers.QueueHandler(log_queue)]
+    root.setLevel(level)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def _relay_logs(log_queue) -> None:
+    """Hand the workers' log records waiting in ``log_queue`` to this process's loggers."""
+    while True:
+        try:
+            record = log_queue.get_nowait()
+        except queue.Empty:
+            return
+        logging.getLogger(record.name).handle(record)
 
 
 def run_paper(out_dir: str | Path = "results/paper", config: PaperConfig | None = None, *,
@@ -223,7 +240,7 @@ def run_paper(out_dir: str | Path = "results/paper", config: PaperConfig | None 
         Output folder (created; files of an earlier run are replaced).
     config : PaperConfig, optional
     progress : bool
-        Show a progress bar on stderr.
+        Show a progress bar on stderr (when it is a terminal: see :class:`gcs.console.Progress`).
     log_level : int
         Logging level of the worker processes.
 
@@ -255,42 +272,46 @@ def run_paper(out_dir: str | Path = "results/paper", config: PaperConfig | None 
     jobs = config.jobs or os.cpu_count() or 1
     jobs = max(1, min(jobs, len(cases)))
     started = time.monotonic()
-    bar = ProgressBar(len(cases), "paper", enabled=progress)
     method = "fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn"
     ctx = multiprocessing.get_context(method)
-    manager_queue = ctx.Queue()
+    progress_queue = ctx.Queue()
+    log_queue = ctx.Queue()
     live: dict[str, tuple[float, float, str]] = {}
     outputs: list[dict[str, Any]] = []
     with concurrent.futures.ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=_worker_init,
-                                                initargs=(log_level, manager_queue)) as pool:
+                                                initargs=(log_level, progress_queue, log_queue)) as pool:
         futures = {pool.submit(_fly_case, case, str(out), config, spec): case for case in cases}
         pending = set(futures)
-        try:
-            while pending:
-                done, pending = concurrent.futures.wait(pending, timeout=0.2)
-                for fut in done:
-                    case = futures[fut]
-                    try:
-                        outputs.append(fut.result())
-                    except Exception as exc:  # a worker crashed: record the run as failed
-                        log.error("%s failed: %s", case.key, exc)
-                        outputs.append({"case": case, "result": None, "status": f"error: {exc}", "wall_s": math.nan,
-                                        "sim_s": math.nan})
-                    live.pop(case.key, None)
-                while not manager_queue.empty():
-                    with contextlib.suppress(Exception):
-                        key, t, expected, text = manager_queue.get_nowait()
-                        if any(o["case"].key == key for o in outputs):
-                            continue
-                        live[key] = (t, expected, text)
-                fraction = sum(min(t / e, 0.99) for t, e, _ in live.values() if e > 0)
-                bar.update(len(outputs) + fraction,
-                           " | ".join(f"{k} {t:4.0f}/{e:.0f} s" for k, (t, e, _) in sorted(live.items())))
-        except KeyboardInterrupt:
-            for fut in pending:
-                fut.cancel()
-            raise
-    bar.close(f"{len(outputs)} runs in {time.monotonic() - started:.0f} s")
+        # The bar (and its hold on console logging) starts after the workers have been forked.
+        with Progress(len(cases), "paper", unit="run", enabled=progress) as bar:
+            try:
+                while pending:
+                    done, pending = concurrent.futures.wait(pending, timeout=0.2)
+                    for fut in done:
+                        case = futures[fut]
+                        try:
+                            outputs.append(fut.result())
+                        except Exception as exc:  # a worker crashed: record the run as failed
+                            log.error("%s failed: %s", case.key, exc)
+                            outputs.append({"case": case, "result": None, "status": f"error: {exc}",
+                                            "wall_s": math.nan, "sim_s": math.nan})
+                        live.pop(case.key, None)
+                    _relay_logs(log_queue)
+                    while not progress_queue.empty():
+                        with contextlib.suppress(Exception):
+                            key, t, expected, text = progress_queue.get_nowait()
+                            if any(o["case"].key == key for o in outputs):
+                                continue
+                            live[key] = (t, expected, text)
+                    fraction = sum(min(t / e, 0.99) for t, e, _ in live.values() if e > 0)
+                    bar.update(len(outputs) + fraction,
+                               " | ".join(f"{k} {t:4.0f}/{e:.0f} s" for k, (t, e, _) in sorted(live.items())))
+            except KeyboardInterrupt:
+                for fut in pending:
+                    fut.cancel()
+                raise
+            bar.close(f"{len(outputs)} runs in {time.monotonic() - started:.0f} s")
+    _relay_logs(log_queue)
     runs = [o["result"] for o in outputs if o["result"] is not None]
     failed = [(o["case"].key, o["status"]) for o in outputs
               if o["result"] is None or (o["status"] != "ok" and not o.get("aborted"))]

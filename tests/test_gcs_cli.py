@@ -5,19 +5,26 @@ flight, an unwritable output folder and a full disk (RLIMIT_FSIZE) end the comma
 clear message and a non-zero status, with everything recorded up to then flushed and
 readable. The ground station runs as a subprocess (``python -m gcs.cli``, the code behind
 the ``mmc-gcs`` script) against real ``mmc-sitl`` processes; every process is stopped in
-``finally`` (by pid and process group), and every wait is bounded.
+``finally`` (by pid and process group), and every wait is bounded. On a pseudo-terminal it
+draws its progress bar; into a file, or with ``--no-progress``, nothing of it.
 """
 
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import json
 import os
+import pty
+import re
 import resource
 import signal
 import socket
+import struct
 import subprocess
 import sys
+import termios
+import threading
 import time
 from pathlib import Path
 
@@ -55,6 +62,50 @@ def gcs_process(args, log_path: Path, preexec_fn=None, cwd=None):
                 with contextlib.suppress(ProcessLookupError):
                     os.killpg(proc.pid, signal.SIGKILL)
                 proc.wait(timeout=10)
+
+
+@contextlib.contextmanager
+def gcs_on_terminal(args, columns: int = 160):
+    """``mmc-gcs`` with stdout and stderr on a pseudo-terminal, as a person runs it.
+
+    Yields ``(proc, screen)``; ``screen()`` is everything it printed, complete once the
+    block has ended (the process is killed on exit if still running).
+    """
+    master, slave = pty.openpty()
+    fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 40, columns, 0, 0))
+    try:
+        proc = subprocess.Popen(GCS + list(args), stdin=subprocess.DEVNULL, stdout=slave, stderr=slave,
+                                process_group=0)
+    finally:
+        os.close(slave)
+    chunks: list[bytes] = []
+
+    def read() -> None:
+        while True:
+            try:
+                data = os.read(master, 65536)
+            except OSError:  # EIO: every writer has closed the terminal
+                return
+            if not data:
+                return
+            chunks.append(data)
+
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
+    try:
+        yield proc, lambda: b"".join(chunks).decode("utf-8", "replace")
+    finally:
+        if proc.poll() is None:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=10)
+        reader.join(timeout=10)
+        os.close(master)
+
+
+def screen_lines(text: str) -> list[str]:
+    """A terminal's output as the lines and redraws it showed (carriage returns split, padding dropped)."""
+    return [f.rstrip() for f in re.split(r"[\r\n]", text) if f.strip()]
 
 
 @contextlib.contextmanager
@@ -217,6 +268,31 @@ def test_unreachable_sitl(tmp_path, capsys):
     assert_recording_readable(out, rows_at_least=0)
 
 
+@pytest.mark.parametrize("no_progress", [False, True], ids=["bar", "--no-progress"])
+def test_on_a_terminal_the_bar_shows_while_connecting_and_gives_way_to_the_error(tmp_path, no_progress):
+    args = ["fly", "--connect", f"udpin:127.0.0.1:{free_udp_port()}", "--connect-timeout", "1",
+            "--out", str(tmp_path / "out")] + (["--no-progress"] if no_progress else [])
+    with gcs_on_terminal(args) as (proc, screen):
+        status = proc.wait(timeout=30)
+    lines = screen_lines(screen())
+    assert status == cli.EXIT_VEHICLE, lines
+    assert [line for line in lines if line.startswith("mmc-gcs: error: no autopilot HEARTBEAT")], lines
+    bars = [line for line in lines if "%|" in line]
+    if no_progress:
+        assert bars == []
+    else:
+        assert bars and all(line.startswith("fly:   0%|") for line in bars) and bars[-1].endswith("connecting")
+
+
+def test_off_a_terminal_no_bar_is_written(tmp_path):
+    with gcs_process(["fly", "--connect", f"udpin:127.0.0.1:{free_udp_port()}", "--connect-timeout", "1",
+                      "--out", str(tmp_path / "out")], tmp_path / "gcs.log") as proc:
+        status = proc.wait(timeout=30)
+    log = (tmp_path / "gcs.log").read_text()
+    assert status == cli.EXIT_VEHICLE and "no autopilot HEARTBEAT" in log
+    assert "%|" not in log and "\r" not in log
+
+
 def test_unwritable_output_folder(tmp_path, capsys):
     blocker = tmp_path / "a-file"
     blocker.write_text("not a folder")
@@ -293,6 +369,22 @@ def test_fly_records_the_paper_figure8_and_lands_at_its_start(tmp_path):
     assert np.linalg.norm(pos[-1, :2] - pos[0, :2]) < 2.0
     assert abs(pos[-1, 2] - pos[0, 2]) < 0.1
     assert table["armed"][-1] == 0
+
+
+def test_fly_on_a_terminal_draws_the_bar_to_the_end(tmp_path):
+    out = tmp_path / "fly"
+    port = free_udp_port()
+    with gcs_on_terminal(["fly", "--connect", f"udpin:127.0.0.1:{port}", "--out", str(out)]) as (proc, screen):
+        with external_sitl(tmp_path, port):
+            status = wait_for(lambda: proc.poll() is not None, 120.0, "the flight") and proc.returncode
+    lines = screen_lines(screen())
+    assert status == cli.EXIT_OK, lines
+    bars = [line for line in lines if line.startswith("fly: ") and "%|" in line]
+    assert any(line.endswith("flying the figure-8") for line in bars), bars
+    assert re.fullmatch(r"fly: 100%\|.*\| ([\d.]+)/\1 s \[\d\d:\d\d<00:00, +[\d.]+s/s\], ok at t = [\d.]+ s",
+                        bars[-1]), bars[-1]
+    assert [line for line in lines if line.startswith("figure-8 flown")], lines  # on a line of its own
+    assert f"results: {out}" in lines
 
 
 def test_paper_command_from_another_folder(tmp_path):

@@ -33,7 +33,13 @@ __all__ = ["Progress"]
 
 
 class _Bar(tqdm):
-    """tqdm with the fields ``{count}`` and ``{of}``: the count and the total as :class:`Progress` formats them."""
+    """tqdm with the fields ``{count}`` and ``{of}``: the count and the total as :class:`Progress` formats them.
+
+    Redrawn by time only (``miniters=0``), so tqdm's monitor thread, which only lowers
+    ``miniters``, is not started: a bar starts no thread (the paper run forks its workers).
+    """
+
+    monitor_interval = 0
 
     def __init__(self, *args, count_format: Callable[[float], str], total_format: Callable[[float], str],
                  **kwargs) -> None:
@@ -97,7 +103,7 @@ class Progress:
             count_format = total_format = lambda n: f"{n:.{precision}f}"
         counts = "{count}/{of}" + (f" {unit}" if unit else "")
         self._bar = _Bar(total=self.total, desc=label, unit=unit, file=self.stream, dynamic_ncols=True,
-                         mininterval=min_interval_s, leave=True, count_format=count_format,
+                         mininterval=min_interval_s, miniters=0, leave=True, count_format=count_format,
                          total_format=total_format,
                          bar_format="{desc}: {percentage:3.0f}%|{bar}| " + counts + " [{elapsed}<{remaining}, "
                                     "{rate_fmt}]{postfix}")

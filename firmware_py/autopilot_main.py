@@ -35,6 +35,7 @@ from firmware_py.interface.process import (
 from firmware_py.interface.transport import LinkError
 
 from firmware_py.hil_link import AutopilotLink, FlightSoftware, LinkService
+from firmware_py.mavlink.signing_options import add_gcs_signing_options, gcs_signing, prepare_gcs_signing
 
 __all__ = ["SCRIPTS", "StandInAutopilot", "TakeoffHoverLand", "add_software_options", "build_services",
            "build_software", "main"]
@@ -343,6 +344,7 @@ def add_software_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-gcs", action="store_true", help="run without the ground-station links")
     parser.add_argument("--param-file", help="JSON file the parameters persist to across restarts "
                                              "(default: none, every run starts from the declared defaults)")
+    add_gcs_signing_options(parser)
 
 
 def build_services(args: argparse.Namespace, software: FlightSoftware) -> list[LinkService]:
@@ -363,7 +365,8 @@ def build_services(args: argparse.Namespace, software: FlightSoftware) -> list[L
         i = getattr(args, "instance", 0) or 0
         gcs_port = args.gcs_port if args.gcs_port is not None else GCS_PORT
         api_port = args.api_port if args.api_port is not None else API_PORT + i
-        links = [LinkConfig("gcs", ("127.0.0.1", GCS_LOCAL_PORT + i), ("127.0.0.1", gcs_port)),
+        links = [LinkConfig("gcs", ("127.0.0.1", GCS_LOCAL_PORT + i), ("127.0.0.1", gcs_port),
+                            signing=gcs_signing(args, i)),
                  LinkConfig("api", ("127.0.0.1", API_LOCAL_PORT + i), ("127.0.0.1", api_port))]
         service = GcsService(software.autopilot, links, instance=i)
         services.append(TruthForwarder(service, software))  # queues the truth for the service's poll
@@ -448,9 +451,12 @@ def main(argv: list[str] | None = None) -> int:
         pin_cpus(args.cpu)
         airframe = load_airframe(args.airframe) if args.airframe else reference_airframe()
         home = parse_home(args.home)
+        signing_note = prepare_gcs_signing(args, args.instance)
     except (AirframeError, LinkError, ValueError) as exc:
         log.error("%s", exc)
         return EXIT_USAGE
+    if signing_note:
+        log.info("%s", signing_note)
     if args.gcs_port is None:
         args.gcs_port = GCS_PORT
     if args.api_port is None:

@@ -30,6 +30,7 @@ from firmware_py.interface.process import (
     pin_cpus, positive_float, python_module,
 )
 from firmware_py.interface.transport import PeerAborted
+from firmware_py.mavlink.signing_options import gcs_signing_argv, prepare_gcs_signing
 from .vehicle_main import add_vehicle_options
 
 __all__ = ["autopilot_argv", "build_parser", "main", "vehicle_argv"]
@@ -126,7 +127,7 @@ def autopilot_argv(args: argparse.Namespace) -> list[str]:
     if args.script:
         argv += ["--script", args.script, "--script-alt", repr(args.script_alt),
                  "--script-hover", repr(args.script_hover), "--script-give-up", repr(args.script_give_up)]
-    return argv + _common(args, 1)
+    return argv + gcs_signing_argv(args) + _common(args, 1)
 
 
 def _run_inprocess(args: argparse.Namespace) -> int:
@@ -174,6 +175,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.split_cpus is not None and not set(args.split_cpus) <= os.sched_getaffinity(0):
             raise ValueError(f"--split-cpus {args.split_cpus[0]},{args.split_cpus[1]}: CPUs allowed here are "
                              f"{sorted(os.sched_getaffinity(0))}")
+        signing_note = prepare_gcs_signing(args, args.instance)
     except ValueError as exc:
         log.error("%s", exc)
         return EXIT_USAGE
@@ -182,6 +184,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.api_port is None:
         args.api_port = API_PORT + args.instance
     if args.inprocess:
+        if signing_note:
+            log.info("%s", signing_note)
         return _run_inprocess(args)
 
     stop = {"signal": None}
@@ -208,6 +212,7 @@ def main(argv: list[str] | None = None) -> int:
           f"  sim link:       udp 127.0.0.1:{sim_port(args.instance)} (vehicle) <-> autopilot\n"
           f"  QGroundControl: UDP {args.gcs_port} (QGroundControl's default; it connects by itself)\n"
           f"  MAVSDK:         udpin://0.0.0.0:{args.api_port}\n"
+          f"  signing:        {signing_note or 'no GCS link'}\n"
           f"  speedup {args.speedup:g}; Ctrl-C stops both", flush=True)
     while stop["signal"] is None:
         done = [name for name, p in children.items() if p.poll() is not None]

@@ -1,4 +1,4 @@
-"""Test tiers (markers) and the import path of the shared helpers (tests/support/).
+"""Test tiers (markers), the import path of the shared helpers (tests/support/), a private state folder.
 
 * ``slow``: an in-process flight or a statistics run that takes a second or more;
 * ``process``: starts programs (the SITL, the ground station, a flooder) as child processes;
@@ -9,6 +9,8 @@ cores); plain ``python -m pytest`` runs everything, as CI does.
 """
 
 from __future__ import annotations
+
+import os
 
 import pytest
 
@@ -24,3 +26,19 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
     for item in items:
         if item.get_closest_marker("client") is not None and item.get_closest_marker("process") is None:
             item.add_marker(pytest.mark.process)
+
+
+@pytest.fixture(autouse=True, scope="session")
+def _private_state_folder(tmp_path_factory):
+    """The programs keep the GCS signing key in the user's state folder: the tests get one of their own.
+
+    Set for the whole session (the programs the tests start inherit it), so a key provisioned by
+    a test, or by the user's own runs, never decides whether another test's GCS link signs.
+    """
+    before = os.environ.get("XDG_STATE_HOME")
+    os.environ["XDG_STATE_HOME"] = str(tmp_path_factory.mktemp("state"))
+    yield
+    if before is None:
+        os.environ.pop("XDG_STATE_HOME", None)
+    else:
+        os.environ["XDG_STATE_HOME"] = before

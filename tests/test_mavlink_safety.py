@@ -204,6 +204,10 @@ def test_key_files_and_unsigned_remote_link_refused(tmp_path):
     save_key(hex_file, KEY)
     raw_file.write_bytes(KEY)
     bad_file.write_text("0123")
+    with pytest.raises(SigningError, match="chmod 600"):  # written with the umask: readable by others
+        load_key(raw_file)
+    raw_file.chmod(0o600)
+    bad_file.chmod(0o600)
     assert load_key(hex_file) == KEY and load_key(raw_file) == KEY
     with pytest.raises(SigningError):
         load_key(bad_file)

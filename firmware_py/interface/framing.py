@@ -20,7 +20,7 @@ from pymavlink.generator import mavcrc
 
 from firmware_py.codegen import load_native
 
-__all__ = ["DatagramParser", "LinkStats", "NATIVE_CODEC", "Packer", "WIRE_MESSAGE_IDS", "pymavlink_message"]
+__all__ = ["DatagramParser", "LinkStats", "NATIVE_CODEC", "Packer", "WIRE_MESSAGE_IDS", "crc16", "pymavlink_message"]
 
 #: MAVLink 2 framing: magic, then length, incompatibility and compatibility flags, sequence,
 #: system, component, 24-bit message id; payload; CRC-16/MCRF4XX over all but the magic and
@@ -110,6 +110,8 @@ def _crc16_python(data: bytes, crc: int) -> int:
 
 #: CRC-16/MCRF4XX of ``(data, initial value)``: fastcrc's, as pymavlink uses it.
 _crc16 = mavcrc.mcrf4xx or _crc16_python
+#: The frame checksum, for code that finishes frames itself (signing, firmware_py.mavlink.signing).
+crc16 = _crc16
 
 
 def _crc_steps(byte: int) -> list[int]:

@@ -20,12 +20,12 @@ import socket
 import time
 from dataclasses import dataclass, field
 
-from firmware_py.interface.framing import WIRE_MESSAGE_IDS, Packer, pymavlink_message
+from firmware_py.interface.framing import WIRE_MESSAGE_IDS, Packer
 
 from .dialect import mavlink
 from .signing import Signing
 
-__all__ = ["BUNDLE_BYTES", "LinkConfig", "LinkCounters", "UdpLink", "MAX_DATAGRAM"]
+__all__ = ["BUNDLE_BYTES", "MAX_DATAGRAM", "LinkConfig", "LinkCounters", "UdpLink"]
 
 log = logging.getLogger(__name__)
 
@@ -267,21 +267,11 @@ class UdpLink:
             del self.peers[addr]
 
     def pack(self, msg) -> bytes:
-        """Encode ``msg`` as this link's next frame (sequence number, signature)."""
+        """Encode ``msg`` as this link's next unsigned frame (sequence number); a signing link
+        signs it when it leaves (:meth:`Signing.sign <firmware_py.mavlink.signing.Signing.sign>`)."""
         tx = self._tx
-        sig = self.signing
-        if sig is not None and sig.key is not None:
-            tx.signing.secret_key = sig.key
-            tx.signing.sign_outgoing = True
-            tx.signing.link_id = sig.link_id
-            tx.signing.timestamp = max(tx.signing.timestamp, sig.timestamp)
-        else:
-            tx.signing.secret_key = None
-            tx.signing.sign_outgoing = False
         buf = msg.pack(tx)
         tx.seq = (tx.seq + 1) & 0xFF
-        if sig is not None and sig.key is not None:
-            sig.timestamp = max(sig.timestamp, tx.signing.timestamp)
         return buf
 
     def send(self, msg, addr: tuple[str, int] | None = None) -> None:
@@ -290,18 +280,13 @@ class UdpLink:
             return
         self._send_frame(self.pack(msg), addr)
 
-    def send_wire(self, msg_id: int, values: tuple, msg=None) -> None:
+    def send_wire(self, msg_id: int, values: tuple) -> None:
         """Send a message given as wire values (:class:`firmware_py.interface.framing.Packer`) to every destination.
 
-        Unsigned, it is framed directly (about 1 us, against about 10 us through a
-        pymavlink object); a signing link goes through pymavlink (``msg`` if given, else an
-        object made from the values). Both continue the link's sequence numbers.
+        It is framed directly (about 1 us, against about 10 us through a pymavlink object),
+        continuing the link's sequence numbers; a signing link signs it as it leaves.
         """
         if self._closed:
-            return
-        sig = self.signing
-        if sig is not None and sig.key is not None:
-            self.send(msg if msg is not None else pymavlink_message(msg_id, values))
             return
         tx, packer = self._tx, self._packer
         packer.seq = tx.seq
@@ -316,9 +301,10 @@ class UdpLink:
     def begin_bundle(self) -> None:
         """Hold the frames sent to every destination until :meth:`flush_bundle`.
 
-        Frames addressed to one peer go out at once; the held ones leave in as few
-        datagrams of at most :data:`BUNDLE_BYTES` as they fit in, in order (several
-        MAVLink frames per datagram, which QGroundControl, MAVSDK and pymavlink parse).
+        The held ones leave in as few datagrams of at most :data:`BUNDLE_BYTES` as they fit
+        in, in order (several MAVLink frames per datagram, which QGroundControl, MAVSDK and
+        pymavlink parse). A frame addressed to one peer goes out at once, after the frames
+        held so far, so frames always leave in the order they were packed.
         """
         if self._bundle is None:
             self._bundle = []
@@ -326,22 +312,36 @@ class UdpLink:
     def flush_bundle(self) -> None:
         """Send the frames held since :meth:`begin_bundle` and stop holding."""
         frames, self._bundle = self._bundle, None
-        if not frames or self._closed:
-            return
+        if frames and not self._closed:
+            self._emit(frames, None)
+
+    def _send_frame(self, buf: bytes, addr: tuple[str, int] | None) -> None:
+        held = self._bundle
+        if held is not None:
+            if addr is None:
+                held.append(buf)
+                return
+            if held:  # a reply to one peer: what was packed before it leaves first
+                self._bundle = []
+                self._emit(held, None)
+        if self.signing is not None and self.signing.key is not None:
+            buf = self.signing.sign(buf)
+        self._send_datagram(buf, 1, addr)
+
+    def _emit(self, frames: list[bytes], addr: tuple[str, int] | None) -> None:
+        """Send ``frames`` in order (signed now on a signing link), several per datagram."""
+        sig = self.signing
+        if sig is not None and sig.key is not None:
+            sign = sig.sign
+            frames = [sign(frame) for frame in frames]
         datagram, size = [], 0
         for frame in frames:
             if size + len(frame) > BUNDLE_BYTES and datagram:
-                self._send_datagram(b"".join(datagram), len(datagram), None)
+                self._send_datagram(b"".join(datagram), len(datagram), addr)
                 datagram, size = [], 0
             datagram.append(frame)
             size += len(frame)
-        self._send_datagram(b"".join(datagram), len(datagram), None)
-
-    def _send_frame(self, buf: bytes, addr: tuple[str, int] | None) -> None:
-        if addr is None and self._bundle is not None:
-            self._bundle.append(buf)
-            return
-        self._send_datagram(buf, 1, addr)
+        self._send_datagram(b"".join(datagram), len(datagram), addr)
 
     def _send_datagram(self, data: bytes, frames: int, addr: tuple[str, int] | None) -> None:
         c = self.counters

@@ -248,7 +248,7 @@ class GcsService:
         unix = self.unix_clock()
         links = self.links
         for link in links:
-            if link.signing is not None:
+            if link.signing is not None and link.signing.key is not None:
                 link.signing.tick(unix)
             link.begin_bundle()
         try:

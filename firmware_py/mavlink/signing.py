@@ -1,4 +1,4 @@
-"""MAVLink 2 message signing, verified by this module rather than by pymavlink.
+"""MAVLink 2 message signing: verified by this module rather than by pymavlink, and applied as frames leave.
 
 pymavlink's parser stores a stream's timestamp *before* it compares the signature, so a
 forged packet with a high timestamp can lock the genuine sender out. Here the parser runs
@@ -10,9 +10,16 @@ without a key and :meth:`Signing.check` verifies every frame in this order:
    exceed the stream's last one, and a new stream may be at most 60 s behind the local
    clock (else *replay*); after that the stream and the local timestamp advance.
 
+Outgoing frames are packed unsigned and signed by :meth:`Signing.sign` at the moment they
+are sent (:class:`~firmware_py.mavlink.link.UdpLink`), in send order, so every frame of a
+link carries a timestamp strictly above the previous one's, whatever was held in a bundle.
+
 Timestamps count 10 microseconds since 2015-01-01 00:00 UTC. The local timestamp follows
 the wall clock (never the GPS or the simulation clock, so a spoofed time cannot rewind
 it) and is raised to any newer verified timestamp, as the signing specification asks.
+When that puts it ahead of the wall clock (a ground station whose clock is ahead), a
+reservation 10 s beyond it is written next to the key file (``<key file>.timestamp``) and
+read at the next start, so the timestamps never go back across a restart either.
 """
 
 from __future__ import annotations
@@ -21,11 +28,26 @@ import hashlib
 import hmac
 import logging
 import os
+import stat
 import struct
+import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-__all__ = ["Signing", "SigningError", "signing_timestamp", "load_key", "save_key", "key_from_passphrase"]
+from firmware_py.interface.framing import crc16
+
+from .dialect import mavlink
+
+__all__ = [
+    "Signing",
+    "SigningError",
+    "key_from_passphrase",
+    "load_key",
+    "save_key",
+    "sign_frame",
+    "signing_timestamp",
+]
 
 log = logging.getLogger(__name__)
 
@@ -33,8 +55,14 @@ log = logging.getLogger(__name__)
 SIGNING_EPOCH_S = 1420070400
 #: A new stream may start at most this far (10 us units) behind the local timestamp.
 NEW_STREAM_WINDOW = 60 * 100_000
+#: Outgoing timestamps this far (10 us units) ahead of the wall clock are reserved on disk.
+RESERVE_LEAD = 10_000
+#: How far beyond the timestamp sent a reservation reaches (10 us units).
+RESERVE_AHEAD = 10 * 100_000
 _SIGNED_FLAG = 0x01
 _SIG_LEN = 13
+_TRAILER = struct.Struct("<HBIH")  # CRC, link id, timestamp (48 bit, little-endian)
+_CRC_EXTRA = {msg_id: bytes((cls.crc_extra,)) for msg_id, cls in mavlink.mavlink_map.items()}
 
 
 class SigningError(ValueError):
@@ -52,39 +80,115 @@ def key_from_passphrase(passphrase: str) -> bytes:
 
 
 def load_key(path: str | Path) -> bytes:
-    """Read a key file: 32 raw bytes, or 64 hexadecimal characters (whitespace ignored)."""
-    data = Path(path).read_bytes()
+    """Read a key file: 32 raw bytes, or 64 hexadecimal characters (whitespace ignored).
+
+    Raises
+    ------
+    SigningError
+        If the file is missing, not a regular file, unreadable, accessible to other users
+        than its owner (any group or other permission bit, as ssh refuses private keys), or
+        holds no 32-byte key.
+    """
+    path = Path(path)
+    try:
+        info = path.stat()
+    except FileNotFoundError:
+        raise SigningError(f"key file {path}: no such file") from None
+    except OSError as exc:
+        raise SigningError(f"key file {path}: {exc.strerror or exc}") from None
+    if not stat.S_ISREG(info.st_mode):
+        raise SigningError(f"key file {path}: not a regular file")
+    if info.st_mode & 0o077:
+        raise SigningError(f"key file {path} is accessible to other users (mode {stat.S_IMODE(info.st_mode):04o}): "
+                           f"make it private with `chmod 600 {path}`")
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise SigningError(f"key file {path}: cannot read it ({exc.strerror or exc})") from None
     if len(data) == 32:
         return data
     text = data.decode("ascii", errors="replace").strip()
     try:
         key = bytes.fromhex(text)
     except ValueError:
-        raise SigningError(f"key file {path}: neither 32 raw bytes nor 64 hex digits") from None
+        raise SigningError(f"key file {path}: neither 32 raw bytes nor 64 hex digits ({len(data)} bytes)") from None
     if len(key) != 32:
-        raise SigningError(f"key file {path}: the key must be 32 bytes, got {len(key)}")
+        raise SigningError(f"key file {path}: the key must be 32 bytes (64 hex digits), got {len(key)}")
     return key
 
 
 def save_key(path: str | Path, key: bytes) -> None:
-    """Write a key as 64 hex digits, readable by the owner only."""
+    """Write a key as 64 hex digits, readable by the owner only (its folder is created owner-only)."""
     path = Path(path)
-    tmp = path.with_suffix(path.suffix + ".tmp")
+    _write_private(path, key.hex() + "\n")
+
+
+def _write_private(path: Path, text: str) -> None:
+    """Replace ``path`` atomically with ``text``, mode 0600 (a new folder: 0700)."""
+    path.parent.mkdir(mode=0o700, parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
     fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-    with os.fdopen(fd, "w", encoding="ascii") as f:
-        f.write(key.hex() + "\n")
+    try:
+        os.fchmod(fd, 0o600)  # a stale temporary file keeps its mode through O_CREAT
+        with os.fdopen(fd, "w", encoding="ascii") as f:
+            fd = -1
+            f.write(text)
+    finally:
+        if fd >= 0:
+            os.close(fd)
     tmp.replace(path)
+
+
+def sign_frame(frame: bytes, key: bytes, link_id: int, timestamp: int) -> bytes:
+    """The signed form of one unsigned MAVLink 2 frame.
+
+    Sets the incompatibility flag, recomputes the CRC over the flagged header and appends
+    link id, timestamp and the first 48 bits of SHA-256(key + frame + link id + timestamp):
+    byte for byte what pymavlink packs with the same sequence number, link id and timestamp.
+
+    Parameters
+    ----------
+    frame : bytes
+        A whole unsigned MAVLink 2 frame (header, payload, CRC).
+    key : bytes
+        The 32-byte secret.
+    link_id : int
+    timestamp : int
+        10 us units since 2015-01-01.
+    """
+    if len(frame) < 12 or frame[0] != 0xFD or frame[2] & _SIGNED_FLAG:
+        raise ValueError("not an unsigned MAVLink 2 frame")
+    body = bytearray(frame[:-2])
+    body[2] |= _SIGNED_FLAG
+    crc = crc16(_CRC_EXTRA[body[7] | body[8] << 8 | body[9] << 16], crc16(body[1:], 0xFFFF))
+    body += _TRAILER.pack(crc, link_id, timestamp & 0xFFFFFFFF, timestamp >> 32)
+    body += hashlib.sha256(key + body).digest()[:6]
+    return bytes(body)
+
+
+def _read_reservation(path: Path | None) -> int:
+    """The timestamp reserved in ``path`` (0: none or unreadable, with a warning)."""
+    if path is None:
+        return 0
+    try:
+        return max(int(path.read_text(encoding="ascii").strip()), 0)
+    except FileNotFoundError:
+        return 0
+    except (OSError, ValueError) as exc:
+        log.warning("signing timestamp file %s unusable (%s): starting from the wall clock", path, exc)
+        return 0
 
 
 @dataclass
 class SigningCounters:
-    """What :meth:`Signing.check` accepted and rejected."""
+    """What :meth:`Signing.check` accepted and rejected, and what :meth:`Signing.sign` signed."""
 
     accepted: int = 0
     unsigned_allowed: int = 0
     unsigned_rejected: int = 0
     bad_signature: int = 0
     replayed: int = 0
+    signed: int = 0
 
 
 @dataclass
@@ -98,11 +202,13 @@ class Signing:
         all-zero key is treated as None (it switches signing off, as in ArduPilot).
     key_file : str or Path, optional
         Where the key is read from (if it exists and ``key`` is None) and where a key set
-        by SETUP_SIGNING is stored.
+        by SETUP_SIGNING is stored; ``<key_file>.timestamp`` holds the timestamp reservation.
     link_id : int
         Link id stamped on outgoing frames.
     allow_unsigned_ids : frozenset of int
         Message ids accepted unsigned even when a key is set (RADIO_STATUS by default).
+    clock : callable
+        Unix time in seconds (the wall clock) that outgoing timestamps never fall behind.
     """
 
     key: bytes | None = None
@@ -112,11 +218,18 @@ class Signing:
     timestamp: int = 0
     streams: dict = field(default_factory=dict)
     counters: SigningCounters = field(default_factory=SigningCounters)
+    clock: Callable[[], float] = time.time
 
     def __post_init__(self) -> None:
-        if self.key is None and self.key_file is not None and Path(self.key_file).exists():
-            self.key = load_key(self.key_file)
-            log.info("signing key loaded from %s", self.key_file)
+        self._stamp_file: Path | None = None
+        if self.key_file is not None:
+            self.key_file = Path(self.key_file)
+            if self.key is None and self.key_file.exists():
+                self.key = load_key(self.key_file)
+                log.info("signing key loaded from %s", self.key_file)
+            self._stamp_file = self.key_file.with_name(self.key_file.name + ".timestamp")
+        self._reserved = _read_reservation(self._stamp_file)
+        self.timestamp = max(int(self.timestamp), self._reserved)
         self.key = self._normalise(self.key)
 
     @staticmethod
@@ -130,7 +243,7 @@ class Signing:
 
     @property
     def required(self) -> bool:
-        """True when incoming frames must be signed."""
+        """True when incoming frames must be signed (and outgoing ones are)."""
         return self.key is not None
 
     def tick(self, unix_time_s: float) -> None:
@@ -147,6 +260,35 @@ class Signing:
                 Path(self.key_file).unlink(missing_ok=True)
             else:
                 save_key(self.key_file, self.key)
+
+    def sign(self, frame: bytes) -> bytes:
+        """Sign one unsigned frame now, with the link's next timestamp.
+
+        The timestamp is the previous one plus one, or the wall clock if that is later: strictly
+        increasing in the order frames are signed, and never behind the wall clock. One that runs
+        ahead of the wall clock (raised by a peer's) is first reserved in the timestamp file.
+        """
+        now = signing_timestamp(self.clock())
+        stamp = self.timestamp + 1
+        stamp = max(stamp, now)
+        self.timestamp = stamp
+        if stamp > self._reserved and stamp > now + RESERVE_LEAD:
+            self._reserve(stamp + RESERVE_AHEAD)
+        self.counters.signed += 1
+        return sign_frame(frame, self.key, self.link_id, stamp)
+
+    def _reserve(self, stamp: int) -> None:
+        """Record that timestamps up to ``stamp`` may be used (read at the next start)."""
+        self._reserved = stamp
+        if self._stamp_file is None:
+            return
+        try:
+            stamp = max(stamp, _read_reservation(self._stamp_file))  # a key file shared by several instances
+            _write_private(self._stamp_file, f"{stamp}\n")
+        except OSError as exc:
+            log.warning("cannot write the signing timestamp file %s (%s): after a restart within %.0f s the "
+                        "timestamps could go back", self._stamp_file, exc.strerror or exc,
+                        (stamp - signing_timestamp(self.clock())) / 100_000)
 
     def check(self, frame: bytes | bytearray, msg_id: int) -> str | None:
         """Verify one received frame; return None if accepted, else why it was rejected.

@@ -108,7 +108,7 @@ class Telemetry:
             M.MAVLINK_MSG_ID_SYSTEM_TIME: self.system_time,
         }
         #: The streams at 10-20 Hz, built straight as wire values (:class:`firmware_py.interface.framing.Packer`
-        #: order): no pymavlink object on the way to an unsigned link.
+        #: order): no pymavlink object on the way to a link.
         self.wire_builders = {
             M.MAVLINK_MSG_ID_ATTITUDE: self._attitude_wire,
             M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: self._attitude_quaternion_wire,
@@ -194,7 +194,7 @@ class Telemetry:
                     built = self._wire[msg_id] = self._frame_values(msg_id)
                 wire, msg = built
                 if wire is not None:
-                    link.send_wire(msg_id, wire, msg)
+                    link.send_wire(msg_id, wire)
                 elif msg is not None:
                     link.send(msg)
         self._next_due_us = next_due

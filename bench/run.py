@@ -178,6 +178,57 @@ def bench_components(repeats: int) -> list[tuple[str, float, str]]:
     ]
 
 
+def bench_gcs_signing(repeats: int, frames: int = 2000) -> list[tuple[str, float, str]]:
+    """Cost per telemetry frame of a GCS link: no signing, signing-capable without a key, signed.
+
+    Frames as a poll sends them (wire values, bundled, flushed every 20 frames) to a loopback
+    socket that is drained between repeats; and :meth:`Signing.sign` alone.
+    """
+    import socket
+
+    from firmware_py.interface.framing import Packer
+    from firmware_py.interface.ids import ID_HIL_STATE_QUATERNION
+    from firmware_py.mavlink import LinkConfig, Signing, UdpLink, key_from_passphrase
+
+    values = (1_234_567, 1.0, 0.0, 0.0, 0.0, 0.1, -0.2, 0.3, 473_977_418, 85_455_939, 488_000, 10, -20, 30,
+              100, 120, 5, -3, 981)
+    key = key_from_passphrase("bench")
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rx.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
+    rx.bind(("127.0.0.1", 0))
+    rx.setblocking(False)
+
+    def drain():
+        try:
+            while True:
+                rx.recv(65536)
+        except BlockingIOError:
+            pass
+
+    rows = []
+    for label, signing in (("no signing (--no-gcs-signing)", None),
+                           ("signing-capable, no key yet (the default)", Signing()),
+                           ("signed", Signing(key=key))):
+        link = UdpLink(LinkConfig("gcs", ("127.0.0.1", 0), rx.getsockname(), signing=signing), 1)
+
+        def run():
+            for i in range(frames // 20):
+                link.begin_bundle()
+                for _ in range(20):
+                    link.send_wire(ID_HIL_STATE_QUATERNION, values)
+                link.flush_bundle()
+            drain()
+
+        rows.append((f"GCS link frame, {label}", _median_time(run, repeats) / frames * 1e6, "us/frame"))
+        link.close()
+    rx.close()
+    signer = Signing(key=key)
+    plain = Packer(1, 1, cache_headers=False).pack(((ID_HIL_STATE_QUATERNION, values),))  # as a link holds it
+    sign_s = _median_time(lambda: [signer.sign(plain) for _ in range(frames)], repeats) / frames
+    rows.append(("Signing.sign alone (HIL_STATE_QUATERNION, 54-byte frame)", sign_s * 1e6, "us/frame"))
+    return rows
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--repeats", type=int, default=5)
@@ -192,6 +243,7 @@ def main(argv=None) -> int:
             rows += [bench_plant_step(args.repeats, label=" (interpreted)"),
                      bench_batch(args.repeats, label=" (interpreted, numpy)")]
     rows += bench_components(args.repeats)
+    rows += bench_gcs_signing(args.repeats)
     rows += bench_closed_loop()
     print(f"| {'benchmark':76s} | {'value':>12s} | unit |")
     print(f"|{'-' * 78}|{'-' * 14}|------|")

@@ -1,5 +1,7 @@
 """MAVProxy, headless, against the in-process SITL: connect, fetch all parameters, set two,
-upload a mission from a waypoint file and read it back, arm, change mode.
+upload a mission from a waypoint file and read it back, arm, change mode. Against ``mmc-sitl``:
+``signing setup``, then the same signed, unsigned / wrongly keyed / replayed / stale frames
+refused, and the key kept across a restart.
 
 MAVProxy runs as a subprocess reading commands on stdin; the vehicle flies in a
 background thread. Every wait is bounded; the process and the thread are stopped in
@@ -8,8 +10,10 @@ background thread. Every wait is bounded; the process and the thread are stopped
 
 from __future__ import annotations
 
+import os
 import re
 import shutil
+import signal
 import subprocess
 import sys
 import threading
@@ -23,6 +27,7 @@ from firmware_py.interface.geodesy import ned_to_geodetic
 from firmware_py.mavlink import GcsService, LinkConfig
 
 from support.gcs_harness import LOOPBACK, Runner, Vehicle, free_udp_port, make_vehicle
+from support.processes import kill_groups
 
 MAVPROXY = shutil.which("mavproxy.py") or str(Path(sys.executable).with_name("mavproxy.py"))
 pytestmark = [pytest.mark.process, pytest.mark.client,
@@ -136,3 +141,152 @@ def test_mavproxy_params_mission_arm_and_mode(tmp_path):
         if proxy is not None:
             proxy.close()
         service.close()
+
+
+# ---------------------------------------------------------------------------------- signing, against the programs
+def _acks(client, command) -> int:
+    client.drain()
+    return sum(1 for m in client.of_type("COMMAND_ACK") if m.command == command)
+
+
+def _quiet_for(client, command, wall_s: float) -> bool:
+    """True if ``client`` gets no ACK of ``command`` for ``wall_s`` seconds beyond what it has."""
+    before = _acks(client, command)
+    end = time.monotonic() + wall_s
+    while time.monotonic() < end:
+        if _acks(client, command) > before:
+            return False
+        time.sleep(0.05)
+    return True
+
+
+class _Sitl:
+    """``mmc-sitl`` in its own session, with its output in a file."""
+
+    def __init__(self, argv: list[str], env: dict, out: Path) -> None:
+        self.out = out
+        with open(out, "ab") as f:
+            self.proc = subprocess.Popen([sys.executable, "-m", "sitl.sitl_main", *argv], stdout=f,
+                                         stderr=subprocess.STDOUT, env=env, start_new_session=True)
+
+    def text(self) -> str:
+        return self.out.read_text(errors="replace")
+
+    def gcs_port(self, since: int, timeout_s: float = 30.0) -> int:
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end:
+            m = re.search(r"MAVLink link gcs on udp://127\.0\.0\.1:(\d+)", self.text()[since:])
+            if m:
+                return int(m.group(1))
+            time.sleep(0.05)
+        raise AssertionError("no GCS link in the output:\n" + self.text()[-2000:])
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout=15.0)
+            except subprocess.TimeoutExpired:
+                pass
+        kill_groups([self.proc])
+
+
+def test_mavproxy_signing_setup_against_mmc_sitl(tmp_path):
+    """`signing setup` provisions the key; params, missions and arming work signed; others are refused; restart."""
+    from firmware_py.interface.process import parse_home
+    from firmware_py.mavlink import key_from_passphrase, load_key
+    from firmware_py.mavlink.dialect import mavlink as M
+    from firmware_py.mavlink.signing import signing_timestamp
+    from support.gcs_harness import Client
+
+    key, other = key_from_passphrase("moving-mass"), key_from_passphrase("wrong")
+    n = 59
+    sysid = 1 + n
+    port = free_udp_port()
+    env = dict(os.environ, XDG_STATE_HOME=str(tmp_path / "state"))
+    key_file = tmp_path / "state" / "mmc-birotor" / f"instance-{n}" / "gcs-signing.key"
+    home = "47.397742,8.545594,488.0"
+    lat, lon, _ = ned_to_geodetic(parse_home(home), 2.0, 0.0, 0.0)
+    plan = tmp_path / "mission.txt"
+    plan.write_text("QGC WPL 110\n"
+                    "0\t1\t3\t22\t0\t0\t0\t0\t0\t0\t1.5\t1\n"
+                    f"1\t0\t3\t16\t0\t0\t0\t0\t{lat:.7f}\t{lon:.7f}\t1.5\t1\n"
+                    "2\t0\t3\t21\t0\t0\t0\t0\t0\t0\t0\t1\n")
+    argv = ["-i", str(n), "--speedup", "1", "--home", home, "--gcs-port", str(port)]
+    sitl = _Sitl(argv, env, tmp_path / "sitl.out")
+    proxy = None
+    clients: list[Client] = []
+
+    def client(sign_key=None, link_id=1, timestamp=None) -> Client:
+        c = Client()
+        clients.append(c)
+        c.target = ("127.0.0.1", gcs_port)
+        if sign_key is not None:
+            c.sign(sign_key, link_id=link_id, timestamp=timestamp)
+        return c
+
+    try:
+        gcs_port = sitl.gcs_port(0)
+        assert "GCS link unsigned until a SETUP_SIGNING sets a key" in sitl.text()
+        proxy = MavProxy(port, tmp_path)
+        proxy.expect(rf"online system {sysid}", 30.0)
+        since = proxy.command("signing setup moving-mass")
+        proxy.expect(r"Setup signing key", 10.0, since)
+        wait_for(lambda: key_file.exists() and load_key(key_file) == key, 10.0, "key file written")
+        assert (key_file.stat().st_mode & 0o777) == 0o600
+        proxy.command("set allow_unsigned 0")  # MAVProxy as strict as QGroundControl: a bad timestamp is a drop
+        since = proxy.command("param fetch")
+        count = int(proxy.expect(r"Received (\d+) parameters", 60.0, since).group(1))
+        assert count > 100
+        since = proxy.command(f"wp load {plan}")
+        proxy.expect(r"MISSION_ACK: TYPE_MISSION: ACCEPTED", 20.0, since)
+        since = proxy.command("wp list")
+        proxy.expect(r"Saved 3 waypoints", 20.0, since)
+        end = time.monotonic() + 60.0
+        while True:
+            since = proxy.command("arm throttle")
+            try:
+                proxy.expect(r"COMPONENT_ARM_DISARM: ACCEPTED", 3.0, since)
+                break
+            except AssertionError:
+                if time.monotonic() > end:
+                    raise
+        proxy.expect(r"^ARMED", 10.0, since)
+
+        arm = M.MAV_CMD_COMPONENT_ARM_DISARM
+        for c in (client(), client(other)):  # unsigned, wrongly keyed: a forced disarm does nothing
+            c.command_long(arm, 0, 21196, target=(sysid, 1))
+            assert _quiet_for(c, arm, 2.0) and not c.received
+        assert not any(line.startswith("DISARMED") for line in proxy.lines)
+        keyed = client(key, link_id=7)
+        request = M.MAV_CMD_REQUEST_MESSAGE
+        frame = keyed.command_long(request, M.MAVLINK_MSG_ID_AUTOPILOT_VERSION, target=(sysid, 1))
+        wait_for(lambda: _acks(keyed, request) == 1, 10.0, "ACK of a signed command")
+        keyed.send_raw(frame)  # replayed
+        assert _quiet_for(keyed, request, 2.0)
+        stale = client(key, link_id=8, timestamp=signing_timestamp(time.time() - 120.0))
+        stale.command_long(request, M.MAVLINK_MSG_ID_AUTOPILOT_VERSION, target=(sysid, 1))
+        assert _quiet_for(stale, request, 2.0) and not stale.received
+        stale.sign(key, link_id=8, timestamp=signing_timestamp(time.time()))  # the same stream, now current
+        stale.command_long(request, M.MAVLINK_MSG_ID_AUTOPILOT_VERSION, target=(sysid, 1))
+        wait_for(lambda: _acks(stale, request) == 1, 10.0, "ACK once the timestamp is current")
+        since = proxy.command("disarm")
+        proxy.expect(r"COMPONENT_ARM_DISARM: ACCEPTED", 10.0, since)
+
+        # A restart: the key comes back from its file, MAVProxy (still strict) carries on signed.
+        sitl.stop()
+        start = len(sitl.text())
+        sitl = _Sitl(argv, env, tmp_path / "sitl.out")
+        gcs_port = sitl.gcs_port(start)
+        assert "GCS link signed (key file" in sitl.text()[start:]
+        since = proxy.command("param fetch")
+        assert int(proxy.expect(r"Received (\d+) parameters", 60.0, since).group(1)) == count
+        unsigned = client()
+        unsigned.command_long(request, M.MAVLINK_MSG_ID_AUTOPILOT_VERSION, target=(sysid, 1))
+        assert _quiet_for(unsigned, request, 2.0) and not unsigned.received
+    finally:
+        for c in clients:
+            c.close()
+        if proxy is not None:
+            proxy.close()
+        sitl.stop()

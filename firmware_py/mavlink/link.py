@@ -332,8 +332,7 @@ class UdpLink:
         """Send ``frames`` in order (signed now on a signing link), several per datagram."""
         sig = self.signing
         if sig is not None and sig.key is not None:
-            sign = sig.sign
-            frames = [sign(frame) for frame in frames]
+            frames = sig.sign_frames(frames)
         datagram, size = [], 0
         for frame in frames:
             if size + len(frame) > BUNDLE_BYTES and datagram:

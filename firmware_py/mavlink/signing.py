@@ -37,8 +37,6 @@ from pathlib import Path
 
 from firmware_py.interface.framing import crc16
 
-from .dialect import mavlink
-
 __all__ = [
     "Signing",
     "SigningError",
@@ -62,7 +60,6 @@ RESERVE_AHEAD = 10 * 100_000
 _SIGNED_FLAG = 0x01
 _SIG_LEN = 13
 _TRAILER = struct.Struct("<HBIH")  # CRC, link id, timestamp (48 bit, little-endian)
-_CRC_EXTRA = {msg_id: bytes((cls.crc_extra,)) for msg_id, cls in mavlink.mavlink_map.items()}
 
 
 class SigningError(ValueError):
@@ -139,12 +136,30 @@ def _write_private(path: Path, text: str) -> None:
     tmp.replace(path)
 
 
+def _flag_crc_deltas() -> list[int]:
+    """Per frame length: what setting the signed flag changes in the CRC.
+
+    The CRC is linear over GF(2): CRC(init, m ^ d) = CRC(init, m) ^ CRC(0, d), and the flag
+    is one bit at a fixed place (the second byte summed), so the change depends on the
+    frame's length only; no CRC is computed again per frame.
+    """
+    out = [0] * (_MAX_UNSIGNED_FRAME + 1)
+    for length in range(12, _MAX_UNSIGNED_FRAME + 1):
+        out[length] = crc16(b"\x00\x01" + bytes(length - 4), 0)  # the summed bytes: all but magic and CRC, + extra
+    return out
+
+
+_MAX_UNSIGNED_FRAME = 10 + 255 + 2
+_FLAG_CRC = _flag_crc_deltas()
+_FLAGS = [bytes((f | _SIGNED_FLAG,)) for f in range(256)]
+
+
 def sign_frame(frame: bytes, key: bytes, link_id: int, timestamp: int) -> bytes:
     """The signed form of one unsigned MAVLink 2 frame.
 
-    Sets the incompatibility flag, recomputes the CRC over the flagged header and appends
-    link id, timestamp and the first 48 bits of SHA-256(key + frame + link id + timestamp):
-    byte for byte what pymavlink packs with the same sequence number, link id and timestamp.
+    Sets the incompatibility flag, corrects the CRC for it and appends link id, timestamp
+    and the first 48 bits of SHA-256(key + frame + link id + timestamp): byte for byte what
+    pymavlink packs with the same sequence number, link id and timestamp.
 
     Parameters
     ----------
@@ -156,14 +171,20 @@ def sign_frame(frame: bytes, key: bytes, link_id: int, timestamp: int) -> bytes:
     timestamp : int
         10 us units since 2015-01-01.
     """
-    if len(frame) < 12 or frame[0] != 0xFD or frame[2] & _SIGNED_FLAG:
+    return _sign(frame, hashlib.sha256(key), link_id, timestamp)
+
+
+def _sign(frame: bytes, keyed, link_id: int, timestamp: int) -> bytes:
+    """:func:`sign_frame` with the SHA-256 state of the key already made (``keyed`` is copied)."""
+    length = len(frame)
+    if length < 12 or length > _MAX_UNSIGNED_FRAME or frame[0] != 0xFD or frame[2] & _SIGNED_FLAG:
         raise ValueError("not an unsigned MAVLink 2 frame")
-    body = bytearray(frame[:-2])
-    body[2] |= _SIGNED_FLAG
-    crc = crc16(_CRC_EXTRA[body[7] | body[8] << 8 | body[9] << 16], crc16(body[1:], 0xFFFF))
-    body += _TRAILER.pack(crc, link_id, timestamp & 0xFFFFFFFF, timestamp >> 32)
-    body += hashlib.sha256(key + body).digest()[:6]
-    return bytes(body)
+    crc = (frame[-2] | frame[-1] << 8) ^ _FLAG_CRC[length]
+    body = b"".join((frame[:2], _FLAGS[frame[2]], frame[3:-2],
+                     _TRAILER.pack(crc, link_id, timestamp & 0xFFFFFFFF, timestamp >> 32)))
+    h = keyed.copy()
+    h.update(body)
+    return body + h.digest()[:6]
 
 
 def _read_reservation(path: Path | None) -> int:
@@ -231,6 +252,7 @@ class Signing:
         self._reserved = _read_reservation(self._stamp_file)
         self.timestamp = max(int(self.timestamp), self._reserved)
         self.key = self._normalise(self.key)
+        self._keyed = self._keyed_for = None  # SHA-256 state after the key, for self.key
 
     @staticmethod
     def _normalise(key: bytes | None) -> bytes | None:
@@ -262,20 +284,35 @@ class Signing:
                 save_key(self.key_file, self.key)
 
     def sign(self, frame: bytes) -> bytes:
-        """Sign one unsigned frame now, with the link's next timestamp.
+        """Sign one unsigned frame now, with the link's next timestamp (:meth:`sign_frames`)."""
+        return self.sign_frames((frame,))[0]
 
-        The timestamp is the previous one plus one, or the wall clock if that is later: strictly
+    def sign_frames(self, frames) -> list[bytes]:
+        """Sign unsigned frames now, in order, each with the link's next timestamp.
+
+        A timestamp is the previous one plus one, or the wall clock if that is later: strictly
         increasing in the order frames are signed, and never behind the wall clock. One that runs
         ahead of the wall clock (raised by a peer's) is first reserved in the timestamp file.
         """
-        now = signing_timestamp(self.clock())
-        stamp = self.timestamp + 1
-        stamp = max(stamp, now)
-        self.timestamp = stamp
-        if stamp > self._reserved and stamp > now + RESERVE_LEAD:
-            self._reserve(stamp + RESERVE_AHEAD)
-        self.counters.signed += 1
-        return sign_frame(frame, self.key, self.link_id, stamp)
+        now = int((self.clock() - SIGNING_EPOCH_S) * 100_000)
+        stamp = self.timestamp
+        if stamp < now:
+            stamp = now - 1
+        last = stamp + len(frames)
+        if last > self._reserved and last > now + RESERVE_LEAD:
+            self._reserve(last + RESERVE_AHEAD)
+        self.timestamp = last
+        self.counters.signed += len(frames)
+        keyed = self._keyed
+        if keyed is None or self._keyed_for is not self.key:
+            keyed = self._keyed = hashlib.sha256(self.key)
+            self._keyed_for = self.key
+        link_id = self.link_id
+        out = []
+        for frame in frames:
+            stamp += 1
+            out.append(_sign(frame, keyed, link_id, stamp))
+        return out
 
     def _reserve(self, stamp: int) -> None:
         """Record that timestamps up to ``stamp`` may be used (read at the next start)."""

@@ -28,6 +28,16 @@ def _median_time(fn, repeats: int) -> float:
     return statistics.median(samples)
 
 
+def _best_cpu_time(fn, repeats: int) -> float:
+    """The least CPU time of this thread over ``repeats`` calls (a shared machine's preemptions excluded)."""
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.thread_time()
+        fn()
+        best = min(best, time.thread_time() - t0)
+    return best
+
+
 def _interpreted():
     """Context: the plant's interpreted path (as with MMC_NATIVE=0), for comparison."""
     import contextlib
@@ -182,7 +192,7 @@ def bench_gcs_signing(repeats: int, frames: int = 2000) -> list[tuple[str, float
     """Cost per telemetry frame of a GCS link: no signing, signing-capable without a key, signed.
 
     Frames as a poll sends them (wire values, bundled, flushed every 20 frames) to a loopback
-    socket that is drained between repeats; and :meth:`Signing.sign` alone.
+    socket that is drained between repeats; and :meth:`Signing.sign_frames` alone. CPU time.
     """
     import socket
 
@@ -219,14 +229,73 @@ def bench_gcs_signing(repeats: int, frames: int = 2000) -> list[tuple[str, float
                 link.flush_bundle()
             drain()
 
-        rows.append((f"GCS link frame, {label}", _median_time(run, repeats) / frames * 1e6, "us/frame"))
+        rows.append((f"GCS link frame, {label}", _best_cpu_time(run, repeats) / frames * 1e6, "us/frame"))
         link.close()
     rx.close()
     signer = Signing(key=key)
     plain = Packer(1, 1, cache_headers=False).pack(((ID_HIL_STATE_QUATERNION, values),))  # as a link holds it
-    sign_s = _median_time(lambda: [signer.sign(plain) for _ in range(frames)], repeats) / frames
-    rows.append(("Signing.sign alone (HIL_STATE_QUATERNION, 54-byte frame)", sign_s * 1e6, "us/frame"))
+    batch = [plain] * 20  # a poll's worth, signed in one call as a link does
+    sign_s = _best_cpu_time(lambda: [signer.sign_frames(batch) for _ in range(frames // 20)], repeats) / frames
+    rows.append(("Signing.sign_frames alone (HIL_STATE_QUATERNION, 20 per call)", sign_s * 1e6, "us/frame"))
     return rows
+
+
+def bench_gcs_poll(repeats: int, frames: int = 2500) -> list[tuple[str, float, str]]:
+    """``GcsService.poll`` per frame in flight (streams and the forwarded truth), by GCS-link signing.
+
+    One in-process vehicle in flight; the three services take turns (in rotating order) on the
+    same frames, each sending to a loopback socket drained every frame; the thread's CPU time,
+    best of ``repeats`` means.
+    """
+    import socket
+
+    from firmware_py.autopilot import Autopilot
+    from firmware_py.interface.hil_codec import truth_message
+    from firmware_py.interface.ids import ID_HIL_STATE_QUATERNION
+    from firmware_py.mavlink import GcsService, LinkConfig, Signing, key_from_passphrase
+    from firmware_py.params import ParamStore, all_param_defs
+    from sitl.inprocess import InProcessSim
+    from sitl.sensors import SensorSuite, preset
+
+    plant = Plant(seed=1)
+    autopilot = Autopilot(plant.nominal_airframe, params=ParamStore(all_param_defs()))
+    sim = InProcessSim(plant, SensorSuite(preset("mocap_gps"), plant.nominal_airframe, seed=1), autopilot)
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rx.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
+    rx.bind(("127.0.0.1", 0))
+    rx.setblocking(False)
+    labels = ("no signing", "signing-capable, no key yet (the default)", "signed")
+    services = [GcsService(autopilot, [LinkConfig("gcs", ("127.0.0.1", 0), rx.getsockname(), signing=sig)])
+                for sig in (None, Signing(), Signing(key=key_from_passphrase("bench")))]
+    for _ in range(2500):  # converge, arm, climb: a vehicle in flight
+        sim.step()
+    autopilot.commander.arm()
+    autopilot.commander.takeoff(1.5)
+    totals = [[] for _ in services]
+    for _ in range(repeats):
+        spent = [0.0] * len(services)
+        for _ in range(frames):
+            sample = sim.step()
+            truth = truth_message(plant.truth, autopilot.home)[1]
+            for k in range(len(services)):
+                i = (k + sample.frame.time_us // 4000) % len(services)  # each takes its turn first
+                service = services[i]
+                service.queue_wire(ID_HIL_STATE_QUATERNION, truth)
+                t0 = time.thread_time()  # CPU time: a shared machine's preemptions do not count
+                service.poll(time.monotonic(), sample.frame)
+                spent[i] += time.thread_time() - t0
+            try:
+                while True:
+                    rx.recv(65536)
+            except BlockingIOError:
+                pass
+        for i, s in enumerate(spent):
+            totals[i].append(s / frames)
+    for service in services:
+        service.close()
+    rx.close()
+    return [(f"GcsService.poll per frame in flight, GCS link {label}", min(t) * 1e6, "us/frame")
+            for label, t in zip(labels, totals)]
 
 
 def main(argv=None) -> int:
@@ -244,6 +313,7 @@ def main(argv=None) -> int:
                      bench_batch(args.repeats, label=" (interpreted, numpy)")]
     rows += bench_components(args.repeats)
     rows += bench_gcs_signing(args.repeats)
+    rows += bench_gcs_poll(args.repeats)
     rows += bench_closed_loop()
     print(f"| {'benchmark':76s} | {'value':>12s} | unit |")
     print(f"|{'-' * 78}|{'-' * 14}|------|")

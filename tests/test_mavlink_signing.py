@@ -365,3 +365,12 @@ def test_the_programs_refuse_a_bad_key_file_before_starting(state, tmp_path, cap
         assert autopilot_main.main(["--gcs-signing-key-file", str(bad), "-i", "96"]) == EXIT_USAGE
         assert sitl_main.main(["--gcs-signing-key-file", str(tmp_path / "none.key"), "-i", "96"]) == EXIT_USAGE
     assert "chmod 600" in caplog.text and "none.key: no such file" in caplog.text
+
+
+def test_a_key_that_cannot_be_saved_is_used_and_reported(tmp_path, caplog):
+    blocker = tmp_path / "not-a-folder"
+    blocker.write_text("")
+    sig = Signing(key_file=blocker / "gcs.key")
+    with caplog.at_level(logging.ERROR):
+        sig.set_key(KEY)
+    assert sig.required and "could not be written" in caplog.text and "restart will not know it" in caplog.text

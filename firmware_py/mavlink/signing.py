@@ -278,10 +278,15 @@ class Signing:
         self.streams.clear()
         self.timestamp = max(self.timestamp, int(initial_timestamp))
         if persist and self.key_file is not None:
-            if self.key is None:
-                Path(self.key_file).unlink(missing_ok=True)
-            else:
-                save_key(self.key_file, self.key)
+            try:
+                if self.key is None:
+                    Path(self.key_file).unlink(missing_ok=True)
+                else:
+                    save_key(self.key_file, self.key)
+            except OSError as exc:
+                log.error("signing %s, but the key file %s could not be %s (%s): a restart will not know it",
+                          "off" if self.key is None else "on", self.key_file,
+                          "deleted" if self.key is None else "written", exc.strerror or exc)
 
     def sign(self, frame: bytes) -> bytes:
         """Sign one unsigned frame now, with the link's next timestamp (:meth:`sign_frames`)."""

@@ -121,11 +121,12 @@ def _rss_kb(pid: int) -> int | None:
 
 
 def bench_two_process(sim_s: float, autopilot: str, spin: str = "auto", rss_every_s: float | None = None,
-                      cpu: str | tuple[str, str] | None = None) -> dict:
+                      cpu: str | tuple[str, str] | None = None, log_dir: str | None = None) -> dict:
     """Run a two-process flight of ``sim_s`` vehicle seconds; RTF and (optionally) RSS samples.
 
     ``spin``: the ``--spin`` of both programs. ``cpu``: the ``--cpu`` of both programs, or
     ``(vehicle's, autopilot's)`` (as ``mmc-sitl --split-cpus``); None: the scheduler places them.
+    ``log_dir``: the autopilot's ``--log-dir`` (ULog flight logging on).
     """
     sensors = "mocap" if autopilot == "standin" else "gps"
     port = _free_port()
@@ -141,7 +142,8 @@ def bench_two_process(sim_s: float, autopilot: str, spin: str = "auto", rss_ever
         pilot = subprocess.Popen(
             [PY, "-m", "firmware_py.autopilot_main", "--autopilot", autopilot, "--script", "takeoff-hover-land",
              "--script-hover", repr(sim_s), "--script-give-up", repr(sim_s + 60), "--vehicle-port", str(port),
-             *common] + (["--cpu", cpus[1]] if cpus[1] is not None else []),
+             *common] + (["--cpu", cpus[1]] if cpus[1] is not None else [])
+            + (["--log-dir", log_dir] if log_dir is not None and autopilot == "real" else []),
             cwd=ROOT, start_new_session=True, stderr=subprocess.DEVNULL)
         samples = []
         try:
@@ -230,6 +232,7 @@ def main(argv=None) -> int:
     parser.add_argument("--spin", default="auto", help="--spin of both programs (their default: auto)")
     parser.add_argument("--cpu", default="0", help="CPU of the one-CPU runs (both programs pinned to it)")
     parser.add_argument("--repeat", type=int, default=3, help="two-process runs per placement (the median is shown)")
+    parser.add_argument("--log-dir", help="the autopilot's --log-dir in the RSS run (ULog flight logging on)")
     parser.add_argument("--echo", type=int, help=argparse.SUPPRESS)
     parser.add_argument("--echo-cpu", type=parse_cpus, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
@@ -273,7 +276,7 @@ def main(argv=None) -> int:
             print(f"[{kind}] in-process:  {bench_inprocess(args.sim, kind):.1f}x real time")
     if args.long > 0:
         for kind in kinds:
-            run = bench_two_process(args.long, kind, args.spin, rss_every_s=2.0)
+            run = bench_two_process(args.long, kind, args.spin, rss_every_s=2.0, log_dir=args.log_dir)
             rss = [(t, v, a) for t, v, a in run["rss"] if v and a]
             if rss:
                 skip = max(1, len(rss) // 10)

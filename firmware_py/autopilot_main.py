@@ -62,6 +62,8 @@ def add_software_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-gcs", action="store_true", help="run without the ground-station links")
     parser.add_argument("--param-file", help="JSON file the parameters persist to across restarts "
                                              "(default: none, every run starts from the declared defaults)")
+    parser.add_argument("--log-dir", help="write a ULog flight log per armed flight into this folder "
+                                          "(SDLOG_MODE, SDLOG_PROFILE, SDLOG_RATE; default: no flight log)")
     add_gcs_signing_options(parser)
 
 
@@ -89,6 +91,12 @@ def build_services(args: argparse.Namespace, software: FlightSoftware) -> list[L
         service = GcsService(software.autopilot, links, instance=i)
         services.append(TruthForwarder(service, software))  # queues the truth for the service's poll
         services.append(service)
+    if args.autopilot == "real" and getattr(args, "log_dir", None):
+        from firmware_py.logger import FlightLogger
+
+        info = {"airframe_file": args.airframe} if getattr(args, "airframe", None) else None
+        services.append(FlightLogger(args.log_dir, software.autopilot, system_id(getattr(args, "instance", 0) or 0),
+                                     info=info))
     return services
 
 

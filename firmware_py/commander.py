@@ -124,6 +124,8 @@ class Commander:
         self._offboard_path_start_s = 0.0
         self._offboard_target: tuple | None = None
         self._failsafes: set[str] = set()
+        #: Called with each announced event as it happens (the flight logger listens).
+        self.event_listeners: list[Callable[[_Event], None]] = []
         self._on_param("GF_MAX_HOR_DIST", self.params["GF_MAX_HOR_DIST"])
         subscribe = getattr(self.params, "subscribe", None)
         if callable(subscribe):
@@ -136,7 +138,10 @@ class Commander:
 
     # ------------------------------------------------------------------ helpers
     def _announce(self, severity: str, text: str) -> None:
-        self.events.append(_Event(self._time_s, severity, text))
+        event = _Event(self._time_s, severity, text)
+        self.events.append(event)
+        for listener in self.event_listeners:
+            listener(event)
         getattr(log, "warning" if severity != "info" else "info")("%s", text)
 
     def pop_events(self) -> list:

@@ -27,6 +27,7 @@ PARAM_MODULES = (
     "firmware_py.estimation.params",
     "firmware_py.commander_params",
     "firmware_py.battery",
+    "firmware_py.logger.params",
 )
 
 

@@ -15,6 +15,10 @@ before the first value). Columns are in :data:`COLUMNS`; frames are NED (world) 
 given home with :func:`firmware_py.interface.geodesy.geodetic_to_ned`. Rows are written as they are
 complete and both files are flushed at least once per second of wall time and of vehicle
 time, so a crash loses at most the last second.
+
+With ``ulog`` (the default) the vehicle's messages also go into ``<name>.ulg``, a ULog file
+of the same topics as the autopilot's flight log (:class:`gcs.ulog_recorder.GcsUlog`), for
+PlotJuggler and Flight Review.
 """
 
 from __future__ import annotations
@@ -128,6 +132,8 @@ class Recorder:
         Longest vehicle-time gap between messages that is filled with held rows.
     keep_rows : bool
         Keep the rows in memory for :meth:`table`.
+    ulog : bool
+        Also write ``<name>.ulg`` (docs/logs.md).
 
     Raises
     ------
@@ -153,6 +159,7 @@ class Recorder:
         flush_interval_s: float = 1.0,
         max_gap_s: float = 1.0,
         keep_rows: bool = True,
+        ulog: bool = True,
     ) -> None:
         if not (math.isfinite(rate_hz) and rate_hz > 0.0):
             raise ValueError(f"rate_hz must be positive, got {rate_hz!r}")
@@ -166,6 +173,8 @@ class Recorder:
         self.max_gap_s = float(max_gap_s)
         self.tlog_path = self.out_dir / f"{name}.tlog"
         self.csv_path = self.out_dir / f"{name}.csv"
+        self.ulog_path = self.out_dir / f"{name}.ulg" if ulog else None
+        self._ulog = None
         self.messages_written = 0
         self.rows_written = 0
         self._rows: list[tuple] | None = [] if keep_rows else None
@@ -189,6 +198,10 @@ class Recorder:
             self._tlog.close()
             raise
         self._csv = csv.writer(self._csv_file, lineterminator="\n")
+        if self.ulog_path is not None:
+            from .ulog_recorder import GcsUlog
+
+            self._ulog = GcsUlog(self.ulog_path, self.home)
         self._write(self.csv_path, self._csv.writerow, COLUMNS)
         log.info("recording to %s and %s", self.tlog_path, self.csv_path)
 
@@ -232,6 +245,8 @@ class Recorder:
         self.messages_written += 1
         if not outgoing and (self.system_id is None or msg.get_srcSystem() == self.system_id):
             self._tabulate(msg)
+            if self._ulog is not None:
+                self._write(self.ulog_path, self._ulog.record, msg)
         self._maybe_flush()
 
     def record_all(self, msgs: Iterable[Any]) -> None:
@@ -250,6 +265,8 @@ class Recorder:
         self._check_open()
         self._write(self.tlog_path, self._tlog.flush)
         self._write(self.csv_path, self._csv_file.flush)
+        if self._ulog is not None:
+            self._write(self.ulog_path, self._ulog.flush)
         self._last_flush_wall = time.monotonic()
         if self._clock is not None:
             self._last_flush_clock = self._clock
@@ -326,6 +343,9 @@ class Recorder:
 
     def _release(self) -> None:
         self._closed = True
+        if self._ulog is not None:
+            with contextlib.suppress(OSError, ValueError):
+                self._ulog.close()
         for handle in (self._tlog, getattr(self, "_csv_file", None)):
             if handle is not None:
                 with contextlib.suppress(OSError, ValueError):

@@ -115,6 +115,8 @@ def autopilot_argv(args: argparse.Namespace) -> list[str]:
         argv += ["--no-gcs"]
     if args.param_file:
         argv += ["--param-file", args.param_file]
+    if args.log_dir:
+        argv += ["--log-dir", args.log_dir]
     if args.script:
         argv += ["--script", args.script, "--script-alt", repr(args.script_alt),
                  "--script-hover", repr(args.script_hover), "--script-give-up", repr(args.script_give_up)]

@@ -192,6 +192,9 @@ class Estimator:
         """Forget everything: back to the state just after construction."""
         ini = self._initial
         self.counters = {name: 0 for name in _COUNTERS}
+        #: Latest innovation (m) of each position source, NaN until fused: GNSS north, east, down, external
+        #: vision north, east, down, barometer down (the flight logger's estimator_innovations).
+        self.innovations = array("d", (math.nan,) * 7)
         self._last_us: int | None = None
         self._start_us = 0
         self._last_imu_ok_us = 0
@@ -801,6 +804,9 @@ class Estimator:
         r = kernel.h_pos_step(self._s, *ph.u, self._interval(ph), ph.q_acc, ph.q_bias, zn, ze, sd, tau, an, ae,
                               self._gate2[source], 1.0 if self._h_init else 0.0, (self._last_us - self._td_us) * 1e-6)
         ph.u = r[:6]
+        k = 0 if source == "gps" else 3
+        self.innovations[k] = r[7]
+        self.innovations[k + 1] = r[8]
         if not r[6]:
             yn = r[7]
             ye = r[8]
@@ -852,6 +858,7 @@ class Estimator:
         r = kernel.v_pos_step(self._s, *pv.u, self._interval(pv), pv.q_acc, pv.q_bias, pv.q_offset, zd, sd, tau, ad,
                               self._gate2[source], 1.0 if self._v_init else 0.0, (self._last_us - self._td_us) * 1e-6)
         pv.u = r[:10]
+        self.innovations[2 if source == "gps" else 5] = r[11]
         if r[10]:
             self._last_v_ok_us = t_m
             return
@@ -898,6 +905,7 @@ class Estimator:
                              self.home.alt_m, self._baro_var / n, tau, ad, self._baro_gate2,
                              1.0 if self._offset_set else 0.0, (self._last_us - self._td_us) * 1e-6)
         pv.u = r[:10]
+        self.innovations[6] = r[11]
         if not self._offset_set:
             self._offset += r[11]
             pv.reset_state(3, self._baro_var + pv.variance(0))

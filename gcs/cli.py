@@ -13,6 +13,12 @@ Subcommands:
     arms, takes off, flies it, lands, disarms, and writes the recording (.tlog, CSV), the
     metrics, Figs. 5-7 and a report into DIR (default ./results/fly).
 
+``mmc-gcs plot FLIGHT_FILE... [--out DIR]``
+    Figs. 5-9 and the metrics of any recorded flight (.tlog, .ulg, CSV or a run folder).
+
+``mmc-gcs animate RUN_DIR|FLIGHT_FILE [--out FILE.gif|.mp4]``
+    An animation of the vehicle drawn to scale as it flew.
+
 Exit statuses: 0 success; 1 the flight or a run failed; 2 bad options (nothing was sent);
 3 no vehicle, or the vehicle was lost; 4 the output folder cannot be written.
 """
@@ -41,6 +47,8 @@ examples:
   mmc-gcs fly --out results/fly          the paper's figure-8 on that SITL
   mmc-gcs fly --plane horizontal --item standard --a1 2 --a2 1 --omega 0.3
   mmc-gcs fly --dry-run --omega 3        check a mission without flying it (this one is refused)
+  mmc-gcs plot results/fly/flight.ulg    Figs. 5-9 and metrics of any recorded flight
+  mmc-gcs animate results/fly --speedup 2 --out fly.gif
 
 exit statuses: 0 ok, 1 flight failed, 2 bad options, 3 no vehicle / vehicle lost, 4 output not writable
 """
@@ -159,6 +167,31 @@ def build_parser() -> argparse.ArgumentParser:
                      help="wall-clock seconds without telemetry before the vehicle counts as lost (default 5)")
     fly.add_argument("--dry-run", action="store_true", help="check and print the mission, do not connect")
     fly.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+    plot = sub.add_parser("plot", help="plots and metrics of any recorded flight (.tlog, .ulg, CSV)",
+                          description="Figs. 5-7 (states, trajectory, masses) of each recorded flight, Figs. 8-9 "
+                                      "overlaying them, and metrics.json, from .tlog, .ulg (the autopilot's or the "
+                                      "ground station's), recorder CSV files or run folders.")
+    plot.add_argument("files", nargs="+", metavar="FLIGHT_FILE", help="a .tlog, .ulg, CSV or run folder")
+    plot.add_argument("--out", help="output folder (default: <first file's stem>_plots beside it)")
+    plot.add_argument("--t-start", type=_number, help="start of the metrics window, vehicle time s "
+                                                       "(default: the figure-8's full-amplitude part, else all)")
+    plot.add_argument("--t-end", type=_number, help="end of the metrics window, vehicle time s")
+    plot.add_argument("--plane", default="auto", help="plot plane: auto, east-up, north-up, north-east")
+
+    anim = sub.add_parser("animate", help="animate a recorded flight (GIF or MP4)",
+                          description="Draw the vehicle to scale as it flew (frame, attitude, the four masses, "
+                                      "both rotors with thrust arrows, reference and flown path, a read-out) "
+                                      "from a .tlog, .ulg, CSV or run folder, as a GIF (or MP4 with the optional "
+                                      "imageio-ffmpeg package).")
+    anim.add_argument("file", metavar="RUN_DIR|FLIGHT_FILE")
+    anim.add_argument("--out", help="FILE.gif or FILE.mp4 (default: flight.gif beside the recording)")
+    anim.add_argument("--speedup", type=_number, default=1.0, help="vehicle seconds per second (default 1: real time)")
+    anim.add_argument("--fps", type=_number, default=10.0, help="frames per second (default 10)")
+    anim.add_argument("--view", default="plane", choices=("plane", "3d"), help="the figure-8's plane (default) or 3-D")
+    anim.add_argument("--plane", default="auto", help="plane of the plane view: auto, east-up, north-up, north-east")
+    anim.add_argument("--t-start", type=_number, help="first vehicle time to show, s")
+    anim.add_argument("--t-end", type=_number, help="last vehicle time to show, s")
     return parser
 
 
@@ -349,6 +382,10 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_USAGE
     if args.command == "paper":
         return _paper(args)
+    if args.command in ("plot", "animate"):
+        from .offline import animate_command, plot_command
+
+        return (plot_command if args.command == "plot" else animate_command)(args)
     return _fly(args)
 
 

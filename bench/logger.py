@@ -86,6 +86,43 @@ def fly_logged(hover_s: float, log_dir: str, extra: list[str] | None = None) -> 
             "sim_s": result.sim_time_s, "files": files, "bytes": size, "ended_by": result.ended_by}
 
 
+def bench_steady(log_dir: str) -> dict:
+    """Best-of timings of the logger on a live hover (robust to a loaded machine): its per-frame fast path and a
+    whole logging tick with a new ground-truth sample; per frame at the default rates = fast path + tick x rate / 250."""
+    import timeit
+
+    from firmware_py.autopilot_main import add_software_options, build_software
+    from firmware_py.interface.airframe import reference_airframe
+    from firmware_py.logger import FlightLogger
+    from sitl.vehicle_main import InProcessPeer, build_parser, build_vehicle
+
+    sim, scale = build_vehicle(build_parser().parse_args(["--sensors", "gps"]))
+    p = argparse.ArgumentParser()
+    add_software_options(p)
+    args = p.parse_args(["--script", "takeoff-hover-land", "--script-hover", "100", "--no-gcs", "--log-dir", log_dir])
+    software = build_software(args, reference_airframe(), sim.home)
+    logger = next(s for s in software.services if isinstance(s, FlightLogger))
+    peer = InProcessPeer(software, scale, sim.home)
+    sim.run(peer, 8.0, 0.0)
+    frame, command, truth = software._frame, software._command, peer._truth
+
+    def fast() -> None:
+        logger(software, frame, command)
+
+    def tick() -> None:
+        logger._next_us = 0
+        logger._last_truth_us = -1
+        software.receive_truth_state(truth, sim.home)
+        logger(software, frame, command)
+
+    logger._next_us = 1 << 62
+    fast_us = min(timeit.repeat(fast, number=5000, repeat=9)) / 5000 * 1e6
+    tick_us = min(timeit.repeat(tick, number=1000, repeat=9)) / 1000 * 1e6
+    software.close()
+    rate = int(software.autopilot.params["SDLOG_RATE"])
+    return {"fast_us": fast_us, "tick_us": tick_us, "rate_hz": rate, "per_frame_us": fast_us + tick_us * rate / 250}
+
+
 def _armed_span_s(path: Path) -> float:
     from pyulog import ULog
 
@@ -105,6 +142,10 @@ def main(argv=None) -> int:
           f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
     costs = []
     with tempfile.TemporaryDirectory() as tmp:
+        steady = bench_steady(str(Path(tmp) / "steady"))
+        print(f"cost (best of 9, live hover): {steady['per_frame_us']:.2f} us per frame = fast path "
+              f"{steady['fast_us']:.2f} us + tick {steady['tick_us']:.2f} us (all topics, new truth sample) x "
+              f"{steady['rate_hz']} / 250 Hz")
         for k in range(args.repeat):
             run = fly_logged(args.hover, str(Path(tmp) / f"cost{k}"))
             per_frame_us = (run["logger_ns"] - run["noop_ns"]) / run["frames"] / 1e3
@@ -113,7 +154,7 @@ def main(argv=None) -> int:
         per_frame_us, run = costs[len(costs) // 2]
         span = _armed_span_s(run["files"][0])
         rate = run["bytes"] / span
-        print(f"cost: {per_frame_us:.2f} us per frame (median of {len(costs)}: "
+        print(f"cost in flight (every call timed): {per_frame_us:.2f} us per frame (median of {len(costs)}: "
               f"{', '.join(f'{c[0]:.2f}' for c in costs)}; timer and call of a no-op service subtracted: "
               f"{run['noop_ns'] / run['frames'] / 1e3:.2f} us); opening a file (at arming): "
               f"{', '.join(f'{ns / 1e6:.1f}' for ns in run['open_ns'])} ms")

@@ -295,3 +295,13 @@ def test_a_killed_autopilot_leaves_a_readable_log(tmp_path):
     cut.write_bytes(data[:len(data) - 7])
     assert pyulog.ULog(str(cut)).get_dataset("vehicle_local_position")
     assert read_ulog(cut).topic("vehicle_local_position")["timestamp"].size >= len(t) - 2
+
+
+def test_docs_describe_every_topic_and_field():
+    text = (ROOT / "docs" / "logs.md").read_text(encoding="utf-8")
+    for name, spec in TOPICS.items():
+        assert f"`{name}`" in text, name
+        for type_name, field in spec.topic.fields:
+            assert f"{type_name} {field}" in text, (name, field)
+    for name in ("SDLOG_MODE", "SDLOG_PROFILE", "SDLOG_RATE"):
+        assert name in text

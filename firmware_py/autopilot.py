@@ -65,6 +65,9 @@ class Autopilot:
         self._from_truth = from_truth
         self.truth_source = truth_source
         self.commander = Commander(self.params)
+        self._landed = self.commander.landed
+        # the land detector's verdict, for the height estimate (at power-up: at rest on the landing gear)
+        self.estimator.set_on_ground(self._landed, -self.airframe.gear_height_m)
         self._controllers = {0: Controller(self.airframe, self.params), 1: PaperBaselineController(self.airframe)}
         self.command = _STOP
         self.estimate: EstimatorState | None = None
@@ -116,8 +119,12 @@ class Autopilot:
         previous = self.command
         om1, om2 = previous.rotor_speed_rad_s
         thrust_ratio = (om1 * om1 + om2 * om2) * self._thrust_per_omega2 if previous.armed else 0.0
-        point, enabled = self.commander.update(t_us * 1e-6, est, thrust_ratio)
+        commander = self.commander
+        point, enabled = commander.update(t_us * 1e-6, est, thrust_ratio)
         self.reference = point
+        if commander.landed is not self._landed:
+            self._landed = commander.landed
+            self.estimator.set_on_ground(self._landed)
         if not enabled:
             for c in self._controllers.values():
                 c.reset()

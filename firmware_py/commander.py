@@ -108,6 +108,7 @@ class Commander:
 
     def __post_init__(self) -> None:
         self.home_ned_m: tuple[float, float, float] | None = None
+        self.home_manual = False  # home was given by a position (DO_SET_HOME): arming keeps it
         self.landed = True
         self.reference: Reference = Hover((0.0, 0.0, 0.0))
         self.reference_start_s = 0.0
@@ -167,7 +168,11 @@ class Commander:
 
     # ------------------------------------------------------------------ requests
     def arm(self, force: bool = False) -> Result:
-        """Arm, after the pre-arm checks (estimator converged and healthy, on the ground)."""
+        """Arm, after the pre-arm checks (estimator converged and healthy, on the ground).
+
+        As PX4, arming sets home to the current position (unless home was set to a given
+        position): the take-off starts at home's height, however long the vehicle waited.
+        """
         if self.armed:
             return Result(True, "already armed")
         est = self._est
@@ -182,7 +187,8 @@ class Commander:
                 return Result(False, "arming denied: not landed")
         pos = est.position_ned_m if est is not None else (0.0, 0.0, 0.0)
         yaw = est.euler_rad[2] if est is not None else 0.0
-        self.home_ned_m = pos if self.home_ned_m is None else self.home_ned_m
+        if (est is not None and not self.home_manual) or self.home_ned_m is None:
+            self.home_ned_m = tuple(pos)
         self.point = TrajectoryPoint(pos, yaw=yaw)
         self._fly(Hover(pos, yaw), Mode.IDLE)
         self._failsafes.clear()
@@ -199,11 +205,12 @@ class Commander:
         self._announce("info", "disarmed" + (" (forced)" if force else ""))
         return Result(True)
 
-    def set_home(self, position_ned_m: Sequence[float]) -> Result:
-        """Set the home position (NED)."""
+    def set_home(self, position_ned_m: Sequence[float], manual: bool = True) -> Result:
+        """Set the home position (NED); ``manual`` (a given position, not the vehicle's): arming keeps it."""
         if len(position_ned_m) != 3 or not all(math.isfinite(v) for v in position_ned_m):
             return Result(False, "home must be three finite numbers")
         self.home_ned_m = tuple(float(v) for v in position_ned_m)
+        self.home_manual = bool(manual)
         return Result(True)
 
     def takeoff(self, altitude_m: float | None = None) -> Result:

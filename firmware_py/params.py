@@ -52,6 +52,8 @@ class ParamDef:
         ``"float"`` or ``"int"`` (int parameters are also used for enumerations and booleans).
     group : str
         Display group for ground stations.
+    values : tuple of int
+        For an enumeration with gaps: the values accepted within the range (empty: all).
     """
 
     name: str
@@ -62,6 +64,7 @@ class ParamDef:
     description: str
     kind: str = "float"
     group: str = "General"
+    values: tuple[int, ...] = ()
 
     def __post_init__(self) -> None:
         if not self.name or len(self.name) > 16 or not self.name.replace("_", "").isalnum():
@@ -70,6 +73,8 @@ class ParamDef:
             raise ParamError(f"{self.name}: kind must be 'float' or 'int'")
         if not (self.minimum <= self.default <= self.maximum):
             raise ParamError(f"{self.name}: default {self.default} outside [{self.minimum}, {self.maximum}]")
+        if self.values and (self.kind != "int" or self.default not in self.values):
+            raise ParamError(f"{self.name}: values are for int parameters and must include the default")
 
     def validate(self, value: object) -> float | int:
         """Return ``value`` converted to this parameter's type, or raise :class:`ParamError`."""
@@ -85,6 +90,8 @@ class ParamDef:
             value = float(value)
         if not self.minimum <= value <= self.maximum:
             raise ParamError(f"{self.name}: {value} outside [{self.minimum:g}, {self.maximum:g}] {self.unit}".rstrip())
+        if self.values and value not in self.values:
+            raise ParamError(f"{self.name}: {value} is not one of {', '.join(str(v) for v in self.values)}")
         return value
 
 

@@ -295,6 +295,61 @@ def test_fly_records_the_paper_figure8_and_lands_at_its_start(tmp_path):
     assert table["armed"][-1] == 0
 
 
+def idle_on_the_ground(port: int, vehicle_s: float, timeout_s: float) -> float:
+    """Listen to a SITL's API link (bound on ``port``) until its vehicle time reaches ``vehicle_s``; return it.
+
+    Nothing is sent: the vehicle waits on the ground, disarmed, as after ``mmc-sitl &``.
+    """
+    from pymavlink import mavutil
+
+    link = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=250)
+    try:
+        end = time.monotonic() + timeout_s  # a guard against a stalled SITL only
+        while time.monotonic() < end:
+            msg = link.recv_match(type="ATTITUDE", blocking=True, timeout=1.0)
+            if msg is not None and msg.time_boot_ms * 1e-3 >= vehicle_s:
+                return msg.time_boot_ms * 1e-3
+        raise AssertionError(f"the SITL did not reach {vehicle_s} s of vehicle time within {timeout_s} s")
+    finally:
+        link.close()
+
+
+def test_quick_start_after_a_long_wait_on_the_ground(tmp_path):
+    """Issue 20: ``mmc-sitl`` with the default gps sensors, 600 s on the ground, then ``mmc-gcs fly``.
+
+    The paper figure-8 (planned in the local frame, 1.5 m above the ground) is accepted and
+    flown at its height: home is set at arming, and the height held at the ground's while
+    the vehicle waited (the barometer is the height reference, not the wandering GNSS).
+    """
+    out = tmp_path / "fly"
+    port = free_udp_port()
+    with external_sitl(tmp_path, port, "--sensors", "gps", "--seed", "2", duration_s=1000.0):
+        waited_s = idle_on_the_ground(port, 600.0, timeout_s=600.0)
+        with gcs_process(["fly", "--connect", f"udpin:127.0.0.1:{port}", "--out", str(out), "--param",
+                          "MPC_TKO_SPEED=1.5", "--param", "MPC_LAND_SPEED=1.0", "--no-progress"],
+                         tmp_path / "gcs.log") as proc:
+            status = wait_for(lambda: proc.poll() is not None, 300.0, "the flight") and proc.returncode
+        log = (tmp_path / "gcs.log").read_text()
+    assert status == cli.EXIT_OK, log
+    assert "RMS error" in log and "below the lowest altitude" not in log
+    table = assert_recording_readable(out, rows_at_least=2000)
+    assert table["time_s"][0] >= waited_s - 1.0
+    metrics = json.loads((out / "metrics.json").read_text())
+    t = table["time_s"]
+    window = ((t >= metrics["t_start_s"]) & (t <= metrics["t_end_s"]) & np.isfinite(table["truth_z_m"])
+              & np.isfinite(table["ref_z_m"]))
+    armed = (table["armed"] == 1) & np.isfinite(table["truth_z_m"]) & np.isfinite(table["est_z_m"])
+    ground, home = table["truth_z_m"][armed][0], table["est_z_m"][armed][0]  # at arming: the true ground, home
+    # the true height above the take-off point against the reference's height above home
+    vertical = (ground - table["truth_z_m"][window]) - (home - table["ref_z_m"][window])
+    assert window.sum() > 500
+    rms = float(np.sqrt(np.mean(vertical**2)))
+    heights = ground - table["truth_z_m"][window]
+    assert rms < 0.35, f"true height off the figure-8's by {rms:.2f} m RMS"
+    assert 0.2 < float(heights.min()) and float(heights.max()) < 2.8, (heights.min(), heights.max())
+    assert table["armed"][-1] == 0
+
+
 def test_paper_command_from_another_folder(tmp_path):
     """``mmc-gcs paper`` without --out writes ./results/paper of the working directory."""
     with gcs_process(["paper", "--conditions", "nominal", "--no-progress"], tmp_path / "gcs.log",

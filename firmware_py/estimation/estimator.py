@@ -35,6 +35,7 @@ from typing import Mapping
 
 from firmware_py.estimation import kernel
 from firmware_py.estimation.attitude import MAG_MIN_INTERVAL_US, AttitudeAiding
+from firmware_py.estimation.height import BARO, REFERENCE_NAMES, HeightChannel
 from firmware_py.estimation.horizon import DelayedHorizon
 from firmware_py.estimation.kalman import Cov3, Cov4
 from firmware_py.estimation.kernel import ACC_PREV, F_NED, GYRO_PREV
@@ -57,7 +58,7 @@ _MODE_NAMES = ("gravity", "velocity", "pose")
 _COUNTERS = (
     "frames", "imu_rejected", "time_gaps", "gps_invalid", "gps_gated", "gps_stale", "pose_invalid", "pose_gated",
     "pose_att_gated", "pose_stale", "baro_invalid", "baro_gated", "mag_invalid", "mag_gated", "late",
-    "resets", "nan_recoveries",
+    "resets", "nan_recoveries", "baro_faults",
 )
 
 
@@ -78,7 +79,7 @@ def from_truth(truth: TruthState) -> EstimatorState:
     )
 
 
-class Estimator(AttitudeAiding, DelayedHorizon, OutputPredictor):
+class Estimator(AttitudeAiding, DelayedHorizon, HeightChannel, OutputPredictor):
     """Attitude, position and velocity estimator, updated once per IMU frame.
 
     Parameters
@@ -111,6 +112,8 @@ class Estimator(AttitudeAiding, DelayedHorizon, OutputPredictor):
         self._params_source = params
         self._ph: Cov3 | None = None
         self._pv: Cov4 | None = None
+        self._on_ground = False  # the land detector's verdict (set_on_ground), kept across resets
+        self._ground_d: float | None = 0.0
         self._load_params()
         subscribe = getattr(params, "subscribe", None)
         if callable(subscribe):
@@ -133,6 +136,7 @@ class Estimator(AttitudeAiding, DelayedHorizon, OutputPredictor):
         self._rst_us = p["EKF_RST_TOUT"] * us
         self._load_attitude_params(p)
         self._load_horizon_params(p)
+        self._load_height_params(p)
 
     def _on_param(self, name: str, value: float) -> None:
         if any(d.name == name for d in PARAMS):
@@ -151,6 +155,7 @@ class Estimator(AttitudeAiding, DelayedHorizon, OutputPredictor):
         self._mode = 0
         self._reset_attitude(ini)
         pos_var = self._reset_horizon(ini)
+        self._reset_height()
         self._reset_output(pos_var)
 
     # ------------------------------------------------------------------ public
@@ -170,7 +175,13 @@ class Estimator(AttitudeAiding, DelayedHorizon, OutputPredictor):
             "vertical_initialised": self._v_init,
             "position_var_ned_m2": (self._ph.variance(0), self._ph.variance(0), self._pv.variance(0)),
             "accel_bias_ned_m_s2": tuple(self._b),
-            "baro_offset_m": self._offset,
+            "height_reference": self.height_reference,
+            "height_reference_requested": REFERENCE_NAMES[self._hgt_request],
+            "height_offset_source": REFERENCE_NAMES[self._slot],
+            "height_offset_m": self._offset,
+            "baro_offset_m": self._pin[BARO] if self._ref == BARO else self._offset if self._slot == BARO else None,
+            "baro_fault": self._baro_fault,
+            "on_ground": self._on_ground,
             "attitude_innovation_rad": math.sqrt(self._att_err2) if self._att_err2 >= 0.0 else None,
             "converged": self._converged,
             "healthy": self._healthy,
@@ -270,7 +281,7 @@ class Estimator(AttitudeAiding, DelayedHorizon, OutputPredictor):
     # ------------------------------------------------------------------ frame helpers
     def _first_frame(self, frame: SensorFrame, t_us: int, acc: tuple, gyro: tuple) -> EstimatorState:
         self._last_us = self._start_us = self._last_imu_ok_us = self._td_us = t_us
-        self._last_h_ok_us = self._last_v_ok_us = self._last_mag_ok_us = t_us
+        self._last_h_ok_us = self._last_v_ok_us = self._last_mag_ok_us = self._baro_ok_us = self._aid_ok_us = t_us
         self._ph.time_us = self._pv.time_us = t_us
         s = self._s
         s[GYRO_PREV:GYRO_PREV + 3] = array("d", gyro)

@@ -30,7 +30,7 @@ from collections import deque
 
 from firmware_py.estimation import kernel
 from firmware_py.estimation.kalman import Cov3, Cov4
-from firmware_py.estimation.kernel import B, OFFSET, XD, XO
+from firmware_py.estimation.kernel import B, XD, XO
 from firmware_py.estimation.limits import ALT_MAX_M, ALT_MIN_M, POS_LIMIT, POS_MIN, VEL_LIMIT, ok3
 from firmware_py.interface.geodesy import geodetic_to_ned
 from firmware_py.interface.messages import GpsFix, PoseFix
@@ -53,7 +53,6 @@ class DelayedHorizon:
         us = 1e6
         self._q_acc = p["EKF_ACC_NOISE"] ** 2
         self._q_bias = p["EKF_ABIAS_NOISE"] ** 2
-        self._q_offset = p["EKF_BARO_DRIFT"] ** 2
         self._delay_max_us = round(p["EKF_DELAY_MAX"] * us)
         self._gps_delay_us = round(p["EKF_GPS_DELAY"] * us)
         self._ev_delay_us = round(p["EKF_EV_DELAY"] * us)
@@ -64,9 +63,8 @@ class DelayedHorizon:
         self._ev_avg = p["EKF_EV_AVG"]
         self._ev_p_min = p["EKF_EV_P_MIN"]
         self._baro_avg = p["EKF_BARO_AVG"]
-        for cov in (self._ph, self._pv):
-            if cov is not None:
-                cov.set_noise(self._q_acc, self._q_bias, self._q_offset)
+        if self._ph is not None:
+            self._ph.set_noise(self._q_acc, self._q_bias)
 
     def _reset_horizon(self, ini) -> float:
         """The position part of :meth:`reset`, from ``ini`` (an EstimatorState or None); returns the position
@@ -83,15 +81,12 @@ class DelayedHorizon:
         self._xd = view[XD:XD + 6]  # the delayed and output states and the NED acceleration bias, in the buffer
         self._xo = view[XO:XO + 6]
         self._b = view[B:B + 3]
-        self._offset = 0.0
-        self._offset_set = False
         self._td_us = 0
         pos_var = 0.25 if ini is not None else _INIT_POS_VAR
         vel_var = 0.25 if ini is not None else _INIT_VEL_SD**2
         self._ph = Cov3((pos_var, vel_var, _INIT_BIAS_SD**2))
         self._pv = Cov4((pos_var, vel_var, _INIT_BIAS_SD**2, _INIT_OFFSET_SD**2))
         self._ph.set_noise(self._q_acc, self._q_bias)
-        self._pv.set_noise(self._q_acc, self._q_bias, self._q_offset)
         self._h_init = ini is not None
         self._v_init = ini is not None
         self._inputs: deque[tuple] = deque()
@@ -104,7 +99,6 @@ class DelayedHorizon:
         self._last_h_ok_us = 0  # validity time of the last accepted horizontal position
         self._last_v_ok_us = 0  # ... vertical position or barometer
         self._last_aid_us: int | None = None  # ... horizontal position or velocity (tilt aiding)
-        self._last_baro_alt: float | None = None
         self._gnss_floor = 0.0
         return pos_var
 
@@ -200,7 +194,7 @@ class DelayedHorizon:
             return
         floor = self.params["EKF_GPS_P_MIN"]
         vn, ve, vd = fix.vel_ned_m_s
-        self._push(t_m, "gps", (n, e, d, vn, ve, vd, max(eph, floor), max(epv, floor)))
+        self._push(t_m, "gps", (n, e, d, vn, ve, vd, max(eph, floor), max(epv, floor), fix.fix_type >= 5))
 
     def _queue_baro(self, alt: object, t_us: int) -> None:
         """Queue barometer samples, EKF_BARO_AVG at a time averaged into one fusion."""
@@ -259,28 +253,19 @@ class DelayedHorizon:
                 self.counters["late"] += 1
             an = ae = ad = 0.0
         if kind == "baro":
-            self._fuse_baro(payload, t_m, tau, ad)
+            self._fuse_baro_sample(payload, t_m, tau, ad)
             return
         if kind == "gps":
-            n, e, d, vn, ve, vd, sd_h, sd_v = payload
+            n, e, d, vn, ve, vd, sd_h, sd_v, rtk = payload
             self._fuse_h_pos(n, e, sd_h, t_m, tau, an, ae, "gps", (vn, ve))
-            self._fuse_v_pos(d, sd_v, t_m, tau, ad, "gps", vd)
+            self._fuse_gnss_height(d, sd_v, t_m, tau, ad, vd, rtk)
             self._fuse_h_vel(vn, ve, t_m, tau, an, ae)
             self._fuse_v_vel(vd, tau, ad)
         else:
             n, e, d, sd = payload
             self._fuse_h_pos(n, e, sd, t_m, tau, an, ae, "pose", None)
-            self._fuse_v_pos(d, sd, t_m, tau, ad, "pose", None)
+            self._fuse_pose_height(d, sd, t_m, tau, ad)
         self._tilt_from_bias(t_us)
-
-    @property
-    def _offset(self) -> float:
-        """The barometer offset (m), from the state buffer."""
-        return self._s[OFFSET]
-
-    @_offset.setter
-    def _offset(self, value: float) -> None:
-        self._s[OFFSET] = value
 
     def _interval(self, cov: Cov3 | Cov4) -> float:
         """The covariance's propagation interval to the delayed state (s); its time moves there if later."""
@@ -348,67 +333,3 @@ class DelayedHorizon:
             return
         if self._last_aid_us is None or t_m > self._last_aid_us:
             self._last_aid_us = t_m
-
-    def _fuse_v_pos(self, zd: float, sd: float, t_m: int, tau: float, ad: float, source: str,
-                    vel: float | None) -> None:
-        pv = self._pv
-        r = kernel.v_pos_step(self._s, *pv.u, self._interval(pv), pv.q_acc, pv.q_bias, pv.q_offset, zd, sd, tau, ad,
-                              self._gate2[source], 1.0 if self._v_init else 0.0, (self._last_us - self._td_us) * 1e-6)
-        pv.u = r[:10]
-        if r[10]:
-            self._last_v_ok_us = t_m
-            return
-        y = r[11]
-        if self._v_init:
-            self.counters[source + "_gated"] += 1
-            if t_m - self._last_v_ok_us <= self._rst_us:
-                return
-        # first fix, or rejected for EKF_RST_TOUT: reset to the measurement
-        if self._v_init:
-            self.counters["resets"] += 1
-            log.warning("estimator: vertical position reset by %.2f m", y)
-        xd = self._xd
-        dv = 0.0
-        if vel is not None:
-            dv = vel - xd[5]
-            pv.reset_state(1, self._gps_v_var)
-        elif not self._v_init:
-            pv.reset_state(1, _INIT_VEL_SD**2)
-        pv.reset_state(0, sd * sd)
-        self._shift(4, y - dv * tau, dv)
-        self._v_init = True
-        self._last_v_ok_us = t_m
-        if self._last_baro_alt is not None:
-            self._offset = self._last_baro_alt - (self.home.alt_m - xd[4])
-            pv.reset_state(3, self._baro_var + sd * sd)
-            self._offset_set = True
-
-    def _fuse_v_vel(self, zd: float, tau: float, ad: float) -> None:
-        pv = self._pv
-        r = kernel.v_vel_step(self._s, *pv.u, zd, self._gps_v_var, tau, ad, self._gate2["gps"],
-                              (self._last_us - self._td_us) * 1e-6)
-        pv.u = r[:10]
-        if not r[10]:
-            self.counters["gps_gated"] += 1
-
-    def _fuse_baro(self, sample: tuple, t_m: int, tau: float, ad: float) -> None:
-        alt, n = sample
-        self._last_baro_alt = alt
-        if not self._v_init:
-            return
-        pv = self._pv
-        r = kernel.baro_step(self._s, *pv.u, self._interval(pv), pv.q_acc, pv.q_bias, pv.q_offset, alt,
-                             self.home.alt_m, self._baro_var / n, tau, ad, self._baro_gate2,
-                             1.0 if self._offset_set else 0.0, (self._last_us - self._td_us) * 1e-6)
-        pv.u = r[:10]
-        if not self._offset_set:
-            self._offset += r[11]
-            pv.reset_state(3, self._baro_var + pv.variance(0))
-            self._offset_set = True
-            self._last_v_ok_us = max(self._last_v_ok_us, t_m)
-            return
-        if not r[10]:
-            self.counters["baro_gated"] += 1
-            return
-        if t_m > self._last_v_ok_us:
-            self._last_v_ok_us = t_m

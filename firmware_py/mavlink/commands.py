@@ -329,7 +329,7 @@ class CommandService:
         if cmd.p(1) == 1.0:
             if est is None:
                 return _TEMP
-            outcome = c.set_home(est.position_ned_m)
+            outcome = c.set_home(est.position_ned_m, manual=False)
         else:
             lat, lon, alt = cmd.p(5), cmd.p(6), cmd.p(7)
             if cmd.frame == mavlink.MAV_FRAME_LOCAL_NED:

@@ -151,6 +151,7 @@ class GcsService:
         self._next_report_us = 0
         self._next_expiry_s = -math.inf
         self._home = None
+        self._baro_fault = False  # the estimator's barometer fault, as last announced
         self._queued: list[tuple[int, tuple]] = []
         self._readable = select.poll()
         self._link_of_fd = {}
@@ -404,9 +405,19 @@ class GcsService:
         est = ap.estimate
         t_us = self.vehicle_time_us
         if est is not None and c.home_ned_m is None and est.converged and est.healthy and not c.armed:
-            c.set_home(est.position_ned_m)
+            c.set_home(est.position_ned_m, manual=False)
         if c.home_ned_m != self._home:
             self.home_changed()
+        estimator = getattr(ap, "estimator", None)
+        baro_fault = bool(getattr(estimator, "baro_fault", False))
+        if baro_fault != self._baro_fault:
+            self._baro_fault = baro_fault
+            source = estimator.height_reference
+            if baro_fault:
+                self.statustext(mavlink.MAV_SEVERITY_CRITICAL, "barometer fault: " + (
+                    f"height from {source}" if source != "baro" else "no other height source"))
+            else:
+                self.statustext(mavlink.MAV_SEVERITY_INFO, f"barometer recovered: height from {source}")
         if est is not None and t_us >= self._next_battery_us:
             self._next_battery_us = t_us + 20_000
             self.battery.update(t_us * 1e-6, est.rotor_speed_rad_s, running=c.armed)

@@ -261,6 +261,8 @@ class Telemetry:
         failsafes = svc.active_failsafes()
         if est is not None and est.healthy:
             health |= _SENSORS | _CONTROL
+            if getattr(getattr(self._ap, "estimator", None), "baro_fault", False):
+                health &= ~M.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE  # the height falls back to GNSS
             gps_ok, pose_ok = svc.position_sources(healthy=True)
             if gps_ok:
                 health |= M.MAV_SYS_STATUS_SENSOR_GPS

@@ -67,6 +67,24 @@ def test_arming_checks(params):
     assert c2.arm(force=True) and c2.armed
 
 
+def test_arming_sets_home_to_the_current_position_unless_home_was_given(params):
+    """As PX4: home is (re)set at arming, so a take-off starts at home's height however long it waited."""
+    c = Commander(params)
+    c.update(0.0, est(position=(0.0, 0.0, -0.116)))
+    assert c.set_home((0.0, 0.0, -0.116), manual=False)  # the first converged estimate (the service's)
+    c.update(600.0, est(position=(0.3, -0.2, -0.9)))  # the estimate moved while the vehicle waited
+    assert c.arm() and c.home_ned_m == (0.3, -0.2, -0.9)
+    assert c.takeoff(1.5) and c.reference.end.position[2] == pytest.approx(-0.9 - 1.5)
+    c.disarm(force=True)
+    assert c.set_home((5.0, 5.0, -3.0))  # a given position (DO_SET_HOME with coordinates): kept at arming
+    c.update(601.0, est(position=(0.3, -0.2, -1.0)))
+    assert c.arm() and c.home_ned_m == (5.0, 5.0, -3.0) and c.home_manual
+    c.disarm(force=True)
+    assert c.set_home((0.3, -0.2, -1.0), manual=False)  # "use the current position": not a given one
+    c.update(602.0, est(position=(0.3, -0.2, -1.1)))
+    assert c.arm() and c.home_ned_m == (0.3, -0.2, -1.1)
+
+
 def test_takeoff_hold_land_disarm(params):
     c = Commander(params)
     f = Follower(c)

@@ -320,10 +320,12 @@ def test_quick_start_after_a_long_wait_on_the_ground(tmp_path):
     The paper figure-8 (planned in the local frame, 1.5 m above the ground) is accepted and
     flown at its height: home is set at arming, and the height held at the ground's while
     the vehicle waited (the barometer is the height reference, not the wandering GNSS).
+    With GNSS as the height reference this seed's upload was refused ("item 1: -0.06 m above
+    home, below the lowest altitude 0.2 m").
     """
     out = tmp_path / "fly"
     port = free_udp_port()
-    with external_sitl(tmp_path, port, "--sensors", "gps", "--seed", "2", duration_s=1000.0):
+    with external_sitl(tmp_path, port, "--sensors", "gps", "--seed", "3", duration_s=1000.0):
         waited_s = idle_on_the_ground(port, 600.0, timeout_s=600.0)
         with gcs_process(["fly", "--connect", f"udpin:127.0.0.1:{port}", "--out", str(out), "--param",
                           "MPC_TKO_SPEED=1.5", "--param", "MPC_LAND_SPEED=1.0", "--no-progress"],

@@ -29,8 +29,9 @@ choice (a pose, or RTK in auto), which is taken as it is (offset 0).
 
 **The ground.** With the barometer as reference the estimator is told by the land detector
 (:meth:`HeightChannel.set_on_ground`) whether the vehicle is on the ground; there the height
-is held at the ground's, the barometer's offset following its drift (time constant 1 s), as
-ArduPilot recalibrates its barometer while disarmed. The ground is where the vehicle came to
+is held at the ground's (the ground's height and zero vertical speed are fused instead of the
+barometer), the barometer's offset following its drift (time constant 1 s), as ArduPilot
+recalibrates its barometer while disarmed. The ground is where the vehicle came to
 rest (its estimate then); at power-up, before any height, the vehicle stands at the NED
 origin's height (0 m), as PX4's local frame starts where the vehicle powers up. Height at
 take-off and home (set at arming) are therefore the same, however long the vehicle waited.
@@ -61,6 +62,8 @@ _INIT_VEL_SD = 2.0
 _BARO_RECOVER_US = 1_000_000  # accepted barometer samples needed to clear a fault
 _GROUND_TAU_S = 1.0  # the barometer offset's time constant on the ground
 _GROUND_SPEED_M_S = 0.5  # no ground hold while the vertical speed estimate is larger (a fall)
+_GROUND_SD_M = 0.01  # the ground's height as a measurement (the landing gear's compression is millimetres)
+_GROUND_VEL_VAR = 0.02**2  # ... and no vertical motion, (m/s)^2
 
 
 class HeightChannel:
@@ -247,14 +250,18 @@ class HeightChannel:
             self._baro_accepted(t_m)
             return
         if self._ref == BARO:
-            if self._on_ground:
-                self._hold_ground(alt, t_m)
-            elif not self._pin_set:  # a new barometer reference: the height kept
-                self._pin[BARO] = alt - (self.home.alt_m - self._xd[4])
-                self._pin_set = True
-            sd = math.sqrt(self._baro_var / n)
-            ok = self._fuse_reference(BARO, self.home.alt_m - alt + self._pin[BARO], sd, t_m, tau, ad,
-                                      self._baro_gate2, None, "baro")
+            if self._on_ground and self._hold_ground(alt, t_m):
+                # on the ground: the ground's height and no vertical motion are the measurements
+                ok = self._fuse_reference(BARO, self._ground_d, _GROUND_SD_M, t_m, tau, ad, self._baro_gate2, None,
+                                          "baro")
+                self._fuse_v_vel(0.0, tau, ad, _GROUND_VEL_VAR)
+            else:
+                if not self._pin_set:  # a new barometer reference: the height kept
+                    self._pin[BARO] = alt - (self.home.alt_m - self._xd[4])
+                    self._pin_set = True
+                sd = math.sqrt(self._baro_var / n)
+                ok = self._fuse_reference(BARO, self.home.alt_m - alt + self._pin[BARO], sd, t_m, tau, ad,
+                                          self._baro_gate2, None, "baro")
         elif self._slot == BARO:
             ok = self._fuse_aiding(alt, self._baro_var / n, self._baro_var, t_m, tau, ad, self._baro_gate2, "baro")
         else:
@@ -284,10 +291,13 @@ class HeightChannel:
         self._ground_d = ground
         log.info("estimator: height initialised on the ground (%.2f m down)", ground)
 
-    def _hold_ground(self, alt: float, t_m: int) -> None:
-        """On the ground: the barometer's offset follows its drift so that it reads the ground's height."""
+    def _hold_ground(self, alt: float, t_m: int) -> bool:
+        """On the ground: the barometer's offset follows its drift so that it reads the ground's height.
+
+        Returns whether the height is held (not while the vertical speed estimate says it falls).
+        """
         if abs(self._xd[5]) > _GROUND_SPEED_M_S:
-            return
+            return False
         if self._ground_d is None:
             self._ground_d = self._xd[4]
             log.info("estimator: on the ground at %.2f m down: height held there", self._ground_d)
@@ -298,9 +308,10 @@ class HeightChannel:
             if not self._pin_set:
                 self._pin[BARO] = target
                 self._pin_set = True
-            return
+            return True
         dt = min((t_m - last) * 1e-6, 1.0)
         self._pin[BARO] += dt / (_GROUND_TAU_S + dt) * (target - self._pin[BARO])
+        return True
 
     def _fuse_reference(self, source: int, zd: float, sd: float, t_m: int, tau: float, ad: float, gate2: float,
                         vel: float | None, name: str) -> bool:
@@ -379,10 +390,11 @@ class HeightChannel:
             self._last_v_ok_us = t_m
         return True
 
-    def _fuse_v_vel(self, zd: float, tau: float, ad: float) -> None:
+    def _fuse_v_vel(self, zd: float, tau: float, ad: float, var: float | None = None) -> None:
+        """A vertical velocity ``zd`` (GNSS, or zero on the ground) of variance ``var`` (default GNSS's)."""
         pv = self._pv
-        r = kernel.v_vel_step(self._s, *pv.u, zd, self._gps_v_var, tau, ad, self._gate2["gps"],
-                              (self._last_us - self._td_us) * 1e-6)
+        r = kernel.v_vel_step(self._s, *pv.u, zd, self._gps_v_var if var is None else var, tau, ad,
+                              self._gate2["gps"], (self._last_us - self._td_us) * 1e-6)
         pv.u = r[:10]
         if not r[10]:
             self.counters["gps_gated"] += 1

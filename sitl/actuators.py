@@ -4,7 +4,8 @@ Each actuator follows ``x' = clamp((u - x) / tau, -slew, slew)`` towards its com
 which is first clamped to the actuator's range. Over a physics step the command is held,
 so the response has a closed form (a ramp at the slew rate, then an exponential tail
 with continuous rate); :func:`first_order_response` evaluates it exactly at any time in
-the step, which the integrator uses at its stages.
+the step, which the integrator uses at its stages. An airframe without a slew limit
+(``servo_slew_m_s`` = 0) gets :data:`NO_SLEW_M_S`: a plain first-order servo.
 """
 
 from __future__ import annotations
@@ -18,12 +19,15 @@ from firmware_py.interface.messages import ActuatorCommand
 from .dynamics import SCALAR_OPS
 
 __all__ = [
-    "ActuatorLimits", "CommandError", "StepConstants", "first_order_response", "limits_from_airframe",
+    "NO_SLEW_M_S", "ActuatorLimits", "CommandError", "StepConstants", "first_order_response", "limits_from_airframe",
     "sanitize_command", "stage_kinematics", "step_constants",
 ]
 
 
 _INF = math.inf
+#: The slew rate standing for "no slew limit" (an airframe's ``servo_slew_m_s`` = 0): finite, so
+#: that the closed form stays finite arithmetic, and so large that no command reaches it.
+NO_SLEW_M_S = 1e9
 
 
 class CommandError(ValueError):
@@ -50,7 +54,7 @@ def limits_from_airframe(airframe: Airframe) -> ActuatorLimits:
         rotor_tau_s=airframe.rotor_time_constant_s,
         travel_m=airframe.mass_travel_m,
         servo_tau_s=airframe.servo_time_constant_s,
-        servo_slew_m_s=airframe.servo_slew_m_s,
+        servo_slew_m_s=airframe.servo_slew_m_s if airframe.servo_slew_m_s > 0.0 else NO_SLEW_M_S,
     )
 
 

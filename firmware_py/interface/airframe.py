@@ -4,7 +4,8 @@ An airframe file is TOML. Every entry is an inline table ``{ value = ..., source
 the unit is part of the key name. The schema below is the single declaration of every
 field: its section, range and meaning. :func:`load_airframe` rejects unknown keys,
 missing keys, non-numeric or non-finite values and values out of range, naming the
-offending entry.
+offending entry. A few keys are optional (:data:`OPTIONAL_DEFAULTS`): ``servos.slew_m_s``
+absent or 0 means a plain first-order servo without a slew limit (the paper's model).
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 
-__all__ = ["Airframe", "AirframeError", "AIRFRAME_SCHEMA", "load_airframe", "reference_airframe"]
+__all__ = ["Airframe", "AirframeError", "AIRFRAME_SCHEMA", "OPTIONAL_DEFAULTS", "load_airframe", "reference_airframe"]
 
 
 class AirframeError(ValueError):
@@ -60,13 +61,17 @@ AIRFRAME_SCHEMA: tuple[_Field, ...] = tuple(
         ("rotors", "tilt_deg", "rotor_tilt_deg", -45.0, 45.0, "thrust axis tilt about body x (Table 1 Cond 3)"),
         ("rotors", "efficiency", "rotor_efficiency", 0.05, 2.0, "thrust and torque scale (Table 1 Cond 4)"),
         ("servos", "time_constant_s", "servo_time_constant_s", 1e-4, 5.0, "first-order mass-servo time constant"),
-        ("servos", "slew_m_s", "servo_slew_m_s", 1e-4, 100.0, "largest mass speed"),
+        ("servos", "slew_m_s", "servo_slew_m_s", 0.0, 100.0, "largest mass speed (0: no slew limit)"),
         ("aero", "drag_x_n_s2_m2", "drag_x_n_s2_m2", 0.0, 100.0, "quadratic body drag, x"),
         ("aero", "drag_y_n_s2_m2", "drag_y_n_s2_m2", 0.0, 100.0, "quadratic body drag, y"),
         ("aero", "drag_z_n_s2_m2", "drag_z_n_s2_m2", 0.0, 100.0, "quadratic body drag, z"),
         ("environment", "gravity_m_s2", "gravity_m_s2", 0.0, 100.0, "gravitational acceleration"),
     )
 )
+
+
+#: Attributes whose key may be left out of a file, and the value they then take.
+OPTIONAL_DEFAULTS: dict[str, float] = {"servo_slew_m_s": 0.0}
 
 
 @dataclass(frozen=True)
@@ -157,6 +162,11 @@ class Airframe:
         izz = self.body_inertia_zz_kg_m2 + 4.0 * self.moving_mass_inertia_kg_m2 + 2.0 * spread
         return (ixx, iyy, izz)
 
+    @property
+    def servo_slew_limited(self) -> bool:
+        """True if the mass servos have a slew limit (``servo_slew_m_s`` > 0)."""
+        return self.servo_slew_m_s > 0.0
+
     def source_of(self, attr: str) -> str:
         """The documented source or assumption behind one field."""
         return dict(self.sources).get(attr, "")
@@ -192,7 +202,11 @@ def _parse(document: dict, origin: str) -> Airframe:
     for field in AIRFRAME_SCHEMA:
         where = f"{origin}: {field.section}.{field.key}"
         if field.key not in document[field.section]:
-            raise AirframeError(f"{where} is missing")
+            if field.attr not in OPTIONAL_DEFAULTS:
+                raise AirframeError(f"{where} is missing")
+            values[field.attr] = OPTIONAL_DEFAULTS[field.attr]
+            sources.append((field.attr, "default: absent from the file"))
+            continue
         entry = document[field.section][field.key]
         if isinstance(entry, dict):
             if set(entry) - {"value", "source"} or "value" not in entry:

@@ -205,7 +205,7 @@ def check_feasibility(reference: Reference, airframe, limits: FeasibilityLimits 
     thrust_lo = max(limits.thrust_min_frac * mass * g, 2.0 * b * om_min2)
     thrust_hi = limits.thrust_max_frac * 2.0 * b * om_max2
     travel = limits.travel_frac * airframe.mass_travel_m
-    slew = limits.slew_frac * airframe.servo_slew_m_s
+    slew = limits.slew_frac * airframe.servo_slew_m_s if airframe.servo_slew_m_s > 0.0 else math.inf  # 0: none
     tau_s = airframe.servo_time_constant_s
 
     non_finite: Violation | None = None

@@ -3,7 +3,8 @@
 :class:`Autopilot` is the whole flight software behind one function call. It runs the
 estimator on every IMU frame, and the commander (mode logic, references) and the
 controller (LQR or the paper's baseline) at ``SYS_CTRL_RATE``, all timed by the frames'
-``time_us``; between control updates it repeats the last command. The same object runs
+``time_us``; between control updates it repeats the last command. A mission leg may name
+the controller that flies it (MIS_F8_CTRL for the paper's figure-8 item). The same object runs
 in-process (:mod:`sitl.inprocess`) and behind the MAVLink links.
 """
 
@@ -123,7 +124,9 @@ class Autopilot:
                 c.reset()
             self.command = _STOP
             return _STOP
-        command = self._controller.update(est, point, dt_s)
+        leg_mode = self.commander.leg_controller
+        controller = self._controller if leg_mode is None else self._controllers[leg_mode]
+        command = controller.update(est, point, dt_s)
         o1, o2 = command.rotor_speed_rad_s
         chi, ups = command.mass_position_m
         if not (_NINF < o1 < _INF and _NINF < o2 < _INF and _NINF < chi < _INF and _NINF < ups < _INF):

@@ -75,12 +75,14 @@ class MissionLeg:
 
     ``build(start_point)`` returns the reference to fly, starting from the reference point
     the vehicle is at; ``name`` is reported as the current item; ``index`` is the mission
-    item sequence number the leg belongs to.
+    item sequence number the leg belongs to; ``controller``, if not None, is the
+    SYS_CTRL_MODE value of the controller that flies this leg (see :attr:`Commander.leg_controller`).
     """
 
     index: int
     name: str
     build: Callable[[TrajectoryPoint], Reference]
+    controller: int | None = None
 
 
 @dataclass
@@ -154,6 +156,13 @@ class Commander:
     def _here(self) -> TrajectoryPoint:
         """Where the vehicle should be now: the current reference point, at rest."""
         return TrajectoryPoint(self.point.position, yaw=self.point.yaw)
+
+    @property
+    def leg_controller(self) -> int | None:
+        """The controller the current mission leg asks for (None: SYS_CTRL_MODE's)."""
+        if self.mode is not Mode.MISSION or not 0 <= self.mission_leg < len(self.mission):
+            return None
+        return self.mission[self.mission_leg].controller
 
     @property
     def armed(self) -> bool:

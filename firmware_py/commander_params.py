@@ -4,6 +4,13 @@ from firmware_py.params import ParamDef
 
 PARAMS = (
     ParamDef("MIS_TAKEOFF_ALT", 1.5, 0.3, 50.0, "m", "Default take-off altitude above home", group="Mission"),
+    ParamDef("MIS_F8_RISE", 0.0, 0.0, 50.0, "m",
+             "The paper's figure-8 item (31010) is centred this far above where it starts: 1.5 starts it at the "
+             "paper's origin, at rest below the curve (y = sin w t, z = 1.5 + sin 2w t); 0 at its centre",
+             group="Mission"),
+    ParamDef("MIS_F8_CTRL", -1, -1, 1, "",
+             "Controller of the paper's figure-8 item (31010) from its first sample: -1 SYS_CTRL_MODE's, 0 LQR, "
+             "1 the paper's baseline (another controller takes off and settles)", kind="int", group="Mission"),
     ParamDef("MPC_TKO_SPEED", 0.5, 0.1, 3.0, "m/s", "Climb speed during take-off", group="Multicopter"),
     ParamDef("MPC_LAND_SPEED", 0.3, 0.1, 2.0, "m/s", "Descent speed during landing", group="Multicopter"),
     ParamDef("MPC_XY_CRUISE", 1.0, 0.1, 5.0, "m/s", "Horizontal speed between waypoints", group="Multicopter"),

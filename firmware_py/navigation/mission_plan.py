@@ -25,7 +25,9 @@ Supported items (see docs/gcs.md for the encoding):
 * :data:`MAV_CMD_MMC_FIGURE8` (31010, ``MAV_CMD_USER_1``): the paper's figure-8 with its
   timing, centred where the item starts: param1 omega (rad/s), param2 lateral amplitude,
   param3 second amplitude (m), param4 heading (deg, NaN: current yaw), x plane (0
-  vertical, 1 horizontal), y loops, z ramp time (s, NaN: 3 periods, 0: abrupt start).
+  vertical, 1 horizontal), y loops, z ramp time (s, NaN: 3 periods, 0: abrupt start). With
+  MIS_F8_RISE > 0 the curve is centred that far above where the item starts (the paper's
+  origin at rest below it); MIS_F8_CTRL >= 0 names the controller that flies the item.
 * Any other ``MAV_CMD_DO_*``: accepted and ignored (QGroundControl and MAVSDK insert
   gimbal and camera items).
 
@@ -111,6 +113,11 @@ class _State:
 
 def _finite_or_nan(value: float) -> bool:
     return math.isfinite(value) or math.isnan(value)
+
+
+def _param(ctx: PlanContext, name: str, default: float) -> float:
+    """A parameter the planner reads, with its default for a mapping that lacks it."""
+    return ctx.params[name] if name in ctx.params else default
 
 
 def _speed(ctx: PlanContext, state_speed: float | None) -> float:
@@ -349,18 +356,22 @@ def _legs_for(item: MissionItem, ctx: PlanContext, state: _State, home, nominal_
         plane = "vertical" if item.x == 0 else "horizontal"
         heading = _deg(heading_deg)
         h_nominal = nominal_start.yaw if heading is None else heading
-        _check_figure_extent(item, ctx, home, nominal_start.position, a1, a2, plane, h_nominal)
+        rise = float(_param(ctx, "MIS_F8_RISE", 0.0))
+        n0, e0, d0 = nominal_start.position
+        _check_figure_extent(item, ctx, home, (n0, e0, d0 - rise), a1, a2, plane, h_nominal)
         loops_n = float(item.y)
+        ctrl = int(_param(ctx, "MIS_F8_CTRL", -1))
 
         def build_mmc(start: TrajectoryPoint, heading=heading) -> Reference:
             psi = start.yaw if heading is None else heading
             parts = []
             if abs(math.remainder(psi - start.yaw, 2.0 * math.pi)) > 1e-6:
                 parts.append(_fly_to(start, start.position, psi, 1.0, ctx))
-            parts.append(Figure8(start.position, a1, a2, omega, loops_n, plane, psi, ramp))
+            n, e, d = start.position
+            parts.append(Figure8((n, e, d - rise), a1, a2, omega, loops_n, plane, psi, ramp))
             return Chain(parts)
 
-        return [MissionLeg(seq, "figure-8 (paper)", build_mmc)]
+        return [MissionLeg(seq, "figure-8 (paper)", build_mmc, None if ctrl < 0 else ctrl)]
 
     name = COMMAND_NAMES.get(cmd, "")
     if name.startswith("MAV_CMD_DO_"):

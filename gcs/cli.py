@@ -5,8 +5,11 @@ Subcommands:
 ``mmc-gcs paper [--out DIR]``
     The paper's experiment in one command: starts its own SITL instances, flies the
     paper's vertical figure-8 under the nominal plant and Table 1's four conditions with
-    this autopilot's controller (lqr) and the paper's (paper), and writes the comparison,
-    Figs. 5-9 and summary.json into DIR (default ./results/paper).
+    this autopilot's controller (lqr) and the paper's (paper), in the authors' setting
+    (airborne at rest at the origin, plain servo, abrupt start) and the realistic one
+    (take-off from the ground, ramp, slew-limited servo, landing), and writes the
+    comparison, the settings side by side, Figs. 5-9 and summary.json into DIR (default
+    ./results/paper).
 
 ``mmc-gcs fly [--connect URL] [--out DIR] [figure-8 options]``
     Connects to a running SITL (start one with ``mmc-sitl``), uploads a figure-8 mission,
@@ -35,8 +38,8 @@ log = logging.getLogger("mmc-gcs")
 
 _EPILOG = """\
 examples:
-  mmc-gcs paper                          the paper's experiment into ./results/paper (about a minute)
-  mmc-gcs paper --conditions nominal,cond3 --controllers lqr --out /tmp/quick
+  mmc-gcs paper                          the paper's experiment into ./results/paper (about two minutes)
+  mmc-gcs paper --settings authors --conditions nominal,cond3 --controllers paper --out /tmp/quick
   mmc-sitl --speedup 0 &                 then, in the same shell:
   mmc-gcs fly --out results/fly          the paper's figure-8 on that SITL
   mmc-gcs fly --plane horizontal --item standard --a1 2 --a2 1 --omega 0.3
@@ -95,19 +98,24 @@ def build_parser() -> argparse.ArgumentParser:
         help="reproduce the paper's experiment (starts its own SITLs)",
         description="Reproduce the paper's experiment: start SITL instances (lockstep, as fast as possible), fly the "
                     "paper's vertical figure-8 under the nominal plant and Table 1's conditions with this autopilot's "
-                    "controller (lqr) and the paper's (paper), and write the comparison table, Figs. 5-9, "
-                    "report.md and summary.json. The flight is shortened to one full-amplitude loop after a "
-                    "one-period ramp; the metrics are over that loop.")
+                    "controller (lqr) and the paper's (paper), in two settings: 'authors' (as the authors "
+                    "simulated: airborne at rest at the origin 10 m up, a plain first-order servo, the reference "
+                    "from t = 0 with no ramp; metrics over t = 20-35.7 s) and 'realistic' (take-off from the "
+                    "ground, slew-limited servo, one full-amplitude loop after a one-period ramp, landing; metrics "
+                    "over that loop), and write the comparison tables, Figs. 5-9, report.md and summary.json.")
     paper.add_argument("--out", default="results/paper", help="output folder (default: ./results/paper)")
     paper.add_argument("--conditions", type=_names, default=None,
                        help="comma-separated subset of nominal,cond1,cond2,cond3,cond4 (default: all)")
     paper.add_argument("--controllers", type=_names, default=None, help="comma-separated subset of lqr,paper "
                                                                         "(default: both)")
+    paper.add_argument("--settings", type=_names, default=None,
+                       help="comma-separated subset of authors,realistic (default: both)")
     paper.add_argument("--jobs", type=_positive_int, default=0, help="runs at a time (default: one per core)")
     paper.add_argument("--omega", type=_number, default=0.4, help="figure-8 omega in rad/s (default 0.4, the paper's)")
-    paper.add_argument("--loops", type=_positive_int, default=1, help="full-amplitude loops (default 1)")
+    paper.add_argument("--loops", type=_positive_int, default=1,
+                       help="full-amplitude loops of the realistic setting (default 1)")
     paper.add_argument("--ramp-periods", type=_number, default=1.0,
-                       help="amplitude ramp-in/out in periods (default 1; 0: the paper's abrupt start)")
+                       help="amplitude ramp-in/out of the realistic setting in periods (default 1; 0: abrupt)")
     paper.add_argument("--sensors", default="mocap", choices=("gps", "rtk", "mocap", "mocap_gps"),
                        help="SITL sensor preset (default mocap: measured states, as in the paper)")
     paper.add_argument("--seed", type=int, default=1, help="turbulence and sensor-noise seed (default 1)")
@@ -176,10 +184,11 @@ def _error(message: str, status: int) -> int:
 def _paper(args: argparse.Namespace) -> int:
     from .missions import MissionOptionError
     from .paper import PaperConfig, run_paper
-    from .report import CONDITION_NAMES, CONTROLLER_NAMES
+    from .report import CONDITION_NAMES, CONTROLLER_NAMES, SETTING_NAMES
 
     config = PaperConfig(conditions=tuple(args.conditions or CONDITION_NAMES),
-                         controllers=tuple(args.controllers or CONTROLLER_NAMES), omega_rad_s=args.omega,
+                         controllers=tuple(args.controllers or CONTROLLER_NAMES),
+                         settings=tuple(args.settings or SETTING_NAMES), omega_rad_s=args.omega,
                          loops=args.loops, ramp_periods=args.ramp_periods, sensors=args.sensors, seed=args.seed,
                          jobs=args.jobs, stop_after_window=args.measured_only)
     out = Path(args.out).resolve()
@@ -187,9 +196,9 @@ def _paper(args: argparse.Namespace) -> int:
         config.validate()
     except ValueError as exc:
         return _error(str(exc), EXIT_USAGE)
-    count = len(config.conditions) * len(config.controllers)
-    print(f"mmc-gcs paper: {count} run{'s' if count != 1 else ''} "
-          f"({', '.join(config.conditions)} x {', '.join(config.controllers)}) into {out}", file=sys.stderr)
+    count = len(config.settings) * len(config.conditions) * len(config.controllers)
+    print(f"mmc-gcs paper: {count} run{'s' if count != 1 else ''} ({', '.join(config.settings)} x "
+          f"{', '.join(config.conditions)} x {', '.join(config.controllers)}) into {out}", file=sys.stderr)
     try:
         result = run_paper(out, config, progress=not args.no_progress,
                            log_level=logging.WARNING if args.verbose == 0 else logging.INFO)
@@ -217,12 +226,13 @@ def _paper(args: argparse.Namespace) -> int:
 
 
 def _summary_table(runs) -> str:
-    lines = [f"{'condition':<9} {'controller':<10} {'RMS [m]':>9} {'max [m]':>9} {'mass peak [m]':>14} "
-             f"{'sim [s]':>8} {'wall [s]':>8}  status"]
-    for r in sorted(runs, key=lambda r: (r.condition, r.controller)):
+    lines = [f"{'setting':<9} {'condition':<9} {'controller':<10} {'RMS [m]':>9} {'max [m]':>9} {'sag [m]':>8} "
+             f"{'mass peak [m]':>14} {'sim [s]':>8} {'wall [s]':>8}  outcome"]
+    for r in sorted(runs, key=lambda r: (r.setting, r.condition, r.controller)):
         m = r.metrics
-        lines.append(f"{r.condition:<9} {r.controller:<10} {m.pos_rms_m:9.4f} {m.pos_max_m:9.4f} "
-                     f"{m.mass_peak_m:14.4f} {m.sim_s:8.1f} {r.wall_s:8.1f}  {r.status}")
+        lines.append(f"{r.setting:<9} {r.condition:<9} {r.controller:<10} {m.pos_rms_m:9.4f} {m.pos_max_m:9.4f} "
+                     f"{m.sag_m:8.3f} {m.mass_peak_m:14.4f} {m.sim_s:8.1f} {r.wall_s:8.1f}  "
+                     f"{'failed: ' + r.failure if r.failure else r.status}")
     return "\n".join(lines)
 
 

@@ -28,6 +28,7 @@ from firmware_py.mavlink.dialect import mavlink
 from firmware_py.params import all_param_defs
 
 from .connection import Connection, FlightAborted, GcsError, VehicleLost, WaitTimeout
+from .events import failure_reason, flight_events
 from .metrics import MetricsError, compute_metrics
 from .missions import MAV_CMD_MMC_FIGURE8, Figure8Spec, figure8_items, figure8_timing
 from .recorder import RecorderError, load_table
@@ -41,6 +42,7 @@ __all__ = [
     "controller_of",
     "expected_flight_s",
     "fly_mission",
+    "measured_window",
 ]
 
 log = logging.getLogger(__name__)
@@ -94,23 +96,40 @@ class FlightOutcome:
     notes: list[str] = field(default_factory=list)
 
 
-def expected_flight_s(spec: Figure8Spec, params: Mapping[str, float], stop_after_window: bool = False) -> float:
+def measured_window(spec: Figure8Spec, window_s: tuple[float, float] | None = None) -> tuple[float, float]:
+    """The measured window, in seconds from the start of the figure-8 manoeuvre.
+
+    ``window_s`` if given (checked to lie within the manoeuvre), else the full-amplitude part.
+    """
+    ramp, steady, total = figure8_timing(spec)
+    if window_s is None:
+        return ramp, ramp + steady
+    w0, w1 = (float(w) for w in window_s)
+    if not 0.0 <= w0 < w1 <= total + 1e-9:
+        raise ValueError(f"measured window {w0:g}-{w1:g} s is not within the {total:g} s figure-8")
+    return w0, w1
+
+
+def expected_flight_s(spec: Figure8Spec, params: Mapping[str, float], stop_after_window: bool = False,
+                      window_s: tuple[float, float] | None = None) -> float:
     """Rough vehicle time of a figure-8 flight (for progress and timeouts), s.
 
-    With ``stop_after_window``: until the end of the measured loop (no ramp-out, no landing).
+    With ``stop_after_window``: until the end of the measured window (see
+    :func:`measured_window`; no ramp-out, no landing).
     """
-    climb = spec.centre_altitude_m / float(params.get("MPC_TKO_SPEED", 0.5)) + 2.0
+    climb = spec.takeoff_altitude_m / float(params.get("MPC_TKO_SPEED", 0.5)) + 2.0 + spec.settle_s
     transit = math.hypot(spec.centre_north_m, spec.centre_east_m) / float(params.get("MPC_XY_CRUISE", 1.0)) * 2.5
     ramp, steady, total = figure8_timing(spec)
     if stop_after_window:
-        return 2.0 + climb + transit + ramp + steady + 0.5
+        return 2.0 + climb + transit + measured_window(spec, window_s)[1] + 0.5
     descent = spec.centre_altitude_m / float(params.get("MPC_LAND_SPEED", 0.3)) + 3.0
     return 3.0 + climb + transit + total + descent
 
 
 def fly_mission(conn: Connection, spec: Figure8Spec, *, params: Mapping[str, float] | None = None,
                 controller: str | None = None, ready_timeout_s: float = 60.0, force_disarm: bool = True,
-                stop_after_window: bool = False, on_phase: Callable[[str], None] | None = None) -> FlightOutcome:
+                stop_after_window: bool = False, on_phase: Callable[[str], None] | None = None,
+                window_s: tuple[float, float] | None = None) -> FlightOutcome:
     """Fly the figure-8 ``spec`` on a connected vehicle: upload, arm, fly, land, disarm.
 
     Parameters
@@ -133,6 +152,9 @@ def fly_mission(conn: Connection, spec: Figure8Spec, *, params: Mapping[str, flo
         and ``spec.heading_deg is None``, so that the manoeuvre starts with the item.
     on_phase : callable, optional
         Called with the name of each phase as it starts.
+    window_s : tuple of float, optional
+        The measured window in seconds from the start of the figure-8 (default: its
+        full-amplitude part; see :func:`measured_window`).
 
     Returns
     -------
@@ -143,9 +165,12 @@ def fly_mission(conn: Connection, spec: Figure8Spec, *, params: Mapping[str, flo
     params = dict(params or {})
     if controller is not None:
         params["SYS_CTRL_MODE"] = CONTROLLER_MODES[controller]
+    if spec.item == "mmc":
+        params["MIS_F8_RISE"] = spec.rise_m
     items = figure8_items(spec)
     figure_seq = next(i.seq for i in items if i.command in (MAV_CMD_MMC_FIGURE8, mavlink.MAV_CMD_DO_FIGURE_EIGHT))
     ramp, steady, total = figure8_timing(spec)
+    w0, w1 = measured_window(spec, window_s)
     # The MMC item with the current heading starts its manoeuvre at once; otherwise a turn or
     # an approach comes first and only the item's end fixes the timing.
     starts_with_item = spec.item == "mmc" and spec.heading_deg is None
@@ -179,10 +204,10 @@ def fly_mission(conn: Connection, spec: Figure8Spec, *, params: Mapping[str, flo
         t0 = conn.wait_mission_current(figure_seq, budget)
         if starts_with_item:
             outcome.manoeuvre = (t0, t0 + total)
-            outcome.window = (t0 + ramp, t0 + ramp + steady)
+            outcome.window = (t0 + w0, t0 + w1)
         enter("flying the figure-8")
         if stop_after_window:
-            end = t0 + ramp + steady + 0.5
+            end = t0 + w1 + 0.5
             conn.wait_until(lambda s: s.time_s is not None and s.time_s >= end, end - t0 + 30.0,
                             "end of the measured loop", abort=conn.left_mission)
             outcome.manoeuvre = (t0, end)
@@ -191,7 +216,7 @@ def fly_mission(conn: Connection, spec: Figure8Spec, *, params: Mapping[str, flo
             return outcome
         reached = conn.wait_mission_item(figure_seq, budget)
         outcome.manoeuvre = (reached - total, reached)
-        outcome.window = (reached - ramp - steady, reached - ramp)
+        outcome.window = (reached - total + w0, reached - total + w1)
         if spec.end != "hold":
             enter("landing")
             conn.wait_mission_item(items[-1].seq, budget)
@@ -236,8 +261,13 @@ def _try_to_land(conn: Connection) -> None:
 
 
 def analyse_run(run_dir: str | Path, csv_path: str | Path, outcome: FlightOutcome, *, condition: str,
-                controller: str, wall_s: float, label: str | None = None, airframe=None) -> RunResult | None:
-    """Metrics, Figs. 5-7 and the report of one recorded flight.
+                controller: str, wall_s: float, label: str | None = None, airframe=None, setting: str = "realistic",
+                extra: Mapping[str, Any] | None = None) -> RunResult | None:
+    """Metrics, mechanism events, Figs. 5-7 and the report of one recorded flight.
+
+    The tracking metrics are over the outcome's window; the events (ground contact, masses
+    on stops, flips: :func:`gcs.events.flight_events`) over the whole manoeuvre, and the
+    failure reason counts its times from the manoeuvre's start.
 
     Returns
     -------
@@ -274,6 +304,10 @@ def analyse_run(run_dir: str | Path, csv_path: str | Path, outcome: FlightOutcom
     if metrics is None:
         log.error("%s: no metrics (no ground truth against a reference in the recording)", run_dir)
         return None
+    span = outcome.manoeuvre if outcome.manoeuvre is not None else (None, None)
+    events = flight_events(table, t_start=span[0], t_end=span[1], half_side_m=airframe.frame_side_m / 2.0,
+                           gear_height_m=airframe.gear_height_m, travel_limit_m=airframe.mass_travel_m)
+    failure = failure_reason(events, outcome.status, t_zero=span[0] if span[0] is not None else 0.0)
     label = label or f"{condition} / {controller}"
     files: dict[str, Any] = {"tlog": Path(csv_path).with_suffix(".tlog"), "csv": Path(csv_path)}
     try:
@@ -282,4 +316,4 @@ def analyse_run(run_dir: str | Path, csv_path: str | Path, outcome: FlightOutcom
     except Exception as exc:  # a plot must not lose the numbers
         log.error("%s: plots failed: %s", run_dir, exc)
     return RunResult(condition, controller, metrics, wall_s, directory=run_dir, files=files, label=label,
-                     status=outcome.status)
+                     status=outcome.status, setting=setting, events=events, failure=failure, extra=dict(extra or {}))

@@ -41,7 +41,8 @@ class FlightMetrics:
 
     Lengths in metres, angles in radians, times in seconds of vehicle time, shares in
     [0, 1], energy in joules. ``pos_*``: ground truth against the reference; ``est_*``:
-    estimate against ground truth.
+    estimate against ground truth. ``sag_m``: the steady altitude sag, the mean vertical
+    error (truth below the reference is positive).
     """
 
     t_start_s: float
@@ -57,6 +58,7 @@ class FlightMetrics:
     pos_max_north_m: float
     pos_max_east_m: float
     pos_max_down_m: float
+    sag_m: float
     chi_peak_m: float
     upsilon_peak_m: float
     mass_peak_m: float
@@ -167,6 +169,7 @@ def compute_metrics(
     if not tracked.any():
         raise MetricsError(f"no row between t = {lo} s and {hi} s has both the ground truth and the reference")
     pos_rms, pos_max, pos_rms_axes, pos_max_axes = _vector_errors(truth, ref, tracked)
+    sag = float(np.mean(truth[tracked, 2] - ref[tracked, 2]))
 
     chi, ups = np.abs(_column(tab, "chi_m", n)), np.abs(_column(tab, "upsilon_m", n))
     on_limit = travel_limit_m - stop_tolerance_m
@@ -218,6 +221,7 @@ def compute_metrics(
         pos_max_north_m=pos_max_axes[0],
         pos_max_east_m=pos_max_axes[1],
         pos_max_down_m=pos_max_axes[2],
+        sag_m=sag,
         chi_peak_m=chi_peak,
         upsilon_peak_m=ups_peak,
         mass_peak_m=float(np.nanmax([chi_peak, ups_peak])) if either_ok.any() else math.nan,

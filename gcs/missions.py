@@ -83,6 +83,14 @@ class Figure8Spec:
         Amplitude ramp-in and ramp-out time (None: 3 periods; 0: the paper's abrupt start).
     end : {"land", "rtl", "hold"}
         After the figure-8: land at the centre, return to launch, or stay in hold.
+    rise_m : float
+        The paper's start (MMC item only): the vehicle takes off to ``rise_m`` below the
+        centre (the paper's origin: y = sin w t, z = 1.5 + sin 2w t starts 1.5 m above it)
+        and the item, with the autopilot's MIS_F8_RISE set to the same value, is centred
+        that far above where it starts. 0: take off to the centre and start there.
+    settle_s : float
+        Hold where the take-off ends this long before the figure-8 (a LOITER_TIME item),
+        so that the vehicle is at rest when it starts.
     """
 
     plane: str = "vertical"
@@ -97,6 +105,13 @@ class Figure8Spec:
     centre_altitude_m: float = 1.5
     ramp_s: float | None = None
     end: str = "land"
+    rise_m: float = 0.0
+    settle_s: float = 0.0
+
+    @property
+    def takeoff_altitude_m(self) -> float:
+        """Where the take-off ends: the centre, or ``rise_m`` below it (the paper's origin)."""
+        return self.centre_altitude_m - self.rise_m
 
     @property
     def period_s(self) -> float:
@@ -172,6 +187,13 @@ def figure8_spec(options: Mapping[str, Any] | None = None, **overrides: Any) -> 
     ramp = spec.ramp_s
     if ramp is not None:
         ramp = _within("ramp", ramp, 0.0, 600.0, " s")
+    rise = _within("rise", spec.rise_m, 0.0, 50.0, " m")
+    settle = _within("settle", spec.settle_s, 0.0, 600.0, " s")
+    if rise > 0.0 and spec.item != "mmc":
+        raise MissionOptionError("rise (the paper's start below the centre) needs item 'mmc'")
+    if rise > 0.0 and altitude - rise < MIN_ALTITUDE_ABOVE_HOME_M:
+        raise MissionOptionError(f"the start {altitude - rise:g} m (centre altitude {altitude:g} m - rise {rise:g} m) "
+                                 f"must be above {MIN_ALTITUDE_ABOVE_HOME_M:g} m over home")
     if spec.item == "standard":
         if spec.plane != "horizontal":
             raise MissionOptionError("the standard MAV_CMD_DO_FIGURE_EIGHT is horizontal: use plane 'horizontal' "
@@ -197,7 +219,7 @@ def figure8_spec(options: Mapping[str, Any] | None = None, **overrides: Any) -> 
                                      f"A2 {a2:g} m); it must stay above {MIN_ALTITUDE_ABOVE_HOME_M:g} m over home")
     return dataclasses.replace(spec, amplitude_lateral_m=a1, amplitude_second_m=a2, omega_rad_s=omega,
                                loops=int(loops), heading_deg=heading, centre_north_m=north, centre_east_m=east,
-                               centre_altitude_m=altitude, ramp_s=ramp)
+                               centre_altitude_m=altitude, ramp_s=ramp, rise_m=rise, settle_s=settle)
 
 
 def _item(seq: int, command: int, frame: int = _LOCAL, params: Sequence[float] = (0.0, 0.0, 0.0, _NAN),
@@ -222,8 +244,9 @@ def _renumber(items: list[MissionItem]) -> list[MissionItem]:
 def figure8_items(spec: Figure8Spec | None = None, **options: Any) -> list[MissionItem]:
     """The mission of a figure-8 flight.
 
-    Take-off straight up to the centre altitude, a waypoint to the centre if it is not
-    above home, the figure-8 item, then the ``end`` item. With the standard item a
+    Take-off straight up to the centre altitude (``rise_m`` below it for the paper's start),
+    a waypoint to the centre if it is not above home, a LOITER_TIME hold of ``settle_s`` if
+    set, the figure-8 item, then the ``end`` item. With the standard item a
     DO_CHANGE_SPEED sets the speed that gives ``omega``.
 
     Parameters
@@ -239,12 +262,14 @@ def figure8_items(spec: Figure8Spec | None = None, **options: Any) -> list[Missi
         For bad options.
     """
     spec = figure8_spec(dataclasses.asdict(spec) if spec is not None else None, **options)
-    down = -spec.centre_altitude_m
+    down = -spec.takeoff_altitude_m
     items = [_item(0, mavlink.MAV_CMD_NAV_TAKEOFF, z=down)]
     if math.hypot(spec.centre_north_m, spec.centre_east_m) > 0.01:
         items.append(_item(0, mavlink.MAV_CMD_NAV_WAYPOINT, params=(0.0, 0.1, 0.0, _or_nan(spec.heading_deg)),
                            x=_local_xy(spec.centre_north_m, spec.centre_east_m)[0],
                            y=_local_xy(spec.centre_north_m, spec.centre_east_m)[1], z=down))
+    if spec.settle_s > 0.0:
+        items.append(_item(0, mavlink.MAV_CMD_NAV_LOITER_TIME, params=(spec.settle_s, 0.0, 0.0, _NAN), z=down))
     a1, a2 = spec.amplitude_lateral_m, spec.amplitude_second_m
     if spec.item == "mmc":
         ramp = _NAN if spec.ramp_s is None else spec.ramp_s

@@ -1,20 +1,24 @@
-"""The paper's experiment: the vertical figure-8 under Table 1's conditions, with both controllers.
+"""The paper's experiment: the vertical figure-8 under Table 1's conditions, both controllers, two settings.
 
 :func:`run_paper` starts its own SITL instances (``mmc-sitl`` in lockstep at full speed,
 each on a free instance number and its own UDP ports: :mod:`gcs.sitl_process`), flies the
 paper's vertical figure-8 under the nominal plant and each of Table 1's conditions with this
-autopilot's controller (``lqr``) and the paper's baseline (``paper``), as many runs at a time
-as there are cores, records each run (:class:`gcs.recorder.Recorder`), flies and analyses it
-with the flight procedure :mod:`gcs.flight` shares with ``mmc-gcs fly`` (metrics, Figs. 5-7),
-and writes the comparison, the overlay plots (Figs. 8, 9), the method text of report.md and
-``summary.json``.
+autopilot's controller (``lqr``) and the paper's baseline (``paper``) in each setting of
+:mod:`gcs.settings` (``authors``: the authors' simulation, airborne at rest at the origin
+10 m up, plain first-order servo, the abrupt reference from t = 0; ``realistic``: take-off
+from the ground, ramp, slew-limited servo, landing), as many runs at a time as there are
+cores, records each run (:class:`gcs.recorder.Recorder`), flies and analyses it with the
+flight procedure :mod:`gcs.flight` shares with ``mmc-gcs fly`` (metrics, mechanism events,
+Figs. 5-7), and writes the comparison, the settings side by side, the overlay plots
+(Figs. 8, 9 per setting and controller), the method text of report.md and ``summary.json``.
 
-To keep the experiment short (ten runs in under two minutes on two cores) the figure-8 is
-one full-amplitude loop at the paper's omega = 0.4 rad/s after a one-period amplitude ramp,
-preceded by a brisk take-off (:data:`PAPER_PARAMS`); the metrics are taken over that loop
-(after the ramp-in, as the issue asks). Each run then flies the ramp-out and lands, as a
-mission does; :attr:`PaperConfig.stop_after_window` (``mmc-gcs paper --measured-only``)
-ends each run after the measured loop instead, about a fifth faster.
+A run that fails (a flip, a ground strike, a failsafe) is a result with its reason; a run
+that cannot be flown at all (the SITL does not start) is listed as failed; every finished
+run's files stay. To keep the experiment short (twenty runs in about two minutes on two
+cores) the realistic figure-8 is one full-amplitude loop after a one-period amplitude ramp,
+preceded by a brisk take-off (:data:`PAPER_PARAMS`), and the authors' runs end after their
+measured loop; :attr:`PaperConfig.stop_after_window` (``mmc-gcs paper --measured-only``)
+ends the realistic runs after theirs too.
 """
 
 from __future__ import annotations
@@ -35,10 +39,11 @@ from typing import Any, Mapping, Sequence
 
 from .connection import FlightAborted, GcsError
 from .console import Progress
-from .flight import PARAM_DEFAULTS, FlightOutcome, analyse_run, expected_flight_s, fly_mission
+from .flight import CONTROLLER_MODES, PARAM_DEFAULTS, FlightOutcome, analyse_run, expected_flight_s, fly_mission
 from .missions import Figure8Spec, check_mission, figure8_items, figure8_spec, figure8_timing
 from .recorder import Recorder, RecorderError, load_table
-from .report import CONDITION_NAMES, CONTROLLER_NAMES, RunResult, write_summary
+from .report import CONDITION_NAMES, CONTROLLER_NAMES, SETTING_NAMES, RunResult, write_summary
+from .settings import Setting, make_setting, refine_start, start_state
 from .sitl_process import SitlProcess, free_instance
 
 __all__ = ["PAPER_PARAMS", "PaperConfig", "paper_spec", "run_paper"]
@@ -82,8 +87,10 @@ class PaperConfig:
     ----------
     conditions, controllers : sequence of str
         Table 1's conditions (and ``nominal``); ``lqr`` and/or ``paper``.
+    settings : sequence of str
+        ``authors`` and/or ``realistic`` (:mod:`gcs.settings`).
     omega_rad_s, loops, ramp_periods : float, int, float
-        The figure-8 (see :func:`paper_spec`).
+        The figure-8 (see :func:`paper_spec`; loops and ramp: the realistic setting's).
     sensors : str
         ``mmc-sitl --sensors`` preset (``mocap``: the paper's measured states).
     seed : int
@@ -95,14 +102,15 @@ class PaperConfig:
     params : mapping
         Parameters set before each flight.
     stop_after_window : bool
-        End each run after the measured loop (no ramp-out, no landing: about a fifth less
-        wall time).
+        End each realistic run after the measured loop (no ramp-out, no landing: about a
+        fifth less wall time; the authors' runs always end there).
     sitl_command : sequence of str, optional
         Launcher (default ``python -m sitl.sitl_main``).
     """
 
     conditions: Sequence[str] = CONDITION_NAMES
     controllers: Sequence[str] = CONTROLLER_NAMES
+    settings: Sequence[str] = SETTING_NAMES
     omega_rad_s: float = 0.4
     loops: int = 1
     ramp_periods: float = 1.0
@@ -115,7 +123,12 @@ class PaperConfig:
     sitl_command: Sequence[str] | None = None
 
     def validate(self) -> None:
-        """Raise ValueError for unknown conditions or controllers, or bad numbers."""
+        """Raise ValueError for unknown settings, conditions or controllers, or bad numbers."""
+        bad = [c for c in self.settings if c not in SETTING_NAMES]
+        if bad or not self.settings:
+            raise ValueError(f"unknown setting(s) {', '.join(bad) or '(none given)'}; known: {', '.join(SETTING_NAMES)}")
+        if len(set(self.settings)) != len(self.settings):
+            raise ValueError("settings must not repeat")
         bad = [c for c in self.conditions if c not in CONDITION_NAMES]
         if bad or not self.conditions:
             raise ValueError(f"unknown condition(s) {', '.join(bad) or '(none given)'}; "
@@ -132,31 +145,46 @@ class PaperConfig:
             raise ValueError(f"ramp periods must be >= 0, got {self.ramp_periods}")
 
 
+    def make_settings(self) -> dict[str, Setting]:
+        """The settings flown, by name."""
+        return {name: make_setting(name, omega_rad_s=self.omega_rad_s, loops=self.loops,
+                                   ramp_periods=self.ramp_periods, stop_after_window=self.stop_after_window)
+                for name in self.settings}
+
+
 @dataclass(frozen=True)
 class _Case:
+    setting: str
     condition: str
     controller: str
 
     @property
     def key(self) -> str:
-        return f"{self.condition}-{self.controller}"
+        return f"{self.setting}/{self.condition}-{self.controller}"
 
 
-def _fly_case(case: _Case, out_dir: str, config: PaperConfig, spec: Figure8Spec) -> dict[str, Any]:
+def _fly_case(case: _Case, out_dir: str, config: PaperConfig, setting: Setting) -> dict[str, Any]:
     """One run in a worker process: SITL, session, recording, analysis. Returns a picklable summary."""
     reports = _progress_queue
     started = time.monotonic()
-    run_dir = Path(out_dir) / case.key
+    run_dir = Path(out_dir) / case.setting / f"{case.condition}-{case.controller}"
     run_dir.mkdir(parents=True, exist_ok=True)
-    expected = expected_flight_s(spec, {**PARAM_DEFAULTS, **config.params}, config.stop_after_window)
+    spec = setting.spec
+    params = {**config.params, **setting.params}
+    if setting.takeoff_controller is not None:
+        params["MIS_F8_CTRL"] = CONTROLLER_MODES[case.controller]
+    controller = setting.takeoff_controller or case.controller
+    expected = expected_flight_s(spec, {**PARAM_DEFAULTS, **params}, setting.stop_after_window, setting.window_s)
 
     def report(t: float | None, text: str) -> None:
         if reports is not None:
             with contextlib.suppress(Exception):
                 reports.put((case.key, t if t is not None else 0.0, expected, text))
 
-    options = ["--condition", case.condition, "--controller", case.controller, "--sensors", config.sensors,
+    options = ["--condition", case.condition, "--controller", controller, "--sensors", config.sensors,
                "--seed", str(config.seed)]
+    if setting.airframe is not None:
+        options += ["--airframe", setting.airframe]
     outcome = FlightOutcome(status="not started")
     used: list[int] = []
     csv_path = run_dir / "flight.csv"
@@ -177,8 +205,8 @@ def _fly_case(case: _Case, out_dir: str, config: PaperConfig, spec: Figure8Spec)
                             log.warning("%s: SITL did not start (%s); retrying on another instance", case.key, exc)
                             continue
                         break
-                    outcome = fly_mission(conn, spec, params=config.params, controller=case.controller,
-                                          stop_after_window=config.stop_after_window,
+                    outcome = fly_mission(conn, spec, params=params, controller=controller,
+                                          stop_after_window=setting.stop_after_window, window_s=setting.window_s,
                                           on_phase=lambda p: report(conn.state.time_s, p))
         except RecorderError as exc:
             outcome = FlightOutcome(status=f"recording: {exc}", error=exc)
@@ -190,8 +218,17 @@ def _fly_case(case: _Case, out_dir: str, config: PaperConfig, spec: Figure8Spec)
     result = None
     if csv_path.exists():
         try:
+            extra: dict[str, Any] = {}
+            if spec.rise_m > 0.0:
+                table = load_table(csv_path)
+                outcome = refine_start(table, outcome, setting)
+                if outcome.manoeuvre is not None:
+                    extra.update(start_state(table, outcome.manoeuvre[0]))
+            if outcome.manoeuvre is not None:
+                extra["t_zero_s"] = outcome.manoeuvre[0]
             result = analyse_run(run_dir, csv_path, outcome, condition=case.condition, controller=case.controller,
-                                 wall_s=wall, label=f"{case.condition} / {case.controller}")
+                                 wall_s=wall, label=f"{case.condition} / {case.controller}", setting=case.setting,
+                                 extra=extra)
         except (OSError, ValueError) as exc:
             log.error("%s: cannot analyse the recording: %s", case.key, exc)
     report(outcome.sim_s, "done")
@@ -261,14 +298,18 @@ def run_paper(out_dir: str | Path = "results/paper", config: PaperConfig | None 
     """
     config = config or PaperConfig()
     config.validate()
-    spec = paper_spec(config.omega_rad_s, config.loops, config.ramp_periods)
-    check_mission(figure8_items(spec), params={**config.params})
+    settings = config.make_settings()
+    for setting in settings.values():
+        params = {**config.params, **setting.params, "MIS_F8_RISE": setting.spec.rise_m}
+        check_mission(figure8_items(setting.spec), params=params)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     probe = out / ".write-test"
     probe.write_bytes(b"")
     probe.unlink()
-    cases = [_Case(c, k) for c in config.conditions for k in config.controllers]
+    # Longest runs first, so that the last ones to finish are short.
+    cases = [_Case(name, c, k) for name in sorted(settings, key=lambda n: -_expected(settings[n], config))
+             for c in config.conditions for k in config.controllers]
     jobs = config.jobs or os.cpu_count() or 1
     jobs = max(1, min(jobs, len(cases)))
     started = time.monotonic()
@@ -280,7 +321,7 @@ def run_paper(out_dir: str | Path = "results/paper", config: PaperConfig | None 
     outputs: list[dict[str, Any]] = []
     with concurrent.futures.ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=_worker_init,
                                                 initargs=(log_level, progress_queue, log_queue)) as pool:
-        futures = {pool.submit(_fly_case, case, str(out), config, spec): case for case in cases}
+        futures = {pool.submit(_fly_case, case, str(out), config, settings[case.setting]): case for case in cases}
         pending = set(futures)
         # The bar (and its hold on console logging) starts after the workers have been forked.
         with Progress(len(cases), "paper", unit="run", enabled=progress) as bar:
@@ -316,30 +357,35 @@ def run_paper(out_dir: str | Path = "results/paper", config: PaperConfig | None 
     failed = [(o["case"].key, o["status"]) for o in outputs
               if o["result"] is None or (o["status"] != "ok" and not o.get("aborted"))]
     notes = [(o["case"].key, note) for o in outputs for note in o.get("notes", ())]
-    overlays = _overlays(out, runs, spec)
+    overlays = _overlays(out, runs, settings)
     paths = write_summary(out, runs, overlays=overlays) if runs else {}
     wall = time.monotonic() - started
     if paths:
-        _append_method(Path(paths["report"]), config, spec, jobs, wall, failed, notes)
+        _append_method(Path(paths["report"]), config, settings, jobs, wall, failed, notes)
     return {**paths, "runs": runs, "failed": failed, "notes": notes, "wall_s": wall, "overlays": overlays}
 
 
-def _append_method(report: Path, config: PaperConfig, spec: Figure8Spec, jobs: int, wall_s: float,
+def _expected(setting: Setting, config: PaperConfig) -> float:
+    params = {**PARAM_DEFAULTS, **config.params, **setting.params}
+    return expected_flight_s(setting.spec, params, setting.stop_after_window, setting.window_s)
+
+
+def _append_method(report: Path, config: PaperConfig, settings: Mapping[str, Setting], jobs: int, wall_s: float,
                    failed: Sequence[tuple[str, str]], notes: Sequence[tuple[str, str]]) -> None:
     """Add how the runs were flown to report.md."""
-    ramp, steady, _ = figure8_timing(spec)
+    omega = config.omega_rad_s
     lines = [
         "", "## How the runs were flown", "",
-        f"- Figure-8: vertical, east = {spec.amplitude_lateral_m:g} sin({spec.omega_rad_s:g} t), altitude = "
-        f"{spec.centre_altitude_m:g} + {spec.amplitude_second_m:g} sin({2 * spec.omega_rad_s:g} t) m, as one "
-        f"mission item (MAV_CMD_MMC_FIGURE8) after a take-off to its centre; amplitude ramp {ramp:.1f} s, then "
-        f"{spec.loops} loop(s) ({steady:.1f} s) over which the metrics are taken (ground truth, "
-        "HIL_STATE_QUATERNION, against the reference, POSITION_TARGET_LOCAL_NED, both at 50 Hz).",
-        "- " + ("Each run ends after the measured loop: the ramp-out and the landing are not flown." if
-               config.stop_after_window else "Each run flies the ramp-out and lands."),
+        f"- Figure-8: vertical, east = sin({omega:g} t), altitude = z0 + sin({2 * omega:g} t) m, as one mission item "
+        "(MAV_CMD_MMC_FIGURE8); metrics from the ground truth (HIL_STATE_QUATERNION) against the reference "
+        "(POSITION_TARGET_LOCAL_NED), both at 50 Hz.",
+    ]
+    for name, setting in settings.items():
+        lines.append(f"- Setting `{name}`: " + " ".join(setting.description))
+    lines += [
         f"- SITL: `mmc-sitl --speedup {config.speedup:g} --sensors {config.sensors} --seed {config.seed} "
-        "--condition <condition> --controller <controller>`, lockstep, one instance per run on its own ports, "
-        f"{jobs} at a time; {wall_s:.0f} s wall clock in all.",
+        "--condition <condition> --controller <controller> [--airframe authors.toml]`, lockstep, one instance per "
+        f"run on its own ports, {jobs} at a time; {wall_s:.0f} s wall clock in all.",
         "- Parameters set before each flight: " + ", ".join(f"`{k}` = {v:g}" for k, v in config.params.items())
         + " (a brisk take-off and landing; the figure-8 has its own timing).",
     ]
@@ -349,37 +395,47 @@ def _append_method(report: Path, config: PaperConfig, spec: Figure8Spec, jobs: i
         f.write("\n".join(lines) + "\n")
 
 
-def _overlays(out: Path, runs: Sequence[RunResult], spec: Figure8Spec) -> dict[str, Path]:
-    """Figs. 8 and 9 per controller (all conditions) and for the nominal plant (both controllers).
+def _overlays(out: Path, runs: Sequence[RunResult], settings: Mapping[str, Setting]) -> dict[str, Path]:
+    """Figs. 8 and 9 per setting and controller (all conditions) and per setting for the nominal plant.
 
-    Each run's time is shifted so that its figure-8 starts at 0 (take-offs differ slightly).
+    Each run's time is shifted so that its figure-8 starts at 0; in the ``authors`` setting
+    the altitude is counted from the paper's origin (as in the paper's figures).
     """
     from .plots import plot_overlays
 
-    ramp, steady, total = figure8_timing(spec)
-    tables = {}
+    tables: dict[tuple[str, str], Any] = {}
     for r in runs:
-        if not math.isfinite(r.metrics.t_start_s):
+        setting = settings.get(r.setting)
+        start = r.extra.get("t_zero_s", math.nan) if r.extra else math.nan
+        if setting is None or not math.isfinite(start):
             continue
         table = load_table(r.files["csv"])
-        table["time_s"] = table["time_s"] - (r.metrics.t_start_s - ramp)
-        tables[r.label] = table
+        table["time_s"] = table["time_s"] - start
+        if setting.spec.rise_m > 0.0:
+            for name in ("ref_z_m", "est_z_m", "truth_z_m"):
+                if name in table:
+                    table[name] = table[name] + setting.spec.takeoff_altitude_m
+        tables[(r.setting, r.label)] = table
     files: dict[str, Path] = {}
 
-    def plot(prefix: str, chosen: Sequence[RunResult]) -> None:
-        chosen = [r for r in chosen if r.label in tables]
+    def plot(prefix: str, name: str, chosen: Sequence[RunResult]) -> None:
+        chosen = [r for r in chosen if (name, r.label) in tables]
         if not chosen:
             return
+        setting = settings[name]
         try:
-            made = plot_overlays({r.label: tables[r.label] for r in chosen}, out, prefix=prefix,
-                                 t_range=(0.0, total))
+            until = setting.window_s[1] if setting.stop_after_window else figure8_timing(setting.spec)[2]
+            made = plot_overlays({r.label: tables[(name, r.label)] for r in chosen}, out, prefix=prefix,
+                                 t_range=(0.0, until))
         except Exception as exc:  # the numbers matter more than the pictures
             log.error("overlay plots %s failed: %s", prefix, exc)
             return
         for kind, path in made.items():
             files[f"{prefix}{kind}"] = path
 
-    for controller in CONTROLLER_NAMES:
-        plot(f"{controller}-", [r for r in runs if r.controller == controller])
-    plot("nominal-", [r for r in runs if r.condition == "nominal"])
+    for name in settings:
+        in_setting = [r for r in runs if r.setting == name]
+        for controller in CONTROLLER_NAMES:
+            plot(f"{name}-{controller}-", name, [r for r in in_setting if r.controller == controller])
+        plot(f"{name}-nominal-", name, [r for r in in_setting if r.condition == "nominal"])
     return files

@@ -3,12 +3,14 @@
 :func:`write_summary` takes the runs of an experiment (:class:`RunResult` objects or plain
 mappings with the keys of :data:`SUMMARY_RUN_KEYS`) and writes into the output folder:
 
-- ``summary.json``: ``{"runs": [{"condition", "controller", "rmse_m", "max_error_m",
-  "mass_peak_m", "sim_s", "wall_s", ...more keys}, ...], ...more keys}`` (issue 6);
-- ``comparison.md`` and ``comparison.csv``: one row per condition, per controller the RMS
-  error, maximum error and peak mass displacement, and the ratios paper / lqr;
-- ``report.md``: the comparison, the overlay plots and links to the per-run reports;
-- a ``report.md`` per run (in the run's folder) with its metrics and plots.
+- ``summary.json``: ``{"runs": [{"setting", "condition", "controller", "rmse_m", "max_error_m",
+  "mass_peak_m", "sim_s", "wall_s", "sag_m", "ground_contact_s", "stop_share",
+  "gear_min_height_m", "flipped", "failure", ...more keys}, ...], ...more keys}`` (issues 6, 13);
+- ``comparison.md`` and ``comparison.csv``: one row per setting and condition, per
+  controller the RMS error, maximum error and peak mass displacement, and the ratios paper / lqr;
+- ``report.md``: the comparison, the settings side by side (:func:`settings_markdown`), the
+  overlay plots and links to the per-run reports;
+- a ``report.md`` per run (in the run's folder) with its metrics, failure reason and plots.
 
 Non-finite numbers (a run that ended early) are written as ``null``; :func:`validate_summary`
 rejects them, as the issue's form asks for floats.
@@ -29,14 +31,17 @@ from typing import Any, Iterable, Mapping
 
 from firmware_py.interface.conditions import CONDITIONS as _TABLE1
 
+from .events import FlightEvents
 from .metrics import FlightMetrics
 
 __all__ = [
     "CONDITION_NAMES",
     "CONTROLLER_NAMES",
+    "SETTING_NAMES",
     "SUMMARY_RUN_KEYS",
     "RunResult",
     "comparison_rows",
+    "settings_markdown",
     "validate_summary",
     "write_run_report",
     "write_summary",
@@ -46,8 +51,11 @@ log = logging.getLogger(__name__)
 
 CONDITION_NAMES: tuple[str, ...] = ("nominal", "cond1", "cond2", "cond3", "cond4")
 CONTROLLER_NAMES: tuple[str, ...] = ("lqr", "paper")
+#: The settings of the paper's experiment (:mod:`gcs.settings`); ``realistic`` is also that of ``mmc-gcs fly``.
+SETTING_NAMES: tuple[str, ...] = ("authors", "realistic")
 #: Required keys of a summary.json run and their JSON types.
 SUMMARY_RUN_KEYS: dict[str, type] = {
+    "setting": str,
     "condition": str,
     "controller": str,
     "rmse_m": float,
@@ -55,6 +63,12 @@ SUMMARY_RUN_KEYS: dict[str, type] = {
     "mass_peak_m": float,
     "sim_s": float,
     "wall_s": float,
+    "sag_m": float,
+    "ground_contact_s": float,
+    "stop_share": float,
+    "gear_min_height_m": float,
+    "flipped": bool,
+    "failure": str,
 }
 _COMPARED = (("rmse_m", "RMS error"), ("max_error_m", "max error"), ("mass_peak_m", "mass peak"))
 _FIG_TITLES = {
@@ -88,6 +102,14 @@ class RunResult:
         Legend name (default ``"<condition> / <controller>"``).
     status : str
         ``"ok"``, or a short reason the run ended early.
+    setting : str
+        One of :data:`SETTING_NAMES`.
+    events : FlightEvents, optional
+        Mechanism metrics over the manoeuvre (:func:`gcs.events.flight_events`).
+    failure : str
+        Why the run failed, ``""`` if it did not (:func:`gcs.events.failure_reason`).
+    extra : mapping
+        More keys for summary.json (e.g. the start state of the ``authors`` setting).
     """
 
     condition: str
@@ -98,11 +120,17 @@ class RunResult:
     files: Mapping[str, str | Path] = field(default_factory=dict)
     label: str | None = None
     status: str = "ok"
+    setting: str = "realistic"
+    events: FlightEvents | None = None
+    failure: str = ""
+    extra: Mapping[str, Any] = field(default_factory=dict)
 
     def entry(self) -> dict[str, Any]:
         """The run as a flat mapping (the summary.json keys plus ``metrics`` and the rest)."""
         m = self.metrics
+        ev = self.events
         return {
+            "setting": self.setting,
             "condition": self.condition,
             "controller": self.controller,
             "rmse_m": m.pos_rms_m,
@@ -110,9 +138,17 @@ class RunResult:
             "mass_peak_m": m.mass_peak_m,
             "sim_s": m.sim_s,
             "wall_s": self.wall_s,
+            "sag_m": m.sag_m,
+            "ground_contact_s": ev.ground_contact_s if ev is not None else math.nan,
+            "stop_share": ev.stop_share if ev is not None else math.nan,
+            "gear_min_height_m": ev.gear_min_height_m if ev is not None else math.nan,
+            "flipped": bool(ev.flipped) if ev is not None else False,
+            "failure": self.failure,
             "label": self.label or f"{self.condition} / {self.controller}",
             "status": self.status,
             "metrics": m.to_dict(),
+            "events": ev.to_dict() if ev is not None else None,
+            **dict(self.extra),
             "files": dict(self.files),
             "directory": self.directory,
         }
@@ -123,6 +159,8 @@ def _entry(run: RunResult | Mapping[str, Any]) -> dict[str, Any]:
     missing = [k for k in SUMMARY_RUN_KEYS if k not in entry]
     if missing:
         raise ValueError(f"run {entry.get('condition')!r}/{entry.get('controller')!r} lacks {', '.join(missing)}")
+    if entry["setting"] not in SETTING_NAMES:
+        raise ValueError(f"unknown setting {entry['setting']!r}; expected one of {', '.join(SETTING_NAMES)}")
     if entry["condition"] not in CONDITION_NAMES:
         raise ValueError(f"unknown condition {entry['condition']!r}; expected one of {', '.join(CONDITION_NAMES)}")
     if entry["controller"] not in CONTROLLER_NAMES:
@@ -134,6 +172,9 @@ def _entry(run: RunResult | Mapping[str, Any]) -> dict[str, Any]:
                 entry[key] = math.nan if value is None else float(value)
             else:
                 raise ValueError(f"{key} of {entry['condition']}/{entry['controller']} is not a number: {value!r}")
+        elif not isinstance(entry[key], kind):
+            raise ValueError(f"{key} of {entry['condition']}/{entry['controller']} is not a {kind.__name__}: "
+                             f"{entry[key]!r}")
     if isinstance(entry.get("metrics"), FlightMetrics):
         entry["metrics"] = entry["metrics"].to_dict()
     entry["files"] = {str(k): Path(v) for k, v in (entry.get("files") or {}).items()}
@@ -164,7 +205,8 @@ def _rel(path: str | Path, base: Path) -> str:
 
 
 def _order(entries: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
-    return sorted(entries, key=lambda e: (CONDITION_NAMES.index(e["condition"]), CONTROLLER_NAMES.index(e["controller"])))
+    return sorted(entries, key=lambda e: (SETTING_NAMES.index(e["setting"]), CONDITION_NAMES.index(e["condition"]),
+                                          CONTROLLER_NAMES.index(e["controller"])))
 
 
 def _ratio(num: float, den: float) -> float:
@@ -172,29 +214,31 @@ def _ratio(num: float, den: float) -> float:
 
 
 def comparison_rows(runs: Iterable[RunResult | Mapping[str, Any]]) -> list[dict[str, Any]]:
-    """One row per condition present: ``<metric>_<controller>`` and ``<metric>_ratio_paper_lqr``.
+    """One row per setting and condition present: ``<metric>_<controller>`` and ``<metric>_ratio_paper_lqr``.
 
     Raises
     ------
     ValueError
-        For an invalid run or two runs of the same condition and controller.
+        For an invalid run or two runs of the same setting, condition and controller.
     """
-    cells: dict[tuple[str, str], dict[str, Any]] = {}
+    cells: dict[tuple[str, str, str], dict[str, Any]] = {}
     for entry in map(_entry, runs):
-        key = (entry["condition"], entry["controller"])
+        key = (entry["setting"], entry["condition"], entry["controller"])
         if key in cells:
-            raise ValueError(f"two runs of condition {key[0]} with controller {key[1]}")
+            raise ValueError(f"two runs of condition {key[1]} with controller {key[2]} in setting {key[0]}")
         cells[key] = entry
     rows = []
-    for condition in CONDITION_NAMES:
-        if not any(c == condition for c, _ in cells):
-            continue
-        row: dict[str, Any] = {"condition": condition}
-        for metric, _ in _COMPARED:
-            for controller in CONTROLLER_NAMES:
-                row[f"{metric}_{controller}"] = cells.get((condition, controller), {}).get(metric, math.nan)
-            row[f"{metric}_ratio_paper_lqr"] = _ratio(row[f"{metric}_paper"], row[f"{metric}_lqr"])
-        rows.append(row)
+    for setting in SETTING_NAMES:
+        for condition in CONDITION_NAMES:
+            if not any(s == setting and c == condition for s, c, _ in cells):
+                continue
+            row: dict[str, Any] = {"setting": setting, "condition": condition}
+            for metric, _ in _COMPARED:
+                for controller in CONTROLLER_NAMES:
+                    row[f"{metric}_{controller}"] = cells.get((setting, condition, controller), {}).get(metric,
+                                                                                                       math.nan)
+                row[f"{metric}_ratio_paper_lqr"] = _ratio(row[f"{metric}_paper"], row[f"{metric}_lqr"])
+            rows.append(row)
     return rows
 
 
@@ -215,12 +259,12 @@ def _condition_text(condition: str) -> str:
 
 
 def _comparison_markdown(rows: list[dict[str, Any]]) -> str:
-    header = ["condition"]
+    header = ["setting", "condition"]
     for _, title in _COMPARED:
         header += [f"{title} lqr (m)", f"{title} paper (m)", "paper / lqr"]
     body = []
     for row in rows:
-        cells = [row["condition"]]
+        cells = [row["setting"], row["condition"]]
         for metric, _ in _COMPARED:
             cells += [_fmt(row[f"{metric}_lqr"]), _fmt(row[f"{metric}_paper"]), _fmt(row[f"{metric}_ratio_paper_lqr"], 3)]
         body.append(cells)
@@ -249,6 +293,7 @@ _RUN_METRICS = (
     ("pos_rms_north_m", "RMS error north", "m"),
     ("pos_rms_east_m", "RMS error east", "m"),
     ("pos_rms_down_m", "RMS error down", "m"),
+    ("sag_m", "altitude sag (mean vertical error, below the reference > 0)", "m"),
     ("mass_peak_m", "peak mass displacement", "m"),
     ("stop_share", "share of time on the stops", "fraction"),
     ("rotor_saturation_share", "rotor saturation share", "fraction"),
@@ -257,6 +302,16 @@ _RUN_METRICS = (
     ("est_att_max_rad", "estimator maximum attitude error", "rad"),
     ("window_s", "evaluated window", "s"),
     ("sim_s", "simulated time", "s"),
+)
+
+
+_RUN_EVENTS = (
+    ("ground_contact_s", "time in ground contact during the manoeuvre", "s"),
+    ("gear_min_height_m", "lowest gear height above the ground", "m"),
+    ("stop_share", "share of the manoeuvre with a mass on its stop", "fraction"),
+    ("flipped", "flipped (|roll| or |pitch| > 90 deg)", ""),
+    ("start_speed_m_s", "speed at t = 0 (the paper's start at rest)", "m/s"),
+    ("start_offset_m", "offset from the origin at t = 0", "m"),
 )
 
 
@@ -269,16 +324,20 @@ def write_run_report(path: str | Path, run: RunResult | Mapping[str, Any]) -> Pa
     lines = [
         f"# {entry['label']}",
         "",
-        f"Condition: {_condition_text(entry['condition'])}. Controller: `{entry['controller']}`. "
-        f"Status: {entry['status']}. Wall time {_fmt(entry['wall_s'], 3)} s.",
+        f"Setting: `{entry['setting']}`. Condition: {_condition_text(entry['condition'])}. "
+        f"Controller: `{entry['controller']}`. Status: {entry['status']}. Wall time {_fmt(entry['wall_s'], 3)} s.",
         "",
-        "Errors are the ground truth against the reference after the ramp-in.",
+        f"Outcome: {'failed: ' + entry['failure'] if entry['failure'] else 'no ground strike, no flip'}.",
+        "",
+        "Errors are the ground truth against the reference over the measured window.",
         "",
     ]
     rows = [[title, _fmt(math.nan if metrics[key] is None else float(metrics[key])), unit]
             for key, title, unit in _RUN_METRICS if key in metrics]
     if not rows:
-        rows = [[key, _fmt(entry[key]), ""] for key in SUMMARY_RUN_KEYS if key not in ("condition", "controller")]
+        rows = [[key, _fmt(entry[key]), ""] for key, kind in SUMMARY_RUN_KEYS.items() if kind is float]
+    rows += [[title, _fmt(entry[key]) if not isinstance(entry.get(key), bool) else str(entry[key]).lower(), unit]
+             for key, title, unit in _RUN_EVENTS if key in entry]
     lines += [_markdown_table(["metric", "value", "unit"], rows)]
     files = entry.get("files") or {}
     lines += _images(files, base)
@@ -291,7 +350,54 @@ def write_run_report(path: str | Path, run: RunResult | Mapping[str, Any]) -> Pa
 def _run_report_path(entry: Mapping[str, Any], out_dir: Path) -> Path:
     if entry.get("directory"):
         return Path(entry["directory"]) / "report.md"
-    return out_dir / f"report-{entry['condition']}-{entry['controller']}.md"
+    return out_dir / f"report-{entry['setting']}-{entry['condition']}-{entry['controller']}.md"
+
+
+_SIDE_BY_SIDE = (("rmse_m", "RMS (m)"), ("max_error_m", "max (m)"), ("sag_m", "sag (m)"),
+                 ("mass_peak_m", "mass peak (m)"), ("stop_share", "on stops"), ("gear_min_height_m", "gear min (m)"))
+
+
+def settings_markdown(runs: Iterable[RunResult | Mapping[str, Any]],
+                      extra_columns: Mapping[str, Mapping[tuple[str, str], str]] | None = None) -> str:
+    """The table "authors' setting / realistic setting": one row per condition and controller.
+
+    Per setting: RMS and maximum error, sag, mass peak, share on stops, lowest gear height
+    and the failure reason (``ok`` if none); then a row per condition with paper / lqr.
+    ``extra_columns`` adds columns (title -> {(condition, controller): text}).
+    """
+    entries = {(e["setting"], e["condition"], e["controller"]): e for e in map(_entry, runs)}
+    settings = [s for s in SETTING_NAMES if any(k[0] == s for k in entries)]
+    extra = dict(extra_columns or {})
+    header = ["condition", "controller"]
+    for setting in settings:
+        label = "authors'" if setting == "authors" else setting
+        header += [f"{label}: {title}" for _, title in _SIDE_BY_SIDE] + [f"{label}: outcome"]
+    header += list(extra)
+    body = []
+    for condition in CONDITION_NAMES:
+        for controller in CONTROLLER_NAMES:
+            if not any((s, condition, controller) in entries for s in settings):
+                continue
+            cells = [condition, controller]
+            for setting in settings:
+                e = entries.get((setting, condition, controller))
+                if e is None:
+                    cells += ["–"] * (len(_SIDE_BY_SIDE) + 1)
+                    continue
+                cells += [_fmt(float(e[key]), 3) for key, _ in _SIDE_BY_SIDE]
+                cells.append(e["failure"] or "ok")
+            cells += [col.get((condition, controller), "–") for col in extra.values()]
+            body.append(cells)
+        ratio = [condition, "paper / lqr"]
+        if not all((s, condition, c) in entries for s in settings for c in CONTROLLER_NAMES):
+            continue
+        for setting in settings:
+            p, q = entries[(setting, condition, "paper")], entries[(setting, condition, "lqr")]
+            ratio += [_fmt(_ratio(float(p["rmse_m"]), float(q["rmse_m"])), 3), _fmt(
+                _ratio(float(p["max_error_m"]), float(q["max_error_m"])), 3)] + [""] * (len(_SIDE_BY_SIDE) - 1)
+        ratio += [""] * len(extra)
+        body.append(ratio)
+    return _markdown_table(header, body)
 
 
 def write_summary(
@@ -300,6 +406,7 @@ def write_summary(
     *,
     overlays: Mapping[str, str | Path] | None = None,
     title: str = "Figure-8 tracking: this autopilot (lqr) against the paper's controller",
+    extra_columns: Mapping[str, Mapping[tuple[str, str], str]] | None = None,
 ) -> dict[str, Path]:
     """Write summary.json, comparison.md/.csv, report.md and one report per run.
 
@@ -314,6 +421,8 @@ def write_summary(
         Overlay plots to show in report.md (e.g. from :func:`gcs.plots.plot_overlays`).
     title : str
         Heading of report.md.
+    extra_columns : mapping, optional
+        More columns of the settings table (see :func:`settings_markdown`).
 
     Returns
     -------
@@ -354,7 +463,8 @@ def write_summary(
 
     csv_path = out / "comparison.csv"
     with open(csv_path, "w", newline="", encoding="utf-8") as f:
-        fieldnames = ["condition"] + [k for k in (rows[0] if rows else {}) if k != "condition"]
+        fieldnames = ["setting", "condition"] + [k for k in (rows[0] if rows else {}) if k not in ("setting",
+                                                                                                  "condition")]
         writer = csv.DictWriter(f, fieldnames=fieldnames, lineterminator="\n")
         writer.writeheader()
         for row in rows:
@@ -364,15 +474,22 @@ def write_summary(
     table_md = _comparison_markdown(rows)
     paths["comparison_md"] = _write_text(out / "comparison.md", f"# Comparison\n\n{table_md}")
 
-    lines = [f"# {title}", "", "Errors: ground truth against the reference after the ramp-in (m). "
+    lines = [f"# {title}", "", "Errors: ground truth against the reference over the measured window (m). "
              "`paper / lqr` is the paper's controller's value over this autopilot's.", "", table_md]
+    if len({e["setting"] for e in entries}) > 1 or extra_columns:
+        lines += ["## The authors' setting beside the realistic one", "",
+                  "Sag: mean vertical error over the window (below the reference > 0). On stops: share of the "
+                  "manoeuvre with a mass on its stop. Gear min: lowest foot above the ground during the manoeuvre. "
+                  "Outcome: why a run failed (ground strike, flip, failsafe), in the order it happened; times from "
+                  "the start of the figure-8.", "", settings_markdown(entries, extra_columns)]
     lines += ["## Conditions", ""] + [f"- `{c}`: {_condition_text(c)}" for c in CONDITION_NAMES if any(r["condition"] == c for r in rows)]
     lines += [""] + _images(overlays or {}, out)
     lines += ["## Runs", ""]
     for entry, report in zip(entries, run_reports):
-        lines.append(f"- [{entry['label']}]({_rel(report, out)}): RMS {_fmt(entry['rmse_m'])} m, "
+        outcome = f"failed: {entry['failure']}" if entry["failure"] else entry["status"]
+        lines.append(f"- [{entry['setting']}: {entry['label']}]({_rel(report, out)}): RMS {_fmt(entry['rmse_m'])} m, "
                      f"max {_fmt(entry['max_error_m'])} m, mass peak {_fmt(entry['mass_peak_m'])} m, "
-                     f"{_fmt(entry['sim_s'], 4)} s simulated in {_fmt(entry['wall_s'], 3)} s ({entry['status']})")
+                     f"{_fmt(entry['sim_s'], 4)} s simulated in {_fmt(entry['wall_s'], 3)} s ({outcome})")
     paths["report"] = _write_text(out / "report.md", "\n".join(lines) + "\n")
     paths["run_reports"] = run_reports
     log.info("wrote %s", paths["summary"])
@@ -403,6 +520,10 @@ def validate_summary(doc: Mapping[str, Any]) -> None:
                 problems.append(f"runs[{i}].{key} is not a finite number: {value!r}")
             elif kind is str and not isinstance(value, str):
                 problems.append(f"runs[{i}].{key} is not a string: {value!r}")
+            elif kind is bool and not isinstance(value, bool):
+                problems.append(f"runs[{i}].{key} is not a boolean: {value!r}")
+        if run.get("setting") not in SETTING_NAMES:
+            problems.append(f"runs[{i}].setting {run.get('setting')!r} is not one of {SETTING_NAMES}")
         if run.get("condition") not in CONDITION_NAMES:
             problems.append(f"runs[{i}].condition {run.get('condition')!r} is not one of {CONDITION_NAMES}")
         if run.get("controller") not in CONTROLLER_NAMES:

@@ -17,6 +17,7 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
 from firmware_py.interface.geodesy import Home, ned_to_geodetic
+from gcs.events import flight_events
 from gcs.metrics import MetricsError, compute_metrics
 from gcs.plots import (
     detect_plane,
@@ -405,7 +406,9 @@ def _runs(tmp_path):
             files = {**shared_plots, "csv": run_dir / "flight.csv"}
             files["csv"].write_text(",".join(COLUMNS) + "\n")
             metrics = compute_metrics(tab, t_start=10.0, t_end=90.0)
-            runs.append(RunResult(condition, controller, metrics, wall_s=1.5 + i, directory=run_dir, files=files))
+            events = flight_events(tab, t_start=0.0, t_end=100.0)
+            runs.append(RunResult(condition, controller, metrics, wall_s=1.5 + i, directory=run_dir, files=files,
+                                  events=events))
     return runs
 
 
@@ -429,7 +432,8 @@ def test_summary_and_reports(tmp_path):
 
     with open(paths["comparison_csv"]) as f:
         header, *rows = [line.rstrip("\n").split(",") for line in f]
-    assert [r[0] for r in rows] == ["nominal", "cond1", "cond2", "cond3", "cond4"]
+    assert header[:2] == ["setting", "condition"]
+    assert [r[1] for r in rows] == ["nominal", "cond1", "cond2", "cond3", "cond4"]
     ratio_col = header.index("rmse_m_ratio_paper_lqr")
     for row, condition in zip(rows, ("nominal", "cond1", "cond2", "cond3", "cond4")):
         expected = by_key[(condition, "paper")]["rmse_m"] / by_key[(condition, "lqr")]["rmse_m"]
@@ -448,17 +452,29 @@ def test_summary_and_reports(tmp_path):
 
 
 def test_summary_form_is_enforced(tmp_path):
-    good = {"condition": "nominal", "controller": "lqr", "rmse_m": 0.01, "max_error_m": 0.03,
-            "mass_peak_m": 0.1, "sim_s": 40.0, "wall_s": 3.0}
+    good = {"setting": "realistic", "condition": "nominal", "controller": "lqr", "rmse_m": 0.01, "max_error_m": 0.03,
+            "mass_peak_m": 0.1, "sim_s": 40.0, "wall_s": 3.0, "sag_m": 0.001, "ground_contact_s": 0.0,
+            "stop_share": 0.0, "gear_min_height_m": 0.3, "flipped": False, "failure": ""}
     validate_summary({"runs": [good]})
     for bad in ({**good, "condition": "windy"}, {k: v for k, v in good.items() if k != "sim_s"},
-                {**good, "rmse_m": None}, {**good, "wall_s": "3"}):
+                {**good, "rmse_m": None}, {**good, "wall_s": "3"}, {**good, "setting": "lab"},
+                {k: v for k, v in good.items() if k != "setting"}, {**good, "flipped": 0},
+                {**good, "failure": None}, {**good, "sag_m": None}):
         with pytest.raises(ValueError):
             validate_summary({"runs": [bad]})
     with pytest.raises(ValueError, match="controller"):
         write_summary(tmp_path, [{**good, "controller": "pid"}])
     with pytest.raises(ValueError, match="two runs"):
         write_summary(tmp_path, [good, good])
+    with pytest.raises(ValueError, match="setting"):
+        write_summary(tmp_path, [{**good, "setting": "lab"}])
+    both = write_summary(tmp_path / "both", [good, {**good, "setting": "authors", "rmse_m": 0.02}])
+    doc = json.loads(both["summary"].read_text())
+    validate_summary(doc)
+    assert [r["setting"] for r in doc["runs"]] == ["authors", "realistic"]
+    assert [(r["setting"], r["condition"]) for r in doc["comparison"]] == [("authors", "nominal"),
+                                                                           ("realistic", "nominal")]
+    assert "authors': RMS (m)" in both["report"].read_text()
     failed = write_summary(tmp_path / "failed", [{**good, "rmse_m": math.nan, "status": "SITL died"}])
     doc = json.loads(failed["summary"].read_text())
     assert doc["runs"][0]["rmse_m"] is None and doc["runs"][0]["status"] == "SITL died"

@@ -211,13 +211,19 @@ class _ClosedLoop:
 
 
 def simulate(condition: str = "nominal", t_end_s: float = WINDOW_S[1], omega: float = 0.4,
-             rate_hz: float = 50.0, servo_tau_s: float = SERVO_TAU_S) -> dict[str, np.ndarray]:
-    """Fly the authors' experiment under a condition; returns time, position, reference, masses (50 Hz samples)."""
+             rate_hz: float = 50.0, servo_tau_s: float = SERVO_TAU_S, hover_start: bool = False) -> dict[str, np.ndarray]:
+    """Fly the authors' experiment under a condition; returns time, position, reference, masses (50 Hz samples).
+
+    ``hover_start``: start at rest at the origin in the perturbed plant's hover attitude (under
+    cond3 rolled so that the tilted thrust is vertical) instead of level (the paper's X(0) = 0).
+    """
     plant = replace(CONDITIONS[condition], servo_tau_s=servo_tau_s)
     loop = _ClosedLoop(plant, omega)
     t_eval = np.arange(0.0, t_end_s + 1e-9, 1.0 / rate_hz)
-    sol = solve_ivp(loop.derivative, (0.0, t_end_s), np.zeros(16), method="RK45", t_eval=t_eval, rtol=1e-7,
-                    atol=1e-9)
+    state = np.zeros(16)
+    if hover_start:
+        state[6] = plant.tilt_rad  # thrust direction (0, sin a, cos a) rolled by a is vertical
+    sol = solve_ivp(loop.derivative, (0.0, t_end_s), state, method="RK45", t_eval=t_eval, rtol=1e-7, atol=1e-9)
     if not sol.success:
         raise RuntimeError(f"{condition}: integration failed: {sol.message}")
     ref = np.array([reference(t, omega)[0][:2] for t in sol.t])
@@ -240,10 +246,12 @@ def rms_error(run: dict[str, np.ndarray], window_s: tuple[float, float] = WINDOW
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--servo-tau", type=float, default=SERVO_TAU_S, help="servo time constant (s)")
+    parser.add_argument("--hover-start", action="store_true",
+                        help="start in the perturbed plant's hover attitude (cond3: rolled 5 deg) instead of level")
     args = parser.parse_args(argv)
     print(f"{'condition':<9} {'RMS (m)':>8} {'max (m)':>8} {'sag (m)':>8} {'mass peak (m)':>14}")
     for name in CONDITIONS:
-        r = rms_error(simulate(name, servo_tau_s=args.servo_tau))
+        r = rms_error(simulate(name, servo_tau_s=args.servo_tau, hover_start=args.hover_start))
         print(f"{name:<9} {r['rmse_m']:8.4f} {r['max_error_m']:8.4f} {r['sag_m']:8.4f} {r['mass_peak_m']:14.4f}")
     return 0
 

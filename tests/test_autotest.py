@@ -168,15 +168,16 @@ def test_return_to_launch(tmp_path):
 def figure8_runs(tmp_path_factory):
     """The paper's figure-8 with this autopilot under nominal and cond1..cond4 (two SITLs at a time)."""
     out = tmp_path_factory.mktemp("figure8")
-    result = run_paper(out, PaperConfig(controllers=("lqr",), jobs=min(2, os.cpu_count() or 1)), progress=False)
+    result = run_paper(out, PaperConfig(controllers=("lqr",), settings=("realistic",), jobs=min(2, os.cpu_count() or 1)),
+                       progress=False)
     return out, result
 
 
 @pytest.mark.parametrize("condition", ["nominal", "cond1", "cond2", "cond3", "cond4"])
 def test_figure8_tracking_bounds(figure8_runs, condition, monkeypatch):
     out, result = figure8_runs
-    assert not [f for f in result["failed"] if f[0].startswith(condition)], result["failed"]
-    run_dir = out / f"{condition}-lqr"
+    assert not [f for f in result["failed"] if f[0].startswith(f"realistic/{condition}")], result["failed"]
+    run_dir = out / "realistic" / f"{condition}-lqr"
     summary = json.loads((out / "summary.json").read_text())
     validate_summary(summary)
     run = next(r for r in summary["runs"] if r["condition"] == condition)

@@ -226,6 +226,8 @@ def test_paper_refuses_unknown_conditions_and_controllers(tmp_path, capsys):
     assert "pid" in capsys.readouterr().err
     assert cli.main(["paper", "--omega", "3", "--out", str(tmp_path)]) == cli.EXIT_USAGE
     assert "not flyable" in capsys.readouterr().err
+    assert cli.main(["paper", "--settings", "authors,lab", "--out", str(tmp_path)]) == cli.EXIT_USAGE
+    assert "unknown setting(s) lab; known: authors, realistic" in capsys.readouterr().err
     assert not list(tmp_path.iterdir())
 
 
@@ -389,7 +391,7 @@ def test_fly_on_a_terminal_draws_the_bar_to_the_end(tmp_path):
 
 def test_paper_command_from_another_folder(tmp_path):
     """``mmc-gcs paper`` without --out writes ./results/paper of the working directory."""
-    with gcs_process(["paper", "--conditions", "nominal", "--no-progress"], tmp_path / "gcs.log",
+    with gcs_process(["paper", "--settings", "realistic", "--conditions", "nominal", "--no-progress"], tmp_path / "gcs.log",
                      cwd=tmp_path) as proc:
         status = wait_for(lambda: proc.poll() is not None, 120.0, "the paper run") and proc.returncode
     log = (tmp_path / "gcs.log").read_text()
@@ -402,6 +404,8 @@ def test_paper_command_from_another_folder(tmp_path):
     assert set(runs) == {("nominal", "lqr"), ("nominal", "paper")}
     assert runs[("nominal", "lqr")]["rmse_m"] <= 0.02
     assert runs[("nominal", "paper")]["rmse_m"] > runs[("nominal", "lqr")]["rmse_m"]
-    for name in ("comparison.md", "comparison.csv", "report.md", "lqr-fig8_trajectories.png",
-                 "nominal-fig9_mass.png", "nominal-lqr/fig5_states.png", "nominal-paper/flight.tlog"):
+    assert {r["setting"] for r in summary["runs"]} == {"realistic"}
+    for name in ("comparison.md", "comparison.csv", "report.md", "realistic-lqr-fig8_trajectories.png",
+                 "realistic-nominal-fig9_mass.png", "realistic/nominal-lqr/fig5_states.png",
+                 "realistic/nominal-paper/flight.tlog"):
         assert (out / name).stat().st_size > 0, name

@@ -130,6 +130,8 @@ def build_parser() -> argparse.ArgumentParser:
     paper.add_argument("--measured-only", action="store_true",
                        help="end each run after the measured loop (no ramp-out or landing; about a fifth faster)")
     paper.add_argument("--no-progress", action="store_true", help="no progress bar")
+    paper.add_argument("--no-animations", action="store_true",
+                       help="no animation.gif of the nominal runs (the report shows them)")
 
     fly = sub.add_parser(
         "fly", formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -223,7 +225,8 @@ def _paper(args: argparse.Namespace) -> int:
                          controllers=tuple(args.controllers or CONTROLLER_NAMES),
                          settings=tuple(args.settings or SETTING_NAMES), omega_rad_s=args.omega,
                          loops=args.loops, ramp_periods=args.ramp_periods, sensors=args.sensors, seed=args.seed,
-                         jobs=args.jobs, stop_after_window=args.measured_only)
+                         jobs=args.jobs, stop_after_window=args.measured_only,
+                         animations=not args.no_animations)
     out = Path(args.out).resolve()
     try:
         config.validate()

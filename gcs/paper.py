@@ -106,6 +106,9 @@ class PaperConfig:
         fifth less wall time; the authors' runs always end there).
     sitl_command : sequence of str, optional
         Launcher (default ``python -m sitl.sitl_main``).
+    animations : bool
+        Render ``animation.gif`` of each nominal run's measured window (``mmc-gcs paper
+        --no-animations`` skips them); the report shows them.
     """
 
     conditions: Sequence[str] = CONDITION_NAMES
@@ -121,6 +124,7 @@ class PaperConfig:
     params: Mapping[str, float] = field(default_factory=lambda: dict(PAPER_PARAMS))
     stop_after_window: bool = False
     sitl_command: Sequence[str] | None = None
+    animations: bool = True
 
     def validate(self) -> None:
         """Raise ValueError for unknown settings, conditions or controllers, or bad numbers."""
@@ -231,6 +235,9 @@ def _fly_case(case: _Case, out_dir: str, config: PaperConfig, setting: Setting) 
                                  extra=extra)
         except (OSError, ValueError) as exc:
             log.error("%s: cannot analyse the recording: %s", case.key, exc)
+        if result is not None and case.condition == "nominal" and config.animations:
+            report(outcome.sim_s, "animating")
+            _animate_run(run_dir, csv_path, result, case.key)
     report(outcome.sim_s, "done")
     notes = list(outcome.notes)
     aborted = isinstance(outcome.error, FlightAborted)
@@ -241,6 +248,24 @@ def _fly_case(case: _Case, out_dir: str, config: PaperConfig, setting: Setting) 
 
 
 _progress_queue = None
+
+#: The animation of a nominal run in the report: the measured window at this speed-up (vehicle
+#: seconds per second), frame rate and size; a few seconds of a worker's time per run.
+_ANIMATION = {"speedup": 2.0, "fps": 8.0, "size_in": (4.8, 3.6), "dpi": 80}
+
+
+def _animate_run(run_dir: Path, csv_path: Path, result: RunResult, key: str) -> None:
+    """Write ``animation.gif`` of the run's measured window and list it in the run's files (best effort)."""
+    from .animate import AnimationError, animate_flight
+
+    metrics = result.metrics
+    try:
+        out = animate_flight(load_table(csv_path), run_dir / "animation.gif",
+                             t_range=(metrics.t_start_s, metrics.t_end_s), title=key, **_ANIMATION)
+    except (AnimationError, OSError, ValueError) as exc:
+        log.warning("%s: no animation: %s", key, exc)
+        return
+    result.files["animation"] = out["path"]
 
 
 def _worker_init(level: int, progress_queue, log_queue) -> None:

@@ -77,6 +77,7 @@ _FIG_TITLES = {
     "fig7_mass": "Fig. 7: displacement of the moving masses",
     "fig8_trajectories": "Fig. 8: trajectories under the conditions",
     "fig9_mass": "Fig. 9: mass displacement under the conditions",
+    "animation": "Animation of the measured window",
 }
 
 
@@ -281,7 +282,7 @@ def _write_text(path: Path, text: str) -> Path:
 def _images(files: Mapping[str, Any], base: Path) -> list[str]:
     lines = []
     for kind, path in files.items():
-        if str(path).lower().endswith(".png"):
+        if str(path).lower().endswith((".png", ".gif")):
             title = _FIG_TITLES.get(kind, kind)
             lines += [f"### {title}", "", f"![{title}]({_rel(path, base)})", ""]
     return lines
@@ -341,7 +342,7 @@ def write_run_report(path: str | Path, run: RunResult | Mapping[str, Any]) -> Pa
     lines += [_markdown_table(["metric", "value", "unit"], rows)]
     files = entry.get("files") or {}
     lines += _images(files, base)
-    others = [(k, p) for k, p in files.items() if not str(p).lower().endswith(".png")]
+    others = [(k, p) for k, p in files.items() if not str(p).lower().endswith((".png", ".gif"))]
     if others:
         lines += ["## Files", ""] + [f"- {k}: [{Path(p).name}]({_rel(p, base)})" for k, p in others] + [""]
     return _write_text(path, "\n".join(lines))
@@ -484,6 +485,13 @@ def write_summary(
                   "the start of the figure-8.", "", settings_markdown(entries, extra_columns)]
     lines += ["## Conditions", ""] + [f"- `{c}`: {_condition_text(c)}" for c in CONDITION_NAMES if any(r["condition"] == c for r in rows)]
     lines += [""] + _images(overlays or {}, out)
+    animated = [e for e in entries if (e.get("files") or {}).get("animation")]
+    if animated:
+        lines += ["## Animations", "", "The nominal runs' measured window, at twice real time: the frame with its "
+                  "attitude, the four masses where they are, both rotors' thrust, the reference and the flown path.", ""]
+        for entry in animated:
+            title = f"{entry['setting']}: {entry['label']}"
+            lines += [f"### {title}", "", f"![{title}]({_rel(entry['files']['animation'], out)})", ""]
     lines += ["## Runs", ""]
     for entry, report in zip(entries, run_reports):
         outcome = f"failed: {entry['failure']}" if entry["failure"] else entry["status"]

@@ -466,3 +466,13 @@ def test_paper_command_from_another_folder(tmp_path):
                  "realistic-nominal-fig9_mass.png", "realistic/nominal-lqr/fig5_states.png",
                  "realistic/nominal-paper/flight.tlog"):
         assert (out / name).stat().st_size > 0, name
+    # the nominal runs' animations (issue 17), in the report
+    from PIL import Image
+
+    report = (out / "report.md").read_text()
+    for controller in ("lqr", "paper"):
+        gif = out / "realistic" / f"nominal-{controller}" / "animation.gif"
+        with Image.open(gif) as image:
+            assert image.format == "GIF" and image.n_frames >= 50 and image.size == (384, 288)
+        assert f"(realistic/nominal-{controller}/animation.gif)" in report
+        assert "animation.gif" in (out / "realistic" / f"nominal-{controller}" / "report.md").read_text()

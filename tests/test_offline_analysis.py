@@ -139,3 +139,16 @@ def test_animation_of_a_short_flight(recorded, tmp_path):
     with Image.open(out3) as im:
         assert im.n_frames == 21
     assert main(["animate", str(run), "--out", str(tmp_path / "x.avi")]) == 2
+
+
+def test_animation_as_mp4(recorded, tmp_path):
+    """MP4 through imageio-ffmpeg's ffmpeg (the ``video`` extra): the stream has the frames and size asked for."""
+    imageio_ffmpeg = pytest.importorskip("imageio_ffmpeg")
+    _, run = recorded
+    out = tmp_path / "flight.mp4"
+    assert main(["animate", str(run), "--out", str(out), "--fps", "5", "--t-start", "5", "--t-end", "7"]) == 0
+    reader = imageio_ffmpeg.read_frames(str(out))
+    meta = next(reader)
+    frames = sum(1 for _ in reader)
+    assert tuple(meta["size"]) == (512, 384) and meta["fps"] == pytest.approx(5.0)
+    assert frames == 11

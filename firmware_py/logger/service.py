@@ -30,7 +30,7 @@ from pathlib import Path
 
 from firmware_py.interface.messages import ActuatorCommand, SensorFrame
 
-from firmware_py.interface.ulog_topics import GROUP_DIVISOR, NAV_STATE, PROFILE_HIGH_RATE, TopicSpec, topics_for
+from firmware_py.interface.ulog_topics import GROUP_DIVISOR, NAV_STATE, PROFILE_HIGH_RATE, topics_for
 from firmware_py.interface.ulog import LOG_LEVELS, Batch, Topic, UlogWriter
 
 __all__ = ["FlightLogger", "log_file_name"]

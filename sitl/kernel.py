@@ -25,12 +25,14 @@ import math
 from array import array
 from pathlib import Path
 
-from firmware_py.codegen import load_native, module_definition
+from firmware_py.codegen import bindings as b
+from firmware_py.interface.messages import TruthState
+
 from . import dynamics as dyn
 from .actuators import StepConstants, stage_kinematics
 
 __all__ = [
-    "CMD_OFFSET", "N_CONSTS", "N_STATE", "N_STATE_ROW", "N_VARYING", "NATIVE", "TRUTH_GROUPS", "euler_zyx",
+    "CMD_OFFSET", "EXTENSION", "N_CONSTS", "N_STATE", "N_STATE_ROW", "N_VARYING", "NATIVE", "TRUTH_GROUPS", "euler_zyx",
     "generate_c", "pack_consts", "run", "substep", "truth", "truth_fields", "truth_outputs", "unpack_consts",
 ]
 
@@ -235,177 +237,46 @@ def run_python(consts, state, varying, count: int) -> int:
     return done_min
 
 
-# ---------------------------------------------------------------------- code generation
-_TEMPLATE = r"""
-#define NC {nc}
-#define NS {ns}
-#define NROW {nrow}
-#define NV {nv}
-
-static const char EQUATIONS_DIGEST[] = "{digest}";
-
-/* consts, state (writable if asked) and varying from args[0..2]; all released on failure. */
-static int get_buffers(PyObject *const *args, Py_buffer *cb, Py_buffer *sb, Py_buffer *vb, int state_writable)
-{{
-    if (get_doubles(args[0], cb, 0, -1, "consts") < 0)
-        return -1;
-    if (get_doubles(args[1], sb, state_writable, -1, "state") < 0) {{
-        PyBuffer_Release(cb);
-        return -1;
-    }}
-    if (get_doubles(args[2], vb, 0, -1, "varying") < 0) {{
-        PyBuffer_Release(cb);
-        PyBuffer_Release(sb);
-        return -1;
-    }}
-    return 0;
-}}
-
-static int all_finite(const double *x, int n)
-{{
-    for (int i = 0; i < n; i++)
-        if (!isfinite(x[i]))
-            return 0;
-    return 1;
-}}
-
-PyDoc_STRVAR(run_doc,
-"run(consts, state, varying, count) -> int\n\n"
-"Advance every vehicle (one consts and one state row each) by count physics steps.\n"
-"Returns count, or the first step at which some vehicle's state stopped being finite\n"
-"(that vehicle keeps its last finite state).");
-
-static PyObject *py_run(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
-{{
-    if (nargs != 4) {{
-        PyErr_SetString(PyExc_TypeError, "run(consts, state, varying, count)");
-        return NULL;
-    }}
-    long count = PyLong_AsLong(args[3]);
-    if (count == -1 && PyErr_Occurred())
-        return NULL;
-    Py_buffer cb, sb, vb;
-    if (get_buffers(args, &cb, &sb, &vb, 1) < 0)
-        return NULL;
-    Py_ssize_t vehicles = cb.len / (8 * NC);
-    Py_ssize_t nvar = vb.len / 8;
-    long done = count;
-    if (count < 0 || cb.len != vehicles * 8 * NC || sb.len != vehicles * 8 * NROW
-            || (nvar != NV && nvar != count * NV)) {{
-        PyErr_SetString(PyExc_ValueError, "run: buffer sizes do not match (consts, state, varying, count)");
-        done = -1;
-    }} else {{
-        const double *consts = cb.buf, *varying = vb.buf;
-        double *state = sb.buf;
-        Py_ssize_t stride = nvar == NV ? 0 : NV;
-        double in[SUBSTEP_IN], out[SUBSTEP_OUT];
-        Py_BEGIN_ALLOW_THREADS
-        for (Py_ssize_t v = 0; v < vehicles; v++) {{
-            double *row = state + v * NROW;
-            memcpy(in, consts + v * NC, NC * sizeof(double));
-            memcpy(in + NC, row, NS * sizeof(double));
-            for (long i = 0; i < count; i++) {{
-                memcpy(in + NC + NS, varying + i * stride, NV * sizeof(double));
-                substep(in, out);
-                if (!all_finite(out, SUBSTEP_OUT)) {{
-                    if (i < done)
-                        done = i;
-                    break;
-                }}
-                memcpy(in + NC, out, NS * sizeof(double));
-                memcpy(row, out, SUBSTEP_OUT * sizeof(double));
-            }}
-        }}
-        Py_END_ALLOW_THREADS
-    }}
-    PyBuffer_Release(&cb);
-    PyBuffer_Release(&sb);
-    PyBuffer_Release(&vb);
-    return done < 0 ? NULL : PyLong_FromLong(done);
-}}
-
-PyDoc_STRVAR(truth_doc,
-"truth(consts, state, varying, row, time_s, cls) -> cls instance\n\n"
-"The first vehicle's ground truth, with the air velocity of varying row `row`, as\n"
-"cls(time_s, *fields, on_ground): the fields of TRUTH_GROUPS, tuples or floats.");
-
-static const int GROUP_SIZES[] = {{{groups}}};
-#define NGROUPS ((int)(sizeof(GROUP_SIZES) / sizeof(GROUP_SIZES[0])))
-
-static PyObject *py_truth(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
-{{
-    if (nargs != 6) {{
-        PyErr_SetString(PyExc_TypeError, "truth(consts, state, varying, row, time_s, cls)");
-        return NULL;
-    }}
-    long row = PyLong_AsLong(args[3]);
-    if (row == -1 && PyErr_Occurred())
-        return NULL;
-    Py_buffer cb, sb, vb;
-    if (get_buffers(args, &cb, &sb, &vb, 0) < 0)
-        return NULL;
-    double in[TRUTH_IN], out[TRUTH_OUT];
-    int ok = !(cb.len < 8 * NC || sb.len < 8 * NROW || row < 0 || vb.len < 8 * NV * (row + 1));
-    if (ok) {{
-        memcpy(in, cb.buf, NC * sizeof(double));
-        memcpy(in + NC, sb.buf, NROW * sizeof(double));
-        memcpy(in + NC + NROW, (const double *)vb.buf + row * NV, NV * sizeof(double));
-    }}
-    PyBuffer_Release(&cb);
-    PyBuffer_Release(&sb);
-    PyBuffer_Release(&vb);
-    if (!ok) {{
-        PyErr_SetString(PyExc_ValueError, "truth: buffer sizes do not match (consts, state, varying, row)");
-        return NULL;
-    }}
-    truth(in, out);
-    PyObject *fields[NGROUPS + 2] = {{NULL}};
-    PyObject *result = NULL;
-    Py_INCREF(args[4]);
-    fields[0] = args[4];
-    int k = 0;
-    for (int g = 0; g < NGROUPS; g++) {{
-        int n = GROUP_SIZES[g];
-        if ((fields[g + 1] = n == 1 ? PyFloat_FromDouble(out[k]) : double_tuple(out + k, n)) == NULL)
-            goto done;
-        k += n;
-    }}
-    fields[NGROUPS + 1] = PyBool_FromLong(out[k] > {on_ground});
-    result = PyObject_Vectorcall(args[5], fields, NGROUPS + 2, NULL);
-done:
-    for (int g = 0; g < NGROUPS + 2; g++)
-        Py_XDECREF(fields[g]);
-    return result;
-}}
-
-"""
-
-#: The extension's method table, module and init function.
-_MODULE = module_definition("sitl._native", "Compiled sitl.kernel (generated by python -m firmware_py.codegen).",
-                            [("run", "py_run", "run_doc"), ("truth", "py_truth", "truth_doc")],
-                            "equations_digest", "EQUATIONS_DIGEST")
+# ---------------------------------------------------------------------- the compiled extension
+def _truth_record() -> b.Record:
+    fields, k = {"time_s": b.Arg("time_s")}, 0
+    for name, size in TRUTH_GROUPS:
+        fields[name] = b.Float(b.Out("truth", k)) if size == 1 else b.Floats(b.Out("truth", k, size))
+        k += size
+    fields["on_ground"] = b.Above(b.Out("truth", k), _ON_GROUND_DEPTH_M)
+    return b.Record(TruthState, fields, param="cls")
 
 
-_HEADER = """Generated by `python -m firmware_py.codegen` from sitl/kernel.py, sitl/dynamics.py and
+EXTENSION = b.Extension(
+    module="sitl._native", source=Path(__file__).with_name("_native.c"), what="the plant",
+    header="""Generated by `python -m firmware_py.codegen` from sitl/kernel.py, sitl/dynamics.py and
 sitl/actuators.py: do not edit. Compile without floating-point contraction
-(-ffp-contract=off) so that the results are bit-identical to the interpreted equations."""
+(-ffp-contract=off) so that the results are bit-identical to the interpreted equations.""",
+    kernels=(b.Kernel("substep", _substep_flat, N_CONSTS + N_STATE + N_VARYING),
+             b.Kernel("truth", _truth_flat, N_CONSTS + N_STATE_ROW + N_VARYING)),
+    functions=(
+        b.Function(
+            "run", "run(consts, state, varying, count) -> int\n\n"
+            "Advance every vehicle (one consts and one state row each) by count physics steps.\n"
+            "Returns count, or the first step at which some vehicle's state stopped being finite\n"
+            "(that vehicle keeps its last finite state).",
+            params=(b.Buffer("consts"), b.Buffer("state", writable=True), b.Buffer("varying"), b.Integer("count")),
+            loop=b.Steps("substep", "consts", N_CONSTS, "state", N_STATE_ROW, N_STATE, "varying", N_VARYING,
+                         "count")),
+        b.Function(
+            "truth", "truth(consts, state, varying, row, time_s, cls) -> cls instance\n\n"
+            "The first vehicle's ground truth, with the air velocity of varying row `row`, as\n"
+            "cls(time_s, *fields, on_ground): the fields of TRUTH_GROUPS, tuples or floats.",
+            params=(b.Buffer("consts"), b.Buffer("state"), b.Buffer("varying"), b.Integer("row"), b.Object("time_s"),
+                    b.Object("cls")),
+            calls=(b.Call("truth", (b.Part("consts", 0, N_CONSTS), b.Part("state", 0, N_STATE_ROW),
+                                    b.Row("varying", "row", N_VARYING, N_VARYING))),),
+            result=_truth_record()),
+    ),
+)
+"""The compiled extension: its traced functions and its Python functions (see :mod:`firmware_py.codegen.bindings`)."""
 
-
-def generate_c() -> str:
-    """The C source of ``sitl._native`` for the current equations."""
-    from firmware_py.codegen import digest, emit_c
-
-    functions = {"substep": (_substep_flat, N_CONSTS + N_STATE + N_VARYING),
-                 "truth": (_truth_flat, N_CONSTS + N_STATE_ROW + N_VARYING)}
-    body = emit_c(functions, _HEADER, "")
-    sizes = dict(nc=N_CONSTS, ns=N_STATE, nrow=N_STATE_ROW, nv=N_VARYING,
-                 groups=", ".join(str(n) for _, n in TRUTH_GROUPS), on_ground=repr(_ON_GROUND_DEPTH_M))
-    # The digest covers the bindings too: a build with other call signatures is refused.
-    template = _TEMPLATE.format(digest=digest(body + _TEMPLATE.format(digest="", **sizes) + _MODULE), **sizes)
-    return body + template.lstrip("\n") + _MODULE
-
-
-NATIVE = load_native("sitl._native", Path(__file__).with_name("_native.c"), "equations_digest", "the plant")
+NATIVE = EXTENSION.load()
 """The compiled kernel, or None (then :func:`run` and :func:`truth` are interpreted)."""
 
 run = NATIVE.run if NATIVE is not None else run_python
@@ -417,3 +288,8 @@ Returns ``count``, or the first step at which a vehicle's state stopped being fi
 truth = NATIVE.truth if NATIVE is not None else truth_python
 """``truth(consts, state, varying, row, time_s, cls)``: the first vehicle's ground truth as
 ``cls(time_s, *fields, on_ground)``, the fields of :data:`TRUTH_GROUPS` from :func:`truth_fields`."""
+
+
+def generate_c() -> str:
+    """The C source of ``sitl._native`` for the current equations."""
+    return EXTENSION.generate_c()

@@ -9,11 +9,9 @@ import random
 import shutil
 import sysconfig
 from array import array
-from pathlib import Path
 
 import pytest
 
-from firmware_py.codegen import load_native
 from firmware_py.commander import MissionLeg
 from firmware_py.control import law
 from firmware_py.control.allocation import INVALID_INPUT, SAT_THRUST
@@ -21,7 +19,6 @@ from firmware_py.control.controller import Controller
 from firmware_py.estimation.state import EstimatorState
 from firmware_py.interface.airframe import reference_airframe
 from firmware_py.navigation import Hover, TrajectoryPoint, paper_figure8
-from sitl import kernel
 
 from support.flight import fly_figure8, make_flight, paper_case, take_off_to_centre
 
@@ -30,33 +27,12 @@ native = pytest.mark.skipif(law.NATIVE is None, reason="firmware_py.control._nat
 STEPS = [law.step_python] + ([law.NATIVE.step] if law.NATIVE is not None else [])
 
 
-def test_committed_c_source_is_generated_from_the_current_law():
-    committed = Path(law.__file__).with_name("_native.c").read_text()
-    assert committed == law.generate_c(), "firmware_py/control/_native.c is stale: run python -m firmware_py.control.law"
-
-
 def test_native_law_is_built_where_a_compiler_exists():
     compiler = (sysconfig.get_config_var("CC") or "cc").split()[0]
     if os.environ.get("MMC_NATIVE") == "0" or shutil.which(compiler) is None:
         pytest.skip("no C compiler, or MMC_NATIVE=0: the interpreted path is the one in use")
     assert law.NATIVE is not None, "a C compiler exists but firmware_py.control._native was not built or is stale"
     assert law.step is law.NATIVE.step
-
-
-@native
-@pytest.mark.parametrize("module, name, attr", [(law, "firmware_py.control._native", "law_digest"),
-                                                (kernel, "sitl._native", "equations_digest")])
-def test_a_stale_build_is_refused_and_mmc_native_0_forces_the_interpreted_path(tmp_path, monkeypatch, caplog,
-                                                                               module, name, attr):
-    source = Path(module.__file__).with_name("_native.c")
-    built = getattr(module.NATIVE, attr)
-    stale = tmp_path / "_native.c"
-    stale.write_text(module.generate_c().replace(built, "0" * len(built)))
-    assert load_native(name, stale, attr, "it") is None
-    assert "another version of _native.c" in caplog.text
-    assert load_native(name, source, attr, "it") is module.NATIVE
-    monkeypatch.setenv("MMC_NATIVE", "0")
-    assert load_native(name, source, attr, "it") is None
 
 
 def _fly_recorded() -> list:

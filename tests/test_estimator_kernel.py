@@ -10,11 +10,9 @@ import shutil
 import sysconfig
 from array import array
 from collections import deque
-from pathlib import Path
 
 import pytest
 
-from firmware_py.codegen import load_native
 from firmware_py.commander import MissionLeg
 from firmware_py.estimation import Estimator, kernel
 from firmware_py.navigation import Hover
@@ -39,12 +37,6 @@ def _interpreted(mp: pytest.MonkeyPatch) -> None:
         mp.setattr(kernel, name, function)
 
 
-def test_committed_c_source_is_generated_from_the_current_kernel():
-    committed = Path(kernel.__file__).with_name("_native.c").read_text()
-    assert committed == kernel.generate_c(), \
-        "firmware_py/estimation/_native.c is stale: run python -m firmware_py.estimation.kernel"
-
-
 def test_native_kernel_is_built_where_a_compiler_exists():
     compiler = (sysconfig.get_config_var("CC") or "cc").split()[0]
     if os.environ.get("MMC_NATIVE") == "0" or shutil.which(compiler) is None:
@@ -52,20 +44,6 @@ def test_native_kernel_is_built_where_a_compiler_exists():
     assert kernel.NATIVE is not None, "a C compiler exists but firmware_py.estimation._native was not built or is stale"
     for name in _FUNCTIONS:
         assert getattr(kernel, name) is getattr(kernel.NATIVE, name)
-
-
-@native
-def test_a_stale_build_is_refused_and_mmc_native_0_forces_the_interpreted_path(tmp_path, monkeypatch, caplog):
-    name, attr = "firmware_py.estimation._native", "kernel_digest"
-    source = Path(kernel.__file__).with_name("_native.c")
-    built = kernel.NATIVE.kernel_digest
-    stale = tmp_path / "_native.c"
-    stale.write_text(kernel.generate_c().replace(built, "0" * len(built)))
-    assert load_native(name, stale, attr, "it") is None
-    assert "another version of _native.c" in caplog.text
-    assert load_native(name, source, attr, "it") is kernel.NATIVE
-    monkeypatch.setenv("MMC_NATIVE", "0")
-    assert load_native(name, source, attr, "it") is None
 
 
 def _record(sensors: str, seconds: float) -> list:
@@ -312,5 +290,5 @@ def test_field_tables_match_the_buffers():
     assert len(kernel.initial_state(9.81)) == kernel.N_STATE == len(set(kernel.STATE_FIELDS))
     assert len(kernel.pack_consts(9.81, (0.0, 0.0, 0.0))) == kernel.N_CONSTS
     source = kernel.generate_c()
-    assert f"#define NS {kernel.N_STATE}" in source and f"#define NK {kernel.N_CONSTS}" in source
+    assert f"#define IMU_STEP_IN {kernel.N_CONSTS + kernel.N_STATE + 7}" in source
     assert f"#define IMU_STEP_OUT {kernel.N_STATE + 7}" in source

@@ -7,12 +7,10 @@ import os
 import random
 import shutil
 import sysconfig
-from pathlib import Path
 
 import pytest
 from support.bits import bits
 
-from firmware_py.codegen import load_native
 from firmware_py.navigation import kernel
 from firmware_py.navigation.trajectory import Figure8, paper_figure8
 
@@ -121,12 +119,6 @@ def test_kernel_refuses_malformed_constants():
             function(FIGURE8S[0]._consts, "now")
 
 
-def test_committed_c_source_is_generated_from_the_current_arithmetic():
-    committed = Path(kernel.__file__).with_name("_native.c").read_text()
-    assert committed == kernel.generate_c(), "firmware_py/navigation/_native.c is stale: run " \
-                                             "python -m firmware_py.navigation.kernel"
-
-
 def test_native_kernel_is_built_where_a_compiler_exists(monkeypatch):
     compiler = (sysconfig.get_config_var("CC") or "cc").split()[0]
     if os.environ.get("MMC_NATIVE") == "0" or shutil.which(compiler) is None:
@@ -134,4 +126,4 @@ def test_native_kernel_is_built_where_a_compiler_exists(monkeypatch):
     assert kernel.NATIVE is not None, "a C compiler exists but firmware_py.navigation._native was not built or is stale"
     assert kernel.figure8 is kernel.NATIVE.figure8
     monkeypatch.setenv("MMC_NATIVE", "0")
-    assert load_native("firmware_py.navigation._native", kernel._SOURCE, "navigation_digest", "it") is None
+    assert kernel.EXTENSION.load() is None

@@ -7,7 +7,6 @@ import os
 import shutil
 import sysconfig
 from array import array
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -21,11 +20,6 @@ from sitl.plant import BatchPlant, Plant, PlantError
 
 AF = reference_airframe()
 native = pytest.mark.skipif(kernel.NATIVE is None, reason="sitl._native is not built here")
-
-
-def test_committed_c_source_is_generated_from_the_current_equations():
-    committed = Path(kernel.__file__).with_name("_native.c").read_text()
-    assert committed == kernel.generate_c(), "sitl/_native.c is stale: run python -m firmware_py.codegen"
 
 
 def test_native_kernel_is_built_where_a_compiler_exists():

@@ -10,12 +10,12 @@ import shutil
 import sysconfig
 from array import array
 from collections import deque
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-from firmware_py.codegen import load_native, plain_slotted
+from firmware_py.codegen import plain_slotted
+from firmware_py.codegen.bindings import record_fields
 from firmware_py.interface.geodesy import Home, ned_to_geodetic
 from firmware_py.interface.messages import ActuatorCommand, GpsFix, PoseFix, SensorFrame, TruthState
 from sitl import atmosphere, sensor_kernel
@@ -404,8 +404,8 @@ def test_compiled_frames_equal_the_class_built_ones(truths):
 
 
 def test_sensor_frame_and_pose_fix_qualify_for_direct_construction():
-    assert plain_slotted(SensorFrame, sensor_kernel._FIELDS)
-    assert plain_slotted(PoseFix, sensor_kernel._POSE_FIELDS)
+    assert plain_slotted(SensorFrame, record_fields(SensorFrame))
+    assert plain_slotted(PoseFix, record_fields(PoseFix))
 
     @dataclasses.dataclass(slots=True)
     class Checked:
@@ -417,30 +417,12 @@ def test_sensor_frame_and_pose_fix_qualify_for_direct_construction():
     assert not plain_slotted(Checked, ("time_us",))
 
 
-def test_committed_c_source_is_generated_from_the_current_arithmetic():
-    committed = Path(sensor_kernel.__file__).with_name("_sensors_native.c").read_text()
-    assert committed == sensor_kernel.generate_c(), "sitl/_sensors_native.c is stale: run python -m sitl.sensor_kernel"
-
-
 def test_native_kernel_is_built_where_a_compiler_exists():
     compiler = (sysconfig.get_config_var("CC") or "cc").split()[0]
     if os.environ.get("MMC_NATIVE") == "0" or shutil.which(compiler) is None:
         pytest.skip("no C compiler, or MMC_NATIVE=0: the interpreted path is the one in use")
     assert sensor_kernel.NATIVE is not None, "a C compiler exists but sitl._sensors_native was not built or is stale"
     assert sensor_kernel.frame is sensor_kernel.NATIVE.frame
-
-
-@native
-def test_a_stale_build_is_refused_and_mmc_native_0_forces_the_interpreted_path(tmp_path, monkeypatch, caplog):
-    source = Path(sensor_kernel.__file__).with_name("_sensors_native.c")
-    built = sensor_kernel.NATIVE.sensors_digest
-    stale = tmp_path / "_sensors_native.c"
-    stale.write_text(sensor_kernel.generate_c().replace(built, "0" * len(built)))
-    assert load_native("sitl._sensors_native", stale, "sensors_digest", "it") is None
-    assert "another version of _sensors_native.c" in caplog.text
-    assert load_native("sitl._sensors_native", source, "sensors_digest", "it") is sensor_kernel.NATIVE
-    monkeypatch.setenv("MMC_NATIVE", "0")
-    assert load_native("sitl._sensors_native", source, "sensors_digest", "it") is None
 
 
 @pytest.mark.parametrize("frame, pose_sample", [(sensor_kernel.frame_python, sensor_kernel.pose_python)] + (

@@ -10,6 +10,7 @@ import pytest
 from support.bits import bits as _bits
 
 from firmware_py.codegen import plain_slotted
+from firmware_py.codegen.bindings import record_fields
 from firmware_py.interface import wire
 from firmware_py.interface.messages import ActuatorCommand, GpsFix, SensorFrame
 
@@ -90,5 +91,5 @@ def test_compiled_records_equal_the_class_built_ones():
 
 
 def test_frame_and_command_qualify_for_direct_construction():
-    assert plain_slotted(SensorFrame, wire._FIELDS)
-    assert plain_slotted(ActuatorCommand, wire._COMMAND_FIELDS)
+    assert plain_slotted(SensorFrame, record_fields(SensorFrame))
+    assert plain_slotted(ActuatorCommand, record_fields(ActuatorCommand))

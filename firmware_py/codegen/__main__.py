@@ -3,12 +3,11 @@
 from __future__ import annotations
 
 import argparse
-import importlib
 import os
 import sys
 from pathlib import Path
 
-from . import generated_extensions
+from . import generated_extensions, generated_source
 
 _ROOT = Path(__file__).resolve().parents[2]
 
@@ -27,7 +26,7 @@ def main(argv: list[str] | None = None) -> int:
     for extension in extensions:
         relative = extension["source"]
         path = _ROOT / relative
-        text = importlib.import_module(extension["generator"]).generate_c()
+        text = generated_source(extension["generator"])
         current = path.read_text() if path.exists() else ""
         if current == text:
             print(f"{relative}: up to date")

@@ -1,29 +1,37 @@
-"""Loading the compiled kernels, and the digest that ties a build to its generated source."""
+"""Loading the compiled kernels: the digest that ties a build to its generated source, and record binding."""
 
 from __future__ import annotations
 
-import hashlib
 import importlib
 import logging
 import os
+import re
 from pathlib import Path
 
-__all__ = ["digest", "load_native", "plain_slotted", "write_or_check"]
+__all__ = ["committed_digest", "load_native", "plain_slotted"]
 
 log = logging.getLogger(__name__)
 
-
-def digest(text: str) -> str:
-    """Short SHA-256 of generated C: compiled into the module, checked against the file at import."""
-    return hashlib.sha256(text.encode()).hexdigest()[:32]
+_DIGEST = re.compile(r'static const char SOURCE_DIGEST\[\] = "([0-9a-f]{64})";')
 
 
-def load_native(name: str, source: Path, digest_attr: str, what: str):
-    """Import a compiled module, or None (the caller then runs interpreted).
+def committed_digest(source: Path) -> str | None:
+    """The digest written in a generated C file (None if it holds none)."""
+    found = _DIGEST.search(source.read_text(encoding="utf-8"))
+    return found.group(1) if found else None
+
+
+def load_native(name: str, source: Path, what: str, records=(), version_attr: str | None = None):
+    """Import a compiled kernel extension, or None (the caller then runs interpreted).
 
     None when ``MMC_NATIVE=0`` is set, when the module was not built (no C compiler at
-    install), or when its ``digest_attr`` does not appear in ``source``, the C file it is
-    built from (an old build, e.g. an editable install not reinstalled after regeneration).
+    install), or when its ``source_digest`` is not the digest written in ``source``, the C
+    file it is built from (an old build, e.g. an editable install not reinstalled after
+    regeneration: any change of the generated text, a constant, a size or a binding, changes
+    the digest). ``records`` are the classes its functions build (the extension's
+    :meth:`~.bindings.Extension.records`): they are bound, filled slot by slot where
+    :func:`plain_slotted` allows it. A hand-written extension names instead the attribute
+    ``version_attr`` whose text must appear in its source.
     """
     if os.environ.get("MMC_NATIVE", "1") == "0":
         log.info("MMC_NATIVE=0: %s runs interpreted", what)
@@ -33,28 +41,22 @@ def load_native(name: str, source: Path, digest_attr: str, what: str):
     except ImportError:
         log.info("%s is not built (no C compiler at install?): %s runs interpreted", name, what)
         return None
-    if source.exists() and getattr(module, digest_attr, "") not in source.read_text():
+    if version_attr is not None:
+        stale = source.exists() and getattr(module, version_attr, "") not in source.read_text(encoding="utf-8")
+    else:
+        stale = source.exists() and getattr(module, "source_digest", None) != committed_digest(source)
+    if stale:
         log.warning("%s was built from another version of %s: reinstall the package to rebuild it; %s runs "
                     "interpreted meanwhile", name, source.name, what)
         return None
+    if records:
+        from .bindings import record_fields
+
+        direct = module.bind(*(x for cls in records for x in (cls, plain_slotted(cls, record_fields(cls)))))
+        for cls, filled in zip(records, direct):
+            if not filled:
+                log.info("%s is not a plain slotted dataclass: %s calls the class", cls.__name__, name)
     return module
-
-
-def write_or_check(path: Path, text: str, argv=None, description: str = "") -> int:
-    """Command line of a generator: write ``text`` to ``path``, or with ``--check`` compare (exit 1 if stale)."""
-    import argparse
-
-    parser = argparse.ArgumentParser(description=description or f"Regenerate {path.name}.")
-    parser.add_argument("--check", action="store_true", help="exit 1 if the committed file is out of date")
-    args = parser.parse_args(argv)
-    if args.check:
-        if (path.read_text() if path.exists() else "") != text:
-            print(f"{path} is out of date: regenerate it")
-            return 1
-        return 0
-    path.write_text(text)
-    print(f"wrote {path} ({len(text.splitlines())} lines)")
-    return 0
 
 
 def plain_slotted(cls, fields: tuple) -> bool:

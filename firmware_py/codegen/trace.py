@@ -4,8 +4,8 @@ The equations of motion are written once, in Python (:mod:`sitl.dynamics`,
 :mod:`sitl.actuators`, :mod:`sitl.kernel`), with scalar arithmetic and a few operations
 taken from an ``ops`` namespace. Running them on :class:`Value` objects with
 :data:`TRACE_OPS` records every arithmetic operation, in the order Python performs it;
-:func:`emit_c` writes that record as straight-line C. The C therefore performs the same
-IEEE operations in the same order as the interpreted code and gives bit-identical
+:func:`trace` gives that record as straight-line C (:mod:`.emit` writes the extension
+around it). The C therefore performs the same IEEE operations in the same order as the interpreted code and gives bit-identical
 results (compiled without contraction into fused multiply-adds), while running about a
 hundred times faster. ``python -m firmware_py.codegen`` regenerates every kernel's C; a
 test checks that the committed files are what the current code generates.
@@ -13,18 +13,19 @@ test checks that the committed files are what the current code generates.
 Branches that would need a Python ``if`` on a traced value are written with
 ``ops.where`` (both sides evaluated, one selected) or ``ops.cond`` (only the chosen
 branch evaluated: a C ``if``/``else`` block). :data:`FLOAT_OPS` runs the same functions
-on Python floats. The kernels are listed in :data:`firmware_py.codegen.KERNELS`.
+on Python floats. The kernels are listed in pyproject.toml (``[[tool.mmc.extensions]]``).
 """
 
 from __future__ import annotations
 
 import logging
 import math
+import re
 import struct
 from types import SimpleNamespace
 from typing import Callable, Sequence
 
-__all__ = ["FLOAT_OPS", "TRACE_OPS", "Trace", "TraceError", "Value", "emit_c", "float32", "module_definition", "trace"]
+__all__ = ["FLOAT_OPS", "TRACE_OPS", "Trace", "TraceError", "Value", "float32", "trace"]
 
 log = logging.getLogger(__name__)
 
@@ -303,110 +304,35 @@ def trace(function: Callable, n_inputs: int) -> tuple[list[str], int]:
         if isinstance(v, Value) and v.is_bool:
             raise TraceError(f"output {i} is a boolean")
         lines.append(f"out[{i}] = {t._operand(v)};")
-    return lines, len(outputs)
+    return _without_dead_values(lines), len(outputs)
 
 
-_BINDING_HELPERS = r"""/* x rounded to float32 (ops.float32). Through a volatile: GCC 12's SLP vectoriser drops a plain
- * (double)(float)x round trip from vectorised code (seen at -O2), which would change the results. */
-static inline double float32_round(double x)
-{
-    volatile float y = (float)x;
-    return y;
-}
-
-/* A contiguous buffer of doubles (writable if asked) holding exactly n of them (any number if n < 0):
- * TypeError for another kind of buffer, ValueError for another length; nothing held on failure. */
-static int get_doubles(PyObject *obj, Py_buffer *view, int writable, Py_ssize_t n, const char *what)
-{
-    int flags = PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0);
-    if (PyObject_GetBuffer(obj, view, flags) < 0)
-        return -1;
-    if (view->itemsize != 8 || (view->format != NULL && strcmp(view->format, "d") != 0)) {
-        PyBuffer_Release(view);
-        PyErr_Format(PyExc_TypeError, "%s must be a contiguous buffer of doubles", what);
-        return -1;
-    }
-    if (n >= 0 && view->len != 8 * n) {
-        PyBuffer_Release(view);
-        PyErr_Format(PyExc_ValueError, "%s must hold %zd doubles, not %zd", what, n, view->len / 8);
-        return -1;
-    }
-    return 0;
-}
-
-/* A tuple of the n doubles x (a new reference), or NULL with an exception set. */
-static inline PyObject *double_tuple(const double *x, int n)
-{
-    PyObject *t = PyTuple_New(n);
-    for (int i = 0; t != NULL && i < n; i++) {
-        PyObject *v = PyFloat_FromDouble(x[i]);
-        if (v == NULL) {
-            Py_CLEAR(t);
-            break;
-        }
-        PyTuple_SET_ITEM(t, i, v);
-    }
-    return t;
-}
-"""
+_NAME = re.compile(r"\bt[0-9]+\b")
+_DEFINITION = re.compile(r"\s*(?:const (?:double|int) )?(t[0-9]+) = ")
+_DECLARATION = re.compile(r"(\s*)double (t[0-9]+(?:, t[0-9]+)*);$")
 
 
-def emit_c(functions: dict[str, tuple[Callable, int]], header: str, template: str) -> str:
-    """C source: one ``static void NAME(const double *in, double *out)`` per traced function.
-
-    Parameters
-    ----------
-    functions : dict
-        ``name -> (function, n_inputs)``; ``function(inputs, ops)`` returns the outputs.
-    header : str
-        Comment text for the top of the file.
-    template : str
-        C text that follows the functions (the Python bindings). ``NAME_IN`` and
-        ``NAME_OUT`` are defined as the functions' sizes, ``get_doubles(obj, view,
-        writable, n, what)`` acquires a buffer of ``n`` doubles (any number if ``n < 0``)
-        and ``double_tuple(x, n)`` makes a tuple of ``n`` doubles.
-    """
-    parts = ["/* " + "\n * ".join(header.strip().splitlines()) + " */",
-             "#define PY_SSIZE_T_CLEAN", "#include <Python.h>", "#include <math.h>", "#include <string.h>", "",
-             _BINDING_HELPERS]
-    for name, (function, n_inputs) in functions.items():
-        lines, n_outputs = trace(function, n_inputs)
-        parts.append(f"#define {name.upper()}_IN {n_inputs}")
-        parts.append(f"#define {name.upper()}_OUT {n_outputs}")
-        parts.append(f"static void {name}(const double *restrict in, double *restrict out)")
-        parts.append("{")
-        parts.extend("    " + line for line in lines)
-        parts.append("}")
-        parts.append("")
-    parts.append(template)
-    return "\n".join(parts).rstrip() + "\n"
-
-
-def module_definition(module: str, doc: str, methods: Sequence[tuple[str, str, str]], digest_attr: str,
-                      digest_constant: str, init: str = "") -> str:
-    """C text that ends a generated extension: its method table, module and init function.
-
-    Parameters
-    ----------
-    module : str
-        Dotted name of the extension (``PyInit_`` takes its last part).
-    doc : str
-        Module docstring.
-    methods : sequence of tuple
-        ``(Python name, C function, docstring variable)``, a ``METH_FASTCALL`` function, or
-        with a fourth item ``"METH_O"`` for a function of one argument.
-    digest_attr, digest_constant : str
-        The module attribute :func:`load_native` checks, and the C string constant it holds.
-    init : str
-        C statements run first (returning NULL on failure), e.g. interning names.
-    """
-    rows = "".join(f'    {{"{name}", (PyCFunction)(void (*)(void)){function}, METH_FASTCALL, {doc_var}}},\n'
-                   if flags == "METH_FASTCALL" else f'    {{"{name}", (PyCFunction){function}, {flags}, {doc_var}}},\n'
-                   for name, function, doc_var, flags in ((*m, "METH_FASTCALL")[:4] for m in methods))
-    init_text = "".join(f"    {line}\n" if line else "\n" for line in init.strip("\n").splitlines())
-    return (f"static PyMethodDef methods[] = {{\n{rows}    {{NULL, NULL, 0, NULL}},\n}};\n\n"
-            f"static struct PyModuleDef module = {{\n    PyModuleDef_HEAD_INIT, \"{module}\",\n    \"{doc}\", -1, methods,\n}};\n\n"
-            f"PyMODINIT_FUNC PyInit_{module.rsplit('.', 1)[-1]}(void)\n{{\n{init_text}"
-            f"    PyObject *m = PyModule_Create(&module);\n"
-            f"    if (m != NULL && PyModule_AddStringConstant(m, \"{digest_attr}\", {digest_constant}) < 0)\n"
-            f"        Py_CLEAR(m);\n    return m;\n}}\n")
+def _without_dead_values(lines: list[str]) -> list[str]:
+    """``lines`` without the values nothing uses (traced, or merged from a branch, but not needed by the outputs)."""
+    while True:
+        uses: dict[str, int] = {}
+        for line in lines:
+            if _DECLARATION.match(line):
+                continue
+            defined = _DEFINITION.match(line)
+            for name in _NAME.findall(line[defined.end():] if defined else line):
+                uses[name] = uses.get(name, 0) + 1
+        kept = []
+        for line in lines:
+            declared = _DECLARATION.match(line)
+            if declared:
+                live = [n for n in declared.group(2).split(", ") if n in uses]
+                if live:
+                    kept.append(f"{declared.group(1)}double {', '.join(live)};")
+                continue
+            defined = _DEFINITION.match(line)
+            if not (defined and defined.group(1) not in uses):
+                kept.append(line)
+        if kept == lines:
+            return kept
+        lines = kept

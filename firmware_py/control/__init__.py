@@ -8,7 +8,7 @@ Modules (imported on demand, so that reading the parameter declarations stays ch
 * :mod:`.controller` -- :class:`~.controller.Controller`, the tracking law with flatness
   feed-forward;
 * :mod:`.law` -- the tracking law's per-step arithmetic as one pure function, compiled into
-  ``_native`` (``python -m firmware_py.control.law`` regenerates ``_native.c``);
+  ``_native`` (``python -m firmware_py.codegen`` regenerates ``_native.c``);
 * :mod:`.allocation` -- thrust and torques to rotor speeds and mass positions;
 * :mod:`.baseline` -- :class:`~.baseline.PaperBaselineController`, the paper's controller;
 * :mod:`.status` -- what the last step did.

@@ -2,7 +2,7 @@
 
 See :mod:`firmware_py.estimation.estimator` for the design and docs/sensors-estimation.md
 for what was measured; :mod:`firmware_py.estimation.kernel` holds its arithmetic, compiled
-into ``_native`` (``python -m firmware_py.estimation.kernel`` regenerates ``_native.c``).
+into ``_native`` (``python -m firmware_py.codegen`` regenerates ``_native.c``).
 The exports are imported on demand (so that running the generator does not import it first).
 """
 

@@ -12,7 +12,7 @@ levelling), :func:`history_blend` (the attitude at a delayed instant),
 :func:`fuse_h_vel`, :func:`fuse_v_pos`, :func:`fuse_v_vel`, :func:`fuse_baro` (the position
 filter's fusions with their covariance updates); the estimator keeps validation, gating
 decisions, resets, counters and logging. All are scalar Python in the subset
-:mod:`firmware_py.codegen` traces. ``python -m firmware_py.estimation.kernel`` writes
+:mod:`firmware_py.codegen` traces. ``python -m firmware_py.codegen`` writes
 ``firmware_py/estimation/_native.c``, which the package build compiles into the extension
 ``firmware_py.estimation._native``; without a C compiler, with a stale build, or with
 ``MMC_NATIVE=0``, the interpreted forms (``*_python``) run instead. Both give bit-identical
@@ -37,12 +37,13 @@ import math
 from array import array
 from pathlib import Path
 
-from firmware_py.codegen import FLOAT_OPS, digest, emit_c, load_native, module_definition, write_or_check
+from firmware_py.codegen import FLOAT_OPS
+from firmware_py.codegen import bindings as b
 from firmware_py.estimation.kalman import _MIN_VAR
 from firmware_py.estimation.quaternion import quat_rotate
 
 __all__ = [
-    "ACC_LIMIT", "ACC_PREV", "B", "BG", "CONST_FIELDS", "F_NED", "GYRO_LIMIT", "GYRO_PREV", "NATIVE", "N_CONSTS",
+    "ACC_LIMIT", "ACC_PREV", "B", "BG", "CONST_FIELDS", "EXTENSION", "F_NED", "GYRO_LIMIT", "GYRO_PREV", "NATIVE", "N_CONSTS",
     "N_STATE", "OFFSET", "Q", "RATE", "STATE_FIELDS", "XD", "XO", "accel_bias", "accel_bias_step", "advance",
     "baro_step", "delayed_step", "fuse_baro", "fuse_h_pos", "fuse_h_vel", "fuse_v_pos", "fuse_v_vel", "generate_c",
     "h_pos_step", "h_vel_step", "history_attitude", "history_blend", "imu_sample", "imu_step", "initial_state",
@@ -799,504 +800,133 @@ def _on_flat(function):
     return flat
 
 
-_N_ROTATE = 12
-_N_POSE = 17
-
-_TEMPLATE = r"""
-static const char KERNEL_DIGEST[] = "{digest}";
-
-/* (finite, position, velocity, quaternion, euler, rate, gyro_bias) from a state and output()'s results. */
-static PyObject *packed(const double *s, const double *r)
-{{
-    double pos[3] = {{s[XO], s[XO + 2], s[XO + 4]}}, vel[3] = {{s[XO + 1], s[XO + 3], s[XO + 5]}};
-    PyObject *items[6] = {{double_tuple(pos, 3), double_tuple(vel, 3), double_tuple(s + Q, 4), double_tuple(r + 1, 3),
-                          double_tuple(s + RATE, 3), double_tuple(s + BG, 3)}};
-    PyObject *t = NULL;
-    for (int i = 0; i < 6; i++)
-        if (items[i] == NULL)
-            goto done;
-    t = PyTuple_New(7);
-    if (t == NULL)
-        goto done;
-    PyObject *finite = r[0] != 0.0 ? Py_True : Py_False;
-    Py_INCREF(finite);
-    PyTuple_SET_ITEM(t, 0, finite);
-    for (int i = 0; i < 6; i++) {{
-        PyTuple_SET_ITEM(t, i + 1, items[i]);
-        items[i] = NULL;
-    }}
-done:
-    for (int i = 0; i < 6; i++)
-        Py_XDECREF(items[i]);
-    return t;
-}}
-
-/* The numbers args[0 .. n - 1] into x. */
-static int get_numbers(PyObject *const *args, Py_ssize_t n, double *x)
-{{
-    for (Py_ssize_t i = 0; i < n; i++) {{
-        PyObject *a = args[i];
-        x[i] = PyFloat_CheckExact(a) ? PyFloat_AS_DOUBLE(a) : PyFloat_AsDouble(a);
-        if (x[i] == -1.0 && PyErr_Occurred())
-            return -1;
-    }}
-    return 0;
-}}
-
-/* Three numbers of a sequence into x, all inside (-limit, limit): 1; 0 if not (or not three numbers). */
-static int get_sample(PyObject *obj, double limit, double *x)
-{{
-    PyObject *seq = PySequence_Fast(obj, "");
-    if (seq == NULL) {{
-        PyErr_Clear();
-        return 0;
-    }}
-    int ok = PySequence_Fast_GET_SIZE(seq) == 3;
-    for (Py_ssize_t i = 0; ok && i < 3; i++) {{
-        PyObject *a = PySequence_Fast_GET_ITEM(seq, i);
-        x[i] = PyFloat_CheckExact(a) ? PyFloat_AS_DOUBLE(a) : PyFloat_AsDouble(a);
-        if (x[i] == -1.0 && PyErr_Occurred()) {{
-            PyErr_Clear();
-            ok = 0;
-        }}
-        ok = ok && -limit < x[i] && x[i] < limit;
-    }}
-    Py_DECREF(seq);
-    return ok;
-}}
-
-PyDoc_STRVAR(step_doc,
-"step(consts, state, dt, accel, gyro) -> (an, ae, ad, output) or None\n\n"
-"One firmware_py.estimation.kernel.imu_step: state is updated in place; output is\n"
-"(finite, position, velocity, quaternion, euler, rate, gyro_bias). None (state untouched)\n"
-"unless accel and gyro are three numbers each inside ACC_LIMIT and GYRO_LIMIT.");
-
-static PyObject *py_step(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
-{{
-    if (nargs != 5) {{
-        PyErr_SetString(PyExc_TypeError, "step(consts, state, dt, accel, gyro) takes 5 arguments");
-        return NULL;
-    }}
-    double in[IMU_STEP_IN], out[IMU_STEP_OUT];
-    if (get_numbers(args + 2, 1, in + NK + NS) < 0)
-        return NULL;
-    if (!get_sample(args[3], ACC_LIMIT, in + NK + NS + 1) || !get_sample(args[4], GYRO_LIMIT, in + NK + NS + 4))
-        Py_RETURN_NONE;
-    Py_buffer kb, sb;
-    if (get_doubles(args[0], &kb, 0, NK, "consts") < 0)
-        return NULL;
-    if (get_doubles(args[1], &sb, 1, NS, "state") < 0) {{
-        PyBuffer_Release(&kb);
-        return NULL;
-    }}
-    memcpy(in, kb.buf, NK * sizeof(double));
-    memcpy(in + NK, sb.buf, NS * sizeof(double));
-    imu_step(in, out);
-    memcpy(sb.buf, out, NS * sizeof(double));
-    PyBuffer_Release(&kb);
-    PyBuffer_Release(&sb);
-    PyObject *o = packed(out, out + NS + 3);
-    if (o == NULL)
-        return NULL;
-    return Py_BuildValue("dddN", out[NS], out[NS + 1], out[NS + 2], o);
-}}
-
-PyDoc_STRVAR(output_step_doc,
-"output_step(state) -> (finite, position, velocity, quaternion, euler, rate, gyro_bias)\n\n"
-"firmware_py.estimation.kernel.output on a state buffer.");
-
-static PyObject *py_output_step(PyObject *self, PyObject *arg)
-{{
-    double in[OUTPUT_IN], out[OUTPUT_OUT];
-    Py_buffer sb;
-    if (get_doubles(arg, &sb, 0, NS, "state") < 0)
-        return NULL;
-    memcpy(in, sb.buf, NS * sizeof(double));
-    PyBuffer_Release(&sb);
-    output(in, out);
-    return packed(in, out);
-}}
-
-PyDoc_STRVAR(accel_bias_step_doc,
-"accel_bias_step(state) -> (x, y, z)\n\n"
-"firmware_py.estimation.kernel.accel_bias on a state buffer.");
-
-static PyObject *py_accel_bias_step(PyObject *self, PyObject *arg)
-{{
-    double in[ACCEL_BIAS_IN], out[ACCEL_BIAS_OUT];
-    Py_buffer sb;
-    if (get_doubles(arg, &sb, 0, NS, "state") < 0)
-        return NULL;
-    memcpy(in, sb.buf, NS * sizeof(double));
-    PyBuffer_Release(&sb);
-    accel_bias(in, out);
-    return double_tuple(out, ACCEL_BIAS_OUT);
-}}
-
-/* The four numbers of a tuple into x. */
-static int get_quat(PyObject *obj, double *x)
-{{
-    if (!PyTuple_Check(obj) || PyTuple_GET_SIZE(obj) != 4) {{
-        PyErr_SetString(PyExc_TypeError, "a quaternion must be a tuple of four numbers");
-        return -1;
-    }}
-    return get_numbers(&PyTuple_GET_ITEM(obj, 0), 4, x);
-}}
-
-/* Entry i of the history: (t, q, c) with q and c into x[0 .. 3] and x[4 .. 7]; the objects c in *c. */
-static int get_entry(PyObject *hist, Py_ssize_t i, long long *t, double *x, PyObject **c)
-{{
-    PyObject *e = PySequence_GetItem(hist, i);
-    if (e == NULL)
-        return -1;
-    int rc = -1;
-    if (!PyTuple_Check(e) || PyTuple_GET_SIZE(e) != 3) {{
-        PyErr_SetString(PyExc_TypeError, "history entries must be tuples (t, q, c)");
-        goto done;
-    }}
-    *t = PyLong_AsLongLong(PyTuple_GET_ITEM(e, 0));
-    if (*t == -1 && PyErr_Occurred())
-        goto done;
-    if (x != NULL && (get_quat(PyTuple_GET_ITEM(e, 1), x) < 0 || get_quat(PyTuple_GET_ITEM(e, 2), x + 4) < 0))
-        goto done;
-    if (c != NULL)
-        *c = PyTuple_GET_ITEM(e, 2);  /* borrowed: the history holds the entry */
-    rc = 0;
-done:
-    Py_DECREF(e);
-    return rc;
-}}
-
-PyDoc_STRVAR(history_attitude_doc,
-"history_attitude(hist, t_us, corr) -> q or None\n\n"
-"The attitude at t_us from hist, entries (t, q, c) in time order, carried forward by the\n"
-"corrections since (firmware_py.estimation.kernel.history_blend); None before the history.");
-
-/* The attitude at t_us from the history, carried forward to corr, into q: 1; 0 if before the
- * history; -1 on error. *same is set to the entry's q (borrowed) when that is the answer as it is. */
-static int history_lookup(PyObject *hist, long long t_us, PyObject *corr, double *q, PyObject **same)
-{{
-    *same = NULL;
-    Py_ssize_t n = PySequence_Size(hist);
-    if (n < 0)
-        return -1;
-    long long t0, t1;
-    if (n == 0)
-        return 0;
-    if (get_entry(hist, 0, &t0, NULL, NULL) < 0)
-        return -1;
-    if (t_us < t0)
-        return 0;
-    Py_ssize_t i = n - 1;
-    for (;;) {{
-        if (get_entry(hist, i, &t0, NULL, NULL) < 0)
-            return -1;
-        if (i == 0 || t0 <= t_us)
-            break;
-        i--;
-    }}
-    double in[HISTORY_BLEND_IN];
-    PyObject *c0, *c1;
-    if (get_entry(hist, i, &t0, in, &c0) < 0 || get_quat(corr, in + 16) < 0)
-        return -1;
-    if (t0 < t_us && i + 1 < n) {{
-        if (get_entry(hist, i + 1, &t1, in + 8, &c1) < 0)
-            return -1;
-        in[20] = (double)(t_us - t0) / (double)(t1 - t0);
-        in[21] = 1.0;
-        in[22] = c1 != c0 ? 1.0 : 0.0;
-    }} else {{
-        if (c0 == corr) {{
-            PyObject *e = PySequence_GetItem(hist, i);
-            if (e == NULL)
-                return -1;
-            *same = PyTuple_GET_ITEM(e, 1);  /* borrowed: the history holds the entry */
-            Py_DECREF(e);
-            memcpy(q, in, 4 * sizeof(double));
-            return 1;
-        }}
-        memcpy(in + 8, in, 8 * sizeof(double));
-        in[20] = in[21] = in[22] = 0.0;
-    }}
-    in[23] = c0 != corr ? 1.0 : 0.0;
-    history_blend(in, q);
-    return 1;
-}}
-
-static PyObject *py_history_attitude(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
-{{
-    if (nargs != 3) {{
-        PyErr_SetString(PyExc_TypeError, "history_attitude(hist, t_us, corr)");
-        return NULL;
-    }}
-    long long t_us = PyLong_AsLongLong(args[1]);
-    if (t_us == -1 && PyErr_Occurred())
-        return NULL;
-    double q[4];
-    PyObject *same;
-    int found = history_lookup(args[0], t_us, args[2], q, &same);
-    if (found < 0)
-        return NULL;
-    if (found == 0)
-        Py_RETURN_NONE;
-    if (same != NULL) {{
-        Py_INCREF(same);
-        return same;
-    }}
-    return double_tuple(q, 4);
-}}
-
-PyDoc_STRVAR(pose_step_doc,
-"pose_step(state, hist, t_m, aw, ax, ay, az, gate2, k, ki, corr, err2, dt)\n"
-"-> (cw, cx, cy, cz, applied, e2, err2) or None\n\n"
-"history_attitude(hist, t_m, corr) then pose_attitude_step with it; None (state untouched)\n"
-"if t_m is before the history.");
-
-static PyObject *py_pose_step(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
-{{
-    if (nargs != 13) {{
-        PyErr_SetString(PyExc_TypeError, "pose_step(state, hist, t_m, aw, ax, ay, az, gate2, k, ki, corr, err2, dt) "
-                                         "takes 13 arguments");
-        return NULL;
-    }}
-    long long t_m = PyLong_AsLongLong(args[2]);
-    if (t_m == -1 && PyErr_Occurred())
-        return NULL;
-    double in[POSE_ATTITUDE_IN + 4], out[POSE_ATTITUDE_OUT];  /* 4 spare: the inputs are read, then placed */
-    if (get_numbers(args + 3, 7, in + NS) < 0 || get_quat(args[10], in + NS + 15) < 0
-        || get_numbers(args + 11, 2, in + NS + 19) < 0)
-        return NULL;
-    memmove(in + NS + 8, in + NS + 4, 3 * sizeof(double));  /* gate2, k, ki after the estimate's slot */
-    memmove(in + NS + 11, in + NS + 15, 4 * sizeof(double));  /* the correction product */
-    memmove(in + NS + 15, in + NS + 19, 2 * sizeof(double));  /* err2, dt */
-    PyObject *same;
-    int found = history_lookup(args[1], t_m, args[10], in + NS + 4, &same);
-    if (found < 0)
-        return NULL;
-    if (found == 0)
-        Py_RETURN_NONE;
-    Py_buffer sb;
-    if (get_doubles(args[0], &sb, 1, NS, "state") < 0)
-        return NULL;
-    memcpy(in, sb.buf, NS * sizeof(double));
-    pose_attitude(in, out);
-    memcpy(sb.buf, out, NS * sizeof(double));
-    PyBuffer_Release(&sb);
-    return double_tuple(out + NS, POSE_ATTITUDE_OUT - NS);
-}}
-
-/* fn on (state, the n numbers after it): the state updated in place, the results after it returned. */
-static PyObject *on_state(void (*fn)(const double *restrict, double *restrict), PyObject *const *args,
-                          Py_ssize_t nargs, Py_ssize_t n, int n_out, const char *name)
-{{
-    if (nargs != 1 + n) {{
-        PyErr_Format(PyExc_TypeError, "%s(state, ...) takes %zd arguments", name, 1 + n);
-        return NULL;
-    }}
-    double in[NS + 32], out[NS + 32];
-    if (get_numbers(args + 1, n, in + NS) < 0)
-        return NULL;
-    Py_buffer sb;
-    if (get_doubles(args[0], &sb, 1, NS, "state") < 0)
-        return NULL;
-    memcpy(in, sb.buf, NS * sizeof(double));
-    fn(in, out);
-    memcpy(sb.buf, out, NS * sizeof(double));
-    PyBuffer_Release(&sb);
-    return double_tuple(out + NS, n_out - NS);
-}}
-
-PyDoc_STRVAR(rotate_step_doc,
-"rotate_step(state, rx, ry, rz, ki, ex, ey, ez, with_bias, cw, cx, cy, cz) -> correction\n\n"
-"firmware_py.estimation.kernel.rotate: state updated in place; returns the new correction product.");
-
-static PyObject *py_rotate_step(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
-{{
-    return on_state(rotate, args, nargs, ROTATE_IN - NS, ROTATE_OUT, "rotate_step");
-}}
-
-PyDoc_STRVAR(pose_attitude_step_doc,
-"pose_attitude_step(state, aw, ax, ay, az, bw, bx, by, bz, gate2, k, ki, cw, cx, cy, cz, err2, dt)\n"
-"-> (cw, cx, cy, cz, applied, e2, err2)\n\n"
-"firmware_py.estimation.kernel.pose_attitude: state updated in place.");
-
-static PyObject *py_pose_attitude_step(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
-{{
-    return on_state(pose_attitude, args, nargs, POSE_ATTITUDE_IN - NS, POSE_ATTITUDE_OUT, "pose_attitude_step");
-}}
-
-/* The two numbers of a tuple (the bias moved into the tilt). */
-static int get_pair(PyObject *obj, double *x)
-{{
-    if (!PyTuple_Check(obj) || PyTuple_GET_SIZE(obj) != 2) {{
-        PyErr_SetString(PyExc_TypeError, "moved must be a tuple of two numbers");
-        return -1;
-    }}
-    return get_numbers(&PyTuple_GET_ITEM(obj, 0), 2, x);
-}}
-
-PyDoc_STRVAR(advance_doc,
-"advance(state, inputs, horizon, t_next, moved) -> t1 or None\n\n"
-"Run firmware_py.estimation.kernel.delayed_step over the leading steps (t0, t1, dt, an, ae, ad,\n"
-"moved) of inputs while t1 <= horizon and (t_next is None or t1 <= t_next), removing them:\n"
-"state updated in place; returns the t1 of the last one run (None if none).");
-
-static PyObject *py_advance(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
-{{
-    if (nargs != 5) {{
-        PyErr_SetString(PyExc_TypeError, "advance(state, inputs, horizon, t_next, moved)");
-        return NULL;
-    }}
-    PyObject *inputs = args[1];
-    long long horizon = PyLong_AsLongLong(args[2]);
-    if (horizon == -1 && PyErr_Occurred())
-        return NULL;
-    int has_next = args[3] != Py_None;
-    long long t_next = has_next ? PyLong_AsLongLong(args[3]) : 0;
-    if (t_next == -1 && PyErr_Occurred())
-        return NULL;
-    PyObject *moved = args[4];
-    double now[2];
-    if (get_pair(moved, now) < 0)
-        return NULL;
-    Py_buffer sb;
-    if (get_doubles(args[0], &sb, 1, NS, "state") < 0)
-        return NULL;
-    double *s = sb.buf, in[DELAYED_STEP_IN], out[DELAYED_STEP_OUT];
-    PyObject *last = NULL;
-    for (;;) {{
-        Py_ssize_t n = PySequence_Size(inputs);
-        if (n <= 0)
-            break;
-        PyObject *item = PySequence_GetItem(inputs, 0);
-        if (item == NULL)
-            break;
-        if (!PyTuple_Check(item) || PyTuple_GET_SIZE(item) != 7) {{
-            Py_DECREF(item);
-            PyErr_SetString(PyExc_TypeError, "inputs must hold tuples (t0, t1, dt, an, ae, ad, moved)");
-            break;
-        }}
-        PyObject *t1_obj = PyTuple_GET_ITEM(item, 1);
-        long long t1 = PyLong_AsLongLong(t1_obj);
-        PyObject *m = PyTuple_GET_ITEM(item, 6);
-        double then[2];
-        if ((t1 == -1 && PyErr_Occurred()) || t1 > horizon || (has_next && t_next < t1)
-            || get_numbers(&PyTuple_GET_ITEM(item, 2), 4, in + NS) < 0 || get_pair(m, then) < 0) {{
-            Py_DECREF(item);
-            break;
-        }}
-        in[NS + 4] = m != moved ? 1.0 : 0.0;
-        in[NS + 5] = now[0];
-        in[NS + 6] = then[0];
-        in[NS + 7] = now[1];
-        in[NS + 8] = then[1];
-        memcpy(in, s, NS * sizeof(double));
-        delayed_step(in, out);
-        memcpy(s + XD, out, 6 * sizeof(double));
-        Py_INCREF(t1_obj);
-        Py_XSETREF(last, t1_obj);
-        Py_DECREF(item);
-        if (PySequence_DelItem(inputs, 0) < 0)
-            break;
-    }}
-    PyBuffer_Release(&sb);
-    if (PyErr_Occurred()) {{
-        Py_XDECREF(last);
-        return NULL;
-    }}
-    if (last == NULL)
-        Py_RETURN_NONE;
-    return last;
-}}
-
-#define ON_STATE(method, fn) \
-    static PyObject *py_##method(PyObject *self, PyObject *const *args, Py_ssize_t nargs) \
-    {{ \
-        return on_state(fn, args, nargs, FUSE_##fn##_IN - NS, FUSE_##fn##_OUT, #method); \
-    }}
-#define FUSE_fuse_h_pos_IN FUSE_H_POS_IN
-#define FUSE_fuse_h_pos_OUT FUSE_H_POS_OUT
-#define FUSE_fuse_h_vel_IN FUSE_H_VEL_IN
-#define FUSE_fuse_h_vel_OUT FUSE_H_VEL_OUT
-#define FUSE_fuse_v_pos_IN FUSE_V_POS_IN
-#define FUSE_fuse_v_pos_OUT FUSE_V_POS_OUT
-#define FUSE_fuse_v_vel_IN FUSE_V_VEL_IN
-#define FUSE_fuse_v_vel_OUT FUSE_V_VEL_OUT
-#define FUSE_fuse_baro_IN FUSE_BARO_IN
-#define FUSE_fuse_baro_OUT FUSE_BARO_OUT
-ON_STATE(h_pos_step, fuse_h_pos)
-ON_STATE(h_vel_step, fuse_h_vel)
-ON_STATE(v_pos_step, fuse_v_pos)
-ON_STATE(v_vel_step, fuse_v_vel)
-ON_STATE(baro_step, fuse_baro)
-#define FUSE_mag_heading_IN MAG_HEADING_IN
-#define FUSE_mag_heading_OUT MAG_HEADING_OUT
-ON_STATE(mag_step, mag_heading)
-
-PyDoc_STRVAR(fuse_doc,
-"h_pos_step, h_vel_step, v_pos_step, v_vel_step, baro_step(state, ...) -> (u..., applied, innovations)\n\n"
-"firmware_py.estimation.kernel.fuse_h_pos, fuse_h_vel, fuse_v_pos, fuse_v_vel, fuse_baro: state updated in place.");
-
-PyDoc_STRVAR(mag_step_doc,
-"mag_step(state, mx, my, mz, decl, gate, has_last, dt, tau, ki, cw, cx, cy, cz) -> (cw, cx, cy, cz, status, err)\n\n"
-"firmware_py.estimation.kernel.mag_heading: state updated in place.");
-
-"""
-
-#: The extension's method table, module and init function.
-_MODULE = module_definition(
-    "firmware_py.estimation._native",
-    "Compiled firmware_py.estimation.kernel (generated by python -m firmware_py.estimation.kernel).",
-    [("step", "py_step", "step_doc"), ("output_step", "py_output_step", "output_step_doc", "METH_O"),
-     ("accel_bias_step", "py_accel_bias_step", "accel_bias_step_doc", "METH_O"),
-     ("rotate_step", "py_rotate_step", "rotate_step_doc"),
-     ("pose_attitude_step", "py_pose_attitude_step", "pose_attitude_step_doc"),
-     ("advance", "py_advance", "advance_doc"), ("history_attitude", "py_history_attitude", "history_attitude_doc"),
-     ("pose_step", "py_pose_step", "pose_step_doc")]
-    + [(f"{name}_step", f"py_{name}_step", "fuse_doc") for name in ("h_pos", "h_vel", "v_pos", "v_vel", "baro")]
-    + [("mag_step", "py_mag_step", "mag_step_doc")],
-    "kernel_digest", "KERNEL_DIGEST")
+# The numbers after the state of each state-updating function, by name (as its docstring lists them).
+_U3 = tuple(f"u{i}" for i in range(6))
+_U4 = tuple(f"u{i}" for i in range(10))
+_CORR = ("cw", "cx", "cy", "cz")
+_ON_STATE = {
+    "rotate": ("rotate_step", ("rx", "ry", "rz", "ki", "ex", "ey", "ez", "with_bias", *_CORR),
+               "the new correction product"),
+    "pose_attitude": ("pose_attitude_step", ("aw", "ax", "ay", "az", "bw", "bx", "by", "bz", "gate2", "k", "ki", *_CORR,
+                                             "err2", "dt"), "(cw, cx, cy, cz, applied, e2, err2)"),
+    "fuse_h_pos": ("h_pos_step", (*_U3, "d", "q_acc", "q_bias", "zn", "ze", "sd", "tau", "an", "ae", "gate2",
+                                  "initialised", "big_t"), "(u..., applied, yn, ye)"),
+    "fuse_h_vel": ("h_vel_step", (*_U3, "zn", "ze", "r", "tau", "an", "ae", "gate2", "big_t"), "(u..., applied, yn, ye)"),
+    "fuse_v_pos": ("v_pos_step", (*_U4, "d", "q_acc", "q_bias", "q_offset", "zd", "sd", "tau", "ad", "gate2",
+                                  "initialised", "big_t"), "(u..., applied, y)"),
+    "fuse_v_vel": ("v_vel_step", (*_U4, "zd", "r", "tau", "ad", "gate2", "big_t"), "(u..., applied, y)"),
+    "fuse_baro": ("baro_step", (*_U4, "d", "q_acc", "q_bias", "q_offset", "alt", "home_alt", "r", "tau", "ad", "gate2",
+                                "offset_set", "big_t"), "(u..., applied, y)"),
+    "mag_heading": ("mag_step", ("mx", "my", "mz", "decl", "gate", "has_last", "dt", "tau", "ki", *_CORR),
+                    "(cw, cx, cy, cz, status, err)"),
+}
+_TRACED = {"rotate": rotate, "pose_attitude": pose_attitude, "fuse_h_pos": fuse_h_pos, "fuse_h_vel": fuse_h_vel,
+           "fuse_v_pos": fuse_v_pos, "fuse_v_vel": fuse_v_vel, "fuse_baro": fuse_baro, "mag_heading": mag_heading}
 
 
-_HEADER = """Generated by `python -m firmware_py.estimation.kernel` from firmware_py/estimation/kernel.py:
+def _on_state_function(kernel: str) -> b.Function:
+    """``NAME(state, *numbers) -> results``: the kernel on the state (updated in place) and the numbers."""
+    name, numbers, returns = _ON_STATE[kernel]
+    return b.Function(
+        name, f"{name}(state, {', '.join(numbers)})\n-> {returns}\n\n"
+        f"firmware_py.estimation.kernel.{kernel}: state updated in place.",
+        params=(b.Buffer("state", N_STATE, writable=True), *(b.Number(n) for n in numbers)),
+        calls=(b.Call(kernel, (b.Part("state"), *(b.Part(n) for n in numbers)),
+                      stores=(("state", 0, b.Out(kernel, 0, N_STATE)),)),),
+        result=b.Floats(b.Out(kernel, N_STATE, None)))
+
+
+def _packed_output(state, out, at: int) -> b.Pack:
+    """``(finite, position, velocity, quaternion, euler, rate, gyro_bias)`` of a state and :func:`output`'s results."""
+    return b.Pack((b.Bool(out(at)), b.Floats(state(0, indices=(XO, XO + 2, XO + 4))),
+                   b.Floats(state(0, indices=(XO + 1, XO + 3, XO + 5))), b.Floats(state(Q, 4)), b.Floats(out(at + 1, 3)),
+                   b.Floats(state(RATE, 3)), b.Floats(state(BG, 3))))
+
+
+def _imu_functions() -> tuple:
+    def new_state(start, size=1, indices=None):
+        return b.Out("imu_step", start, size, indices)
+
+    def bias_state(start, size=1, indices=None):
+        return b.In("output", start, size, indices)
+
+    step_doc = ("step(consts, state, dt, accel, gyro) -> (an, ae, ad, output) or None\n\n"
+                "One firmware_py.estimation.kernel.imu_step: state is updated in place; output is\n"
+                "(finite, position, velocity, quaternion, euler, rate, gyro_bias). None (state untouched)\n"
+                "unless accel and gyro are three numbers each inside ACC_LIMIT and GYRO_LIMIT.")
+    return (
+        b.Function(
+            "step", step_doc,
+            params=(b.Buffer("consts", N_CONSTS), b.Buffer("state", N_STATE, writable=True), b.Number("dt"),
+                    b.Numbers("accel", 3, bound=ACC_LIMIT), b.Numbers("gyro", 3, bound=GYRO_LIMIT)),
+            calls=(b.Call("imu_step", (b.Part("consts"), b.Part("state"), b.Part("dt"), b.Part("accel"),
+                                       b.Part("gyro")), stores=(("state", 0, new_state(0, N_STATE)),)),),
+            result=b.Pack((b.Float(new_state(N_STATE)), b.Float(new_state(N_STATE + 1)), b.Float(new_state(N_STATE + 2)),
+                           _packed_output(new_state, new_state, N_STATE + 3)))),
+        b.Function(
+            "output_step", "output_step(state) -> (finite, position, velocity, quaternion, euler, rate, gyro_bias)"
+            "\n\nfirmware_py.estimation.kernel.output on a state buffer.",
+            params=(b.Buffer("state", N_STATE),), calls=(b.Call("output", (b.Part("state"),)),),
+            result=_packed_output(bias_state, lambda start, size=1: b.Out("output", start, size), 0)),
+        b.Function(
+            "accel_bias_step", "accel_bias_step(state) -> (x, y, z)\n\n"
+            "firmware_py.estimation.kernel.accel_bias on a state buffer.",
+            params=(b.Buffer("state", N_STATE),), calls=(b.Call("accel_bias", (b.Part("state"),)),),
+            result=b.Floats(b.Out("accel_bias", 0, 3))),
+    )
+
+
+def _history_functions() -> tuple:
+    pose_numbers = ("aw", "ax", "ay", "az", "gate2", "k", "ki")
+    return (
+        b.Function(
+            "history_attitude", "history_attitude(hist, t_us, corr) -> q or None\n\n"
+            "The attitude at t_us from hist, entries (t, q, c) in time order, carried forward by the\n"
+            "corrections since (firmware_py.estimation.kernel.history_blend); None before the history.",
+            params=(b.Object("hist"), b.Integer("t_us"), b.Numbers("corr", 4)),
+            lookups=(b.HistoryLookup("q", "hist", "t_us", "corr", "history_blend"),),
+            result=b.Floats(b.Part("q"))),
+        b.Function(
+            "pose_step", "pose_step(state, hist, t_m, aw, ax, ay, az, gate2, k, ki, corr, err2, dt)\n"
+            "-> (cw, cx, cy, cz, applied, e2, err2) or None\n\n"
+            "history_attitude(hist, t_m, corr) then pose_attitude_step with it; None (state untouched)\n"
+            "if t_m is before the history.",
+            params=(b.Buffer("state", N_STATE, writable=True), b.Object("hist"), b.Integer("t_m"),
+                    *(b.Number(n) for n in pose_numbers), b.Numbers("corr", 4), b.Number("err2"), b.Number("dt")),
+            lookups=(b.HistoryLookup("q", "hist", "t_m", "corr", "history_blend"),),
+            calls=(b.Call("pose_attitude", (b.Part("state"), *(b.Part(n) for n in pose_numbers[:4]), b.Part("q"),
+                                            *(b.Part(n) for n in pose_numbers[4:]), b.Part("corr"), b.Part("err2"),
+                                            b.Part("dt")),
+                          stores=(("state", 0, b.Out("pose_attitude", 0, N_STATE)),)),),
+            result=b.Floats(b.Out("pose_attitude", N_STATE, None))),
+        b.Function(
+            "advance", "advance(state, inputs, horizon, t_next, moved) -> t1 or None\n\n"
+            "Run firmware_py.estimation.kernel.delayed_step over the leading steps (t0, t1, dt, an, ae, ad,\n"
+            "moved) of inputs while t1 <= horizon and (t_next is None or t1 <= t_next), removing them:\n"
+            "state updated in place; returns the t1 of the last one run (None if none).",
+            params=(b.Buffer("state", N_STATE, writable=True), b.Object("inputs"), b.Integer("horizon"),
+                    b.Integer("t_next", optional=True), b.Numbers("moved", 2)),
+            loop=b.Drain("delayed_step", "state", N_STATE, "inputs", item_size=7, time_index=1, limit="horizon",
+                         next_limit="t_next", numbers=(2, 6), marker="moved", marker_index=6, marker_size=2,
+                         store_at=XD)),
+    )
+
+
+EXTENSION = b.Extension(
+    module="firmware_py.estimation._native", source=Path(__file__).with_name("_native.c"), what="the estimator kernel",
+    header="""Generated by `python -m firmware_py.codegen` from firmware_py/estimation/kernel.py:
 do not edit. Compile without floating-point contraction (-ffp-contract=off) so that the
-results are bit-identical to the interpreted estimator."""
+results are bit-identical to the interpreted estimator.""",
+    kernels=(b.Kernel("imu_step", _imu_flat, N_CONSTS + N_STATE + _N_FRAME), b.Kernel("output", output, N_STATE),
+             b.Kernel("accel_bias", accel_bias, N_STATE), b.Kernel("history_blend", history_blend, 24),
+             b.Kernel("delayed_step", _on_flat(delayed_step), N_STATE + 9),
+             *(b.Kernel(k, _on_flat(_TRACED[k]), N_STATE + len(_ON_STATE[k][1])) for k in _ON_STATE)),
+    functions=(*_imu_functions(), *_history_functions(), *(_on_state_function(k) for k in _ON_STATE)),
+)
+"""The compiled extension: its traced functions and its Python functions (see :mod:`firmware_py.codegen.bindings`)."""
 
-_SOURCE = Path(__file__).with_name("_native.c")
-
-
-def generate_c() -> str:
-    """The C source of ``firmware_py.estimation._native`` for the current kernel."""
-    body = emit_c({
-        "imu_step": (_imu_flat, N_CONSTS + N_STATE + _N_FRAME),
-        "output": (output, N_STATE),
-        "accel_bias": (accel_bias, N_STATE),
-        "history_blend": (history_blend, 24),
-        "rotate": (_on_flat(rotate), N_STATE + _N_ROTATE),
-        "pose_attitude": (_on_flat(pose_attitude), N_STATE + _N_POSE),
-        "delayed_step": (_on_flat(delayed_step), N_STATE + 9),
-        "fuse_h_pos": (_on_flat(fuse_h_pos), N_STATE + 18),
-        "fuse_h_vel": (_on_flat(fuse_h_vel), N_STATE + 14),
-        "fuse_v_pos": (_on_flat(fuse_v_pos), N_STATE + 21),
-        "fuse_v_vel": (_on_flat(fuse_v_vel), N_STATE + 16),
-        "fuse_baro": (_on_flat(fuse_baro), N_STATE + 22),
-        "mag_heading": (_on_flat(mag_heading), N_STATE + 13),
-    }, _HEADER, "")
-    sizes = (f"#define NK {N_CONSTS}\n#define NS {N_STATE}\n#define NF {_N_FRAME}\n"
-             f"#define Q {Q}\n#define BG {BG}\n#define XO {XO}\n#define RATE {RATE}\n#define XD {XD}\n"
-             f"#define ACC_LIMIT {ACC_LIMIT!r}\n#define GYRO_LIMIT {GYRO_LIMIT!r}\n")
-    return body + sizes + _TEMPLATE.format(digest=digest(body + _TEMPLATE + _MODULE)) + _MODULE
-
-
-NATIVE = load_native("firmware_py.estimation._native", _SOURCE, "kernel_digest", "the estimator kernel")
+NATIVE = EXTENSION.load()
 """The compiled kernel, or None (then the interpreted forms run)."""
-_NATIVE_FUNCTIONS = ("step", "output_step", "accel_bias_step", "rotate_step", "pose_attitude_step", "advance",
-                     "history_attitude", "pose_step", "h_pos_step",
-                     "h_vel_step", "v_pos_step", "v_vel_step", "baro_step", "mag_step")
-if NATIVE is not None and not all(hasattr(NATIVE, f) for f in _NATIVE_FUNCTIONS):
-    log.warning("firmware_py.estimation._native lacks functions of the current kernel: reinstall the package to "
-                "rebuild it; the estimator kernel runs interpreted meanwhile")
-    NATIVE = None
 
 step = NATIVE.step if NATIVE is not None else step_python
 """``step(consts, state, dt, accel, gyro) -> (an, ae, ad, output) or None``: one :func:`imu_step`.
@@ -1352,10 +982,6 @@ mag_step = NATIVE.mag_step if NATIVE is not None else mag_python
 """``mag_step(state, *c) -> (cw, cx, cy, cz, status, err)``: one :func:`mag_heading`."""
 
 
-def _main(argv=None) -> int:
-    return write_or_check(_SOURCE, generate_c(), argv,
-                          "Regenerate firmware_py/estimation/_native.c from the estimator kernel.")
-
-
-if __name__ == "__main__":
-    raise SystemExit(_main())
+def generate_c() -> str:
+    """The C source of ``firmware_py.estimation._native`` for the current kernel."""
+    return EXTENSION.generate_c()

@@ -46,7 +46,7 @@ _TRUNCATED: dict[int, list] = {}
 def _load_codec():
     """The compiled framing (``firmware_py.interface._framing_native``) with the dialect's layouts, or None."""
     module = load_native("firmware_py.interface._framing_native", Path(__file__).with_name("_framing_native.c"),
-                         "codec_version", "the sim link's framing")
+                         "the sim link's framing", version_attr="codec_version")
     if module is not None:
         module.init({msg_id: (layout.format, _CRC_EXTRA[msg_id][0]) for msg_id, layout in _LAYOUTS.items()})
     return module

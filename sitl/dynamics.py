@@ -30,6 +30,7 @@ from typing import Sequence
 import numpy as np
 
 from firmware_py.codegen import FLOAT_OPS
+from firmware_py.codegen.rotation import normalised, rotation_matrix
 from firmware_py.interface.airframe import Airframe
 
 __all__ = [
@@ -225,18 +226,6 @@ def mass_terms(p: DynamicsParams, kin: Sequence, ops=SCALAR_OPS) -> MassTerms:
     )
 
 
-def rotation_matrix(qw, qx, qy, qz):
-    """Row-major body-to-NED rotation matrix of a unit quaternion, as a 9-tuple."""
-    xx, yy, zz = qx * qx, qy * qy, qz * qz
-    xy, xz, yz = qx * qy, qx * qz, qy * qz
-    wx, wy, wz = qw * qx, qw * qy, qw * qz
-    return (
-        1.0 - 2.0 * (yy + zz), 2.0 * (xy - wz), 2.0 * (xz + wy),
-        2.0 * (xy + wz), 1.0 - 2.0 * (xx + zz), 2.0 * (yz - wx),
-        2.0 * (xz - wy), 2.0 * (yz + wx), 1.0 - 2.0 * (xx + yy),
-    )
-
-
 def derivatives(p: DynamicsParams, y: Sequence, mt: MassTerms, wind: Sequence, ops=SCALAR_OPS,
                 want_forces: bool = False, k: Sequence | None = None, s: float = 0.0):
     """Time derivative of the 13-element state.
@@ -270,11 +259,7 @@ def derivatives(p: DynamicsParams, y: Sequence, mt: MassTerms, wind: Sequence, o
         qw, qx, qy, qz = y6 + s * k6, y7 + s * k7, y8 + s * k8, y9 + s * k9
         hn, he, hd = y10 + s * k10, y11 + s * k11, y12 + s * k12
     cx, cy, cz, cdx, cdy, i00, i11, i22, i01, i02, i12, hrx, hry, hrz, thrust, tau_yaw = mt
-    xx, yy, zz, xy, xz, yz = qx * qx, qy * qy, qz * qz, qx * qy, qx * qz, qy * qz
-    wqx, wqy, wqz = qw * qx, qw * qy, qw * qz
-    r00, r01, r02 = 1.0 - 2.0 * (yy + zz), 2.0 * (xy - wqz), 2.0 * (xz + wqy)
-    r10, r11, r12 = 2.0 * (xy + wqz), 1.0 - 2.0 * (xx + zz), 2.0 * (yz - wqx)
-    r20, r21, r22 = 2.0 * (xz - wqy), 2.0 * (yz + wqx), 1.0 - 2.0 * (xx + yy)
+    r00, r01, r02, r10, r11, r12, r20, r21, r22 = rotation_matrix(qw, qx, qy, qz)
     # Angular momentum in the body frame, then the body rate.
     hbx = r00 * hn + r10 * he + r20 * hd - hrx
     hby = r01 * hn + r11 * he + r21 * hd - hry
@@ -407,9 +392,7 @@ def rk4_step_terms(p: DynamicsParams, y: Sequence, h: float, mt_start: MassTerms
     k4 = derivatives(p, y, mt_end, wind, ops, k=k3, s=h)
     h6 = h / 6.0
     out = [a + h6 * (b1 + 2.0 * (b2 + b3) + b4) for a, b1, b2, b3, b4 in zip(y, k1, k2, k3, k4)]
-    qw, qx, qy, qz = out[6], out[7], out[8], out[9]
-    inv_n = 1.0 / ops.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
-    out[6], out[7], out[8], out[9] = qw * inv_n, qx * inv_n, qy * inv_n, qz * inv_n
+    out[6], out[7], out[8], out[9] = normalised(out[6:10], ops)
     return out
 
 

@@ -26,6 +26,7 @@ from array import array
 from pathlib import Path
 
 from firmware_py.codegen import bindings as b
+from firmware_py.codegen.rotation import euler_zyx, matrix_rotate, rotation_matrix
 from firmware_py.interface.messages import TruthState
 
 from . import dynamics as dyn
@@ -108,15 +109,12 @@ def truth_outputs(p, y, kin, wind, ops=dyn.SCALAR_OPS) -> tuple:
     alpha = dyn.angular_acceleration(p, kin, mt, omega, torque_b, h_b)
     cx, cy, cz, cdx, cdy = mt[:5]
     wx, wy, wz = omega
-    r = dyn.rotation_matrix(y[6], y[7], y[8], y[9])
+    r = rotation_matrix(y[6], y[7], y[8], y[9])
     # Frame-centre position and velocity: CoG - R c, v_c - R (omega x c + c').
-    ocx = wy * cz - wz * cy + cdx
-    ocy = wz * cx - wx * cz + cdy
-    ocz = wx * cy - wy * cx
-    pos = (y[0] - (r[0] * cx + r[1] * cy + r[2] * cz), y[1] - (r[3] * cx + r[4] * cy + r[5] * cz),
-           y[2] - (r[6] * cx + r[7] * cy + r[8] * cz))
-    vel = (y[3] - (r[0] * ocx + r[1] * ocy + r[2] * ocz), y[4] - (r[3] * ocx + r[4] * ocy + r[5] * ocz),
-           y[5] - (r[6] * ocx + r[7] * ocy + r[8] * ocz))
+    rc = matrix_rotate(r, (cx, cy, cz))
+    pos = (y[0] - rc[0], y[1] - rc[1], y[2] - rc[2])
+    roc = matrix_rotate(r, (wy * cz - wz * cy + cdx, wz * cx - wx * cz + cdy, wx * cy - wy * cx))
+    vel = (y[3] - roc[0], y[4] - roc[1], y[5] - roc[2])
     # Specific force at the IMU: F/M + alpha x rho + omega x (omega x rho) - 2 omega x c' - c''.
     m_over = 2.0 * p.moving_mass_kg / p.total_mass_kg
     rho = (p.imu_x - cx, p.imu_y - cy, p.imu_z - cz)
@@ -137,15 +135,6 @@ def truth_outputs(p, y, kin, wind, ops=dyn.SCALAR_OPS) -> tuple:
             d = pos[2] + r[6] * sx * p.half_side_m + r[7] * sy * p.half_side_m + r[8] * p.gear_height_m
             depth = d if depth is None else ops.maximum(depth, d)
     return (*pos, *vel, *omega, *alpha, *sf, mt[14], depth)
-
-
-def euler_zyx(qw, qx, qy, qz, ops=dyn.SCALAR_OPS) -> tuple:
-    """ZYX Euler angles (roll, pitch, yaw) of a body-to-NED quaternion."""
-    roll = ops.atan2(2.0 * (qw * qx + qy * qz), 1.0 - 2.0 * (qx * qx + qy * qy))
-    s = 2.0 * (qw * qy - qz * qx)
-    pitch = ops.asin(ops.where(s > 1.0, 1.0, ops.where(s < -1.0, -1.0, s)))
-    yaw = ops.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
-    return roll, pitch, yaw
 
 
 def truth_fields(p, y, kin, wind, ops=dyn.SCALAR_OPS) -> tuple:

@@ -26,6 +26,7 @@ from pathlib import Path
 
 from firmware_py.codegen import FLOAT_OPS
 from firmware_py.codegen import bindings as b
+from firmware_py.codegen.rotation import quat_multiply, rotate_inverse
 from firmware_py.interface.messages import PoseFix, SensorFrame
 
 __all__ = ["EXTENSION", "FRAME_DRAWS", "N_STATE", "NATIVE", "STATE_FIELDS", "frame", "frame_python", "generate_c", "imu", "mag",
@@ -113,12 +114,7 @@ def mag(s, q, n, k=0) -> tuple:
     tuple
         The field in the body frame (FRD, gauss).
     """
-    w, x, y, z = q
-    mn, me, md = s[12], s[13], s[14]
-    # R^T m: NED to body with the body->NED quaternion
-    bx = (1 - 2 * (y * y + z * z)) * mn + 2 * (x * y + w * z) * me + 2 * (x * z - w * y) * md
-    by = 2 * (x * y - w * z) * mn + (1 - 2 * (x * x + z * z)) * me + 2 * (y * z + w * x) * md
-    bz = 2 * (x * z + w * y) * mn + 2 * (y * z - w * x) * me + (1 - 2 * (x * x + y * y)) * md
+    bx, by, bz = rotate_inverse(q, s[12:15])  # the NED field in the body frame
     sigma = s[18]
     k += _MAG_DRAW
     return bx + s[15] + sigma * n[k], by + s[16] + sigma * n[k + 1], bz + s[17] + sigma * n[k + 2]
@@ -143,20 +139,10 @@ def pose(s, p, q, e, ops=FLOAT_OPS) -> tuple:
     """
     sp = s[_POSE_SIGMA]
     sa = 0.5 * s[_POSE_SIGMA + 1]
-    w, x, y, z = q
     # q_meas = q * dq, dq the small body-frame rotation with components sa*2*n
     a, b, c = sa * e[3], sa * e[4], sa * e[5]
     d = 1.0 / ops.sqrt(1.0 + a * a + b * b + c * c)
-    a = a * d
-    b = b * d
-    c = c * d
-    return (
-        p[0] + sp * e[0], p[1] + sp * e[1], p[2] + sp * e[2],
-        w * d - x * a - y * b - z * c,
-        w * a + x * d + y * c - z * b,
-        w * b - x * c + y * d + z * a,
-        w * c + x * b - y * a + z * d,
-    )
+    return (p[0] + sp * e[0], p[1] + sp * e[1], p[2] + sp * e[2], *quat_multiply(q, (d, a * d, b * d, c * d)))
 
 
 # ---------------------------------------------------------------------- interpreted frame

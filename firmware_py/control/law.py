@@ -31,6 +31,7 @@ from typing import NamedTuple
 
 from firmware_py.codegen import FLOAT_OPS
 from firmware_py.codegen import bindings as b
+from firmware_py.codegen.rotation import rotation_matrix
 from firmware_py.navigation.flatness import flat_state
 
 from .allocation import INVALID_INPUT, NO_COLLECTIVE, AllocationConstants, allocate_wrench, safe_speed
@@ -266,12 +267,7 @@ def _valid_step(a: AllocationConstants, c: LawConstants, s: LawState, x, ops) ->
                                                (c, s, thr_ff, tx_ff, ty_ff, tz_ff, n_dot, dt, stepping, ops))
 
     # 2. Errors.
-    xx, yy, zz = qx * qx, qy * qy, qz * qz
-    xy, xz, yz = qx * qy, qx * qz, qy * qz
-    qwx, qwy, qwz = qw * qx, qw * qy, qw * qz
-    r00, r01, r02 = 1.0 - 2.0 * (yy + zz), 2.0 * (xy - qwz), 2.0 * (xz + qwy)
-    r10, r11, r12 = 2.0 * (xy + qwz), 1.0 - 2.0 * (xx + zz), 2.0 * (yz - qwx)
-    r20, r21, r22 = 2.0 * (xz - qwy), 2.0 * (yz + qwx), 1.0 - 2.0 * (xx + yy)
+    r00, r01, r02, r10, r11, r12, r20, r21, r22 = rotation_matrix(qw, qx, qy, qz)
     hn = ops.sqrt(r00 * r00 + r10 * r10)
     ch, sh = ops.cond(hn > 1e-6, _heading_of_body, _heading_of_reference, (r00, r10, hn, ryaw, ops))
     ex, ey, ez_raw = px - rpx, py - rpy, pz - rpz

@@ -39,8 +39,8 @@ from pathlib import Path
 
 from firmware_py.codegen import FLOAT_OPS
 from firmware_py.codegen import bindings as b
+from firmware_py.codegen import rotation as rot
 from firmware_py.estimation.kalman import _MIN_VAR
-from firmware_py.estimation.quaternion import quat_rotate
 
 __all__ = [
     "ACC_LIMIT", "ACC_PREV", "B", "BG", "CONST_FIELDS", "EXTENSION", "F_NED", "GYRO_LIMIT", "GYRO_PREV", "NATIVE", "N_CONSTS",
@@ -127,32 +127,11 @@ def imu_step(k, s, x, ops=FLOAT_OPS) -> tuple:
     hx = hx * ds
     hy = hy * ds
     hz = hz * ds
-    qw, qx, qy, qz = (
-        qw * dw - qx * hx - qy * hy - qz * hz,
-        qw * hx + qx * dw + qy * hz - qz * hy,
-        qw * hy - qx * hz + qy * dw + qz * hx,
-        qw * hz + qx * hy - qy * hx + qz * dw,
-    )
-    n = 1.5 - 0.5 * (qw * qw + qx * qx + qy * qy + qz * qz)
-    qw = qw * n
-    qx = qx * n
-    qy = qy * n
-    qz = qz * n
+    qw, qx, qy, qz = rot.renormalised_first_order(rot.quat_multiply((qw, qx, qy, qz), (dw, hx, hy, hz)))
 
     # specific force of the frame centre, in NED
     ax, ay, az = ops.cond(has_lever > 0.5, _lever_arm, _no_lever_arm, (ax, ay, az, wx, wy, wz, rx, ry, rz))
-    xx = qx * qx
-    yy = qy * qy
-    zz = qz * qz
-    xy = qx * qy
-    xz = qx * qz
-    yz = qy * qz
-    wxq = qw * qx
-    wyq = qw * qy
-    wzq = qw * qz
-    fn = (1.0 - 2.0 * (yy + zz)) * ax + 2.0 * (xy - wzq) * ay + 2.0 * (xz + wyq) * az
-    fe = 2.0 * (xy + wzq) * ax + (1.0 - 2.0 * (xx + zz)) * ay + 2.0 * (yz - wxq) * az
-    fd = 2.0 * (xz - wyq) * ax + 2.0 * (yz + wxq) * ay + (1.0 - 2.0 * (xx + yy)) * az
+    fn, fe, fd = rot.rotate((qw, qx, qy, qz), (ax, ay, az))
     ad1 = fd + g
     an = 0.5 * (fn + an0)
     ae = 0.5 * (fe + ae0)
@@ -189,14 +168,7 @@ def output(s, ops=FLOAT_OPS) -> tuple:
     pn, vn, pe, ve, pd, vd = s[XO:XO + 6]
     z = (pn + vn + pe + ve + pd + vd + qw + qx + qy + qz + bx + by + bz) * 0.0  # 0 unless NaN or inf somewhere
     finite = (z >= 0.0) & (z <= 0.0)
-    return (ops.where(finite, 1.0, 0.0), *ops.cond(finite, _euler, _no_euler, (qw, qx, qy, qz, ops)))
-
-
-def _euler(qw, qx, qy, qz, ops):
-    sp = 2.0 * (qw * qy - qz * qx)
-    return (ops.atan2(2.0 * (qw * qx + qy * qz), 1.0 - 2.0 * (qx * qx + qy * qy)),
-            ops.asin(ops.where(sp > 1.0, 1.0, ops.where(sp < -1.0, -1.0, sp))),
-            ops.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz)))
+    return (ops.where(finite, 1.0, 0.0), *ops.cond(finite, rot.euler_zyx, _no_euler, (qw, qx, qy, qz, ops)))
 
 
 def _no_euler(qw, qx, qy, qz, ops):
@@ -204,9 +176,8 @@ def _no_euler(qw, qx, qy, qz, ops):
 
 
 def accel_bias(s, ops=FLOAT_OPS) -> tuple:
-    """The NED acceleration bias in the body frame (FRD): ``R^T b``, as :func:`.quaternion.quat_rotate` computes it."""
-    w, x, y, z = s[Q:Q + 4]
-    return quat_rotate((w, -x, -y, -z), s[B:B + 3])
+    """The NED acceleration bias in the body frame (FRD): ``R^T b``."""
+    return rot.rotate_inverse(s[Q:Q + 4], s[B:B + 3])
 
 
 def mag_heading(s, c, ops=FLOAT_OPS) -> tuple:
@@ -231,9 +202,7 @@ def mag_heading(s, c, ops=FLOAT_OPS) -> tuple:
         and product unchanged unless corrected) and the heading error.
     """
     mx, my, mz, decl, gate, has_last, dt, tau, ki, cw, cx, cy, cz = c
-    qw, qx, qy, qz = s[Q:Q + 4]
-    mn = (1.0 - 2.0 * (qy * qy + qz * qz)) * mx + 2.0 * (qx * qy - qw * qz) * my + 2.0 * (qx * qz + qw * qy) * mz
-    me = 2.0 * (qx * qy + qw * qz) * mx + (1.0 - 2.0 * (qx * qx + qz * qz)) * my + 2.0 * (qy * qz - qw * qx) * mz
+    mn, me, _ = rot.rotate(s[Q:Q + 4], (mx, my, mz))
     weak = mn * mn + me * me < 1e-6
     err = decl - ops.atan2(me, mn)
     err = ops.where(err > math.pi, err - 2.0 * math.pi, ops.where(err < -math.pi, err + 2.0 * math.pi, err))
@@ -250,12 +219,12 @@ def _mag_kept(s, err, dt, tau, ki, cw, cx, cy, cz, ops):
 
 def _mag_applied(s, err, dt, tau, ki, cw, cx, cy, cz, ops):
     q, corr = _rotated(s, 0.0, 0.0, err * dt / (tau + dt), cw, cx, cy, cz, ops)
-    # gyro bias -= ki dt R^T (0, 0, err): the third row of R (before the rotation)
-    qw, qx, qy, qz = s[Q:Q + 4]
+    # gyro bias -= ki dt R^T (0, 0, err): the third row of R (before the rotation); k r20 is exactly
+    # (k 2) (xz - wy), the doubling being exact
+    r20, r21, r22 = rot.rotation_matrix(*s[Q:Q + 4])[6:9]
     gx, gy, gz = s[BG:BG + 3]
     k = ki * dt * err
-    bg = (gx - k * 2.0 * (qx * qz - qw * qy), gy - k * 2.0 * (qy * qz + qw * qx),
-          gz - k * (1.0 - 2.0 * (qx * qx + qy * qy)))
+    bg = (gx - k * r20, gy - k * r21, gz - k * r22)
     return (*q, *bg, *s[BG + 3:], *corr)
 
 
@@ -289,9 +258,7 @@ def _blended(q0, c0, q1, c1, s, c1_differs, ops):
     bw, bx, by, bz = q1
     flip = aw * bw + ax * bx + ay * by + az * bz < 0.0
     bw, bx, by, bz = ops.cond(flip, _negated, _first, ((bw, bx, by, bz),))
-    w, x, y, z = aw + s * (bw - aw), ax + s * (bx - ax), ay + s * (by - ay), az + s * (bz - az)
-    n = 1.0 / ops.sqrt(w * w + x * x + y * y + z * z)
-    return w * n, x * n, y * n, z * n
+    return rot.normalised((aw + s * (bw - aw), ax + s * (bx - ax), ay + s * (by - ay), az + s * (bz - az)), ops)
 
 
 def _first(q, *args):
@@ -308,19 +275,7 @@ def _negated(q):
 
 def _left_correct(c_new, c_old, q):
     """``c_new * c_old^-1 * q``: an attitude carried forward by the corrections made since ``c_old``."""
-    aw, ax, ay, az = c_new
-    bw, bx, by, bz = c_old  # conjugated below
-    dw = aw * bw + ax * bx + ay * by + az * bz
-    dx = -aw * bx + ax * bw - ay * bz + az * by
-    dy = -aw * by + ax * bz + ay * bw - az * bx
-    dz = -aw * bz - ax * by + ay * bx + az * bw
-    qw, qx, qy, qz = q
-    return (
-        dw * qw - dx * qx - dy * qy - dz * qz,
-        dw * qx + dx * qw + dy * qz - dz * qy,
-        dw * qy - dx * qz + dy * qw + dz * qx,
-        dw * qz + dx * qy - dy * qx + dz * qw,
-    )
+    return rot.quat_multiply(rot.quat_multiply(c_new, rot.quat_conjugate(c_old)), q)
 
 
 def rotate(s, c, ops=FLOAT_OPS) -> tuple:
@@ -372,13 +327,11 @@ def pose_attitude(s, c, ops=FLOAT_OPS) -> tuple:
         ``err2``.
     """
     aw, ax, ay, az, bw, bx, by, bz, gate2, k, ki, cw, cx, cy, cz, err2, dt = c
-    n = 1.0 / ops.sqrt(aw * aw + ax * ax + ay * ay + az * az)
-    aw, ax, ay, az = aw * n, ax * n, ay * n, az * n
-    dw = aw * bw + ax * bx + ay * by + az * bz
+    dw, dx, dy, dz = rot.quat_multiply(rot.normalised((aw, ax, ay, az), ops), rot.quat_conjugate((bw, bx, by, bz)))
     sign = ops.where(dw >= 0.0, 2.0, -2.0)
-    ex = sign * (-aw * bx + ax * bw - ay * bz + az * by)
-    ey = sign * (-aw * by + ax * bz + ay * bw - az * bx)
-    ez = sign * (-aw * bz - ax * by + ay * bx + az * bw)
+    ex = sign * dx
+    ey = sign * dy
+    ez = sign * dz
     e2 = ex * ex + ey * ey + ez * ez
     *out, err2 = ops.cond(e2 > gate2, _pose_gated, _pose_applied,
                           (s, ex, ey, ez, e2, k, ki, cw, cx, cy, cz, err2, dt, ops))
@@ -397,32 +350,16 @@ def _pose_applied(s, ex, ey, ez, e2, k, ki, cw, cx, cy, cz, err2, dt, ops):
 
 def _rotated(s, rx, ry, rz, cw, cx, cy, cz, ops):
     """The attitude and the correction product turned by the world-frame rotation vector ``r``."""
-    hx = 0.5 * rx
-    hy = 0.5 * ry
-    hz = 0.5 * rz
-    qw, qx, qy, qz = s[Q:Q + 4]
-    w = qw - hx * qx - hy * qy - hz * qz
-    x = qx + hx * qw + hy * qz - hz * qy
-    y = qy - hx * qz + hy * qw + hz * qx
-    z = qz + hx * qy - hy * qx + hz * qw
-    n = 1.0 / ops.sqrt(w * w + x * x + y * y + z * z)
-    q = (w * n, x * n, y * n, z * n)
-    w = cw - hx * cx - hy * cy - hz * cz
-    x = cx + hx * cw + hy * cz - hz * cy
-    y = cy - hx * cz + hy * cw + hz * cx
-    z = cz + hx * cy - hy * cx + hz * cw
-    n = 1.5 - 0.5 * (w * w + x * x + y * y + z * z)  # first-order renormalisation (the step is small)
-    return q, (w * n, x * n, y * n, z * n)
+    dq = (1.0, 0.5 * rx, 0.5 * ry, 0.5 * rz)  # to first order; 1 * q is q exactly
+    # the correction product renormalised to first order (the step is small)
+    return (rot.normalised(rot.quat_multiply(dq, s[Q:Q + 4]), ops),
+            rot.renormalised_first_order(rot.quat_multiply(dq, (cw, cx, cy, cz))))
 
 
 def _bias_moved(q, gx, gy, gz, k, ex, ey, ez):
     """Integral action: gyro bias -= k R^T e."""
-    w, x, y, z = q
-    return (
-        gx - k * ((1.0 - 2.0 * (y * y + z * z)) * ex + 2.0 * (x * y + w * z) * ey + 2.0 * (x * z - w * y) * ez),
-        gy - k * (2.0 * (x * y - w * z) * ex + (1.0 - 2.0 * (x * x + z * z)) * ey + 2.0 * (y * z + w * x) * ez),
-        gz - k * (2.0 * (x * z + w * y) * ex + 2.0 * (y * z - w * x) * ey + (1.0 - 2.0 * (x * x + y * y)) * ez),
-    )
+    bx, by, bz = rot.rotate_inverse(q, (ex, ey, ez))
+    return gx - k * bx, gy - k * by, gz - k * bz
 
 
 def _bias_kept(q, gx, gy, gz, k, ex, ey, ez):

@@ -1,8 +1,14 @@
-"""Plain-float quaternion helpers (scalar first, body->NED, Hamilton product)."""
+"""Plain-float quaternion helpers (scalar first, body->NED, Hamilton product).
+
+The rotation, product and Euler formulas are :mod:`firmware_py.codegen.rotation`'s, the ones
+the kernels trace; this module adds what only the estimator's Python needs.
+"""
 
 from __future__ import annotations
 
 import math
+
+from firmware_py.codegen.rotation import euler_zyx, quat_conjugate, quat_multiply, rotate, rotate_inverse
 
 __all__ = [
     "quat_conjugate",
@@ -20,22 +26,16 @@ __all__ = [
 Quat = tuple[float, float, float, float]
 Vec3 = tuple[float, float, float]
 
+quat_rotate = rotate
+"""``R(q) v``: a body vector in NED (:func:`firmware_py.codegen.rotation.rotate`)."""
 
-def quat_multiply(a: Quat, b: Quat) -> Quat:
-    """Hamilton product ``a * b`` (apply ``b`` first, then ``a``)."""
-    aw, ax, ay, az = a
-    bw, bx, by, bz = b
-    return (
-        aw * bw - ax * bx - ay * by - az * bz,
-        aw * bx + ax * bw + ay * bz - az * by,
-        aw * by - ax * bz + ay * bw + az * bx,
-        aw * bz + ax * by - ay * bx + az * bw,
-    )
+quat_rotate_inverse = rotate_inverse
+"""``R(q)^T v``: an NED vector in the body frame (:func:`firmware_py.codegen.rotation.rotate_inverse`)."""
 
 
-def quat_conjugate(q: Quat) -> Quat:
-    """The inverse rotation of a unit quaternion."""
-    return (q[0], -q[1], -q[2], -q[3])
+def quat_to_euler(q: Quat) -> Vec3:
+    """ZYX Euler angles (roll, pitch, yaw) of a unit quaternion (:func:`firmware_py.codegen.rotation.euler_zyx`)."""
+    return euler_zyx(*q)
 
 
 def quat_normalize(q: Quat) -> Quat:
@@ -79,34 +79,6 @@ def rotation_angle(a: Quat, b: Quat) -> float:
     """Angle (rad) of the rotation between two attitudes."""
     d = abs(a[0] * b[0] + a[1] * b[1] + a[2] * b[2] + a[3] * b[3])
     return 2.0 * math.acos(min(1.0, d))
-
-
-def quat_rotate(q: Quat, v: Vec3) -> Vec3:
-    """``R(q) v``: a body vector in NED."""
-    w, x, y, z = q
-    vx, vy, vz = v
-    return (
-        (1 - 2 * (y * y + z * z)) * vx + 2 * (x * y - w * z) * vy + 2 * (x * z + w * y) * vz,
-        2 * (x * y + w * z) * vx + (1 - 2 * (x * x + z * z)) * vy + 2 * (y * z - w * x) * vz,
-        2 * (x * z - w * y) * vx + 2 * (y * z + w * x) * vy + (1 - 2 * (x * x + y * y)) * vz,
-    )
-
-
-def quat_rotate_inverse(q: Quat, v: Vec3) -> Vec3:
-    """``R(q)^T v``: an NED vector in the body frame."""
-    return quat_rotate((q[0], -q[1], -q[2], -q[3]), v)
-
-
-def quat_to_euler(q: Quat) -> Vec3:
-    """ZYX Euler angles (roll, pitch, yaw) of a unit quaternion."""
-    w, x, y, z = q
-    s = 2.0 * (w * y - z * x)
-    s = 1.0 if s > 1.0 else (-1.0 if s < -1.0 else s)
-    return (
-        math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y)),
-        math.asin(s),
-        math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z)),
-    )
 
 
 def quat_from_euler(roll: float, pitch: float, yaw: float) -> Quat:

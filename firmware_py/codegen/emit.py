@@ -154,6 +154,9 @@ class FunctionWriter:
             return f"PyFloat_FromDouble({self.scalar(r.source)})"
         if isinstance(r, b.Floats):
             self.ctx.helpers.add("double_tuple")
+            if isinstance(r.source, b.Part) and r.source.param in self.lookups and r.source == b.Part(r.source.param):
+                name = r.source.param  # the history's own tuple when it is the answer as it is
+                return f"(l_{name}_same != NULL ? Py_NewRef(l_{name}_same) : double_tuple(l_{name}, 4))"
             pointer, values, n = self.resolve(r.source)
             if values is not None:
                 return f"double_tuple((const double[]){{{', '.join(values)}}}, {n})"
@@ -345,8 +348,9 @@ class FunctionWriter:
     def _lookup(self, h: b.HistoryLookup) -> None:
         hist, corr = self.param(h.hist)[0], self.param(h.corr)[0]
         self.emit(f"double l_{h.name}[4];")
+        self.emit(f"PyObject *l_{h.name}_same;")
         self.emit(f"int l_{h.name}_found = history_lookup_{h.blend}(args[{hist}], a_{h.time}, args[{corr}], "
-                  f"a_{h.corr}, l_{h.name});")
+                  f"a_{h.corr}, l_{h.name}, &l_{h.name}_same);")
         self.emit(f"if (l_{h.name}_found < 0)")
         self.emit("return NULL;", 2)
         self.emit(f"if (l_{h.name}_found == 0)")

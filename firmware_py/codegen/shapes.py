@@ -178,17 +178,21 @@ static int history_entry_{blend}(PyObject *hist, Py_ssize_t i, long long *t, dou
     if (e == NULL)
         return -1;
     int rc = -1;
-    if (!PyTuple_Check(e) || PyTuple_GET_SIZE(e) != 3 || !PyTuple_Check(PyTuple_GET_ITEM(e, 1))
-            || PyTuple_GET_SIZE(PyTuple_GET_ITEM(e, 1)) != 4 || !PyTuple_Check(PyTuple_GET_ITEM(e, 2))
-            || PyTuple_GET_SIZE(PyTuple_GET_ITEM(e, 2)) != 4) {{
-        PyErr_SetString(PyExc_TypeError, "history entries must be tuples (t, q, c), q and c tuples of four numbers");
+    if (!PyTuple_Check(e) || PyTuple_GET_SIZE(e) != 3) {{
+        PyErr_SetString(PyExc_TypeError, "history entries must be tuples (t, q, c)");
         goto done;
     }}
     if (get_integer(PyTuple_GET_ITEM(e, 0), t, "history", "an entry's time") < 0)
         goto done;
-    if (x != NULL && (get_values(PyTuple_GET_ITEM(e, 1), x, 4, "history", "an entry's q") < 0
-                      || get_values(PyTuple_GET_ITEM(e, 2), x + 4, 4, "history", "an entry's c") < 0))
-        goto done;
+    if (x != NULL) {{
+        PyObject *q = PyTuple_GET_ITEM(e, 1), *c = PyTuple_GET_ITEM(e, 2);
+        if (!PyTuple_Check(q) || PyTuple_GET_SIZE(q) != 4 || !PyTuple_Check(c) || PyTuple_GET_SIZE(c) != 4) {{
+            PyErr_SetString(PyExc_TypeError, "history entries must hold q and c as tuples of four numbers");
+            goto done;
+        }}
+        if (get_values(q, x, 4, "history", "an entry's q") < 0 || get_values(c, x + 4, 4, "history", "an entry's c") < 0)
+            goto done;
+    }}
     if (c != NULL)
         *c = PyTuple_GET_ITEM(e, 2);  /* borrowed: the history holds the entry */
     rc = 0;
@@ -198,9 +202,11 @@ done:
 }}
 
 /* The attitude at t_us from the history, carried forward to corr (whose numbers are corr_x), into q:
- * 1; 0 if before the history; -1 on error. */
-static int history_lookup_{blend}(PyObject *hist, long long t_us, PyObject *corr, const double *corr_x, double *q)
+ * 1; 0 if before the history; -1 on error. *same is the entry's q (borrowed) when that is the answer as it is. */
+static int history_lookup_{blend}(PyObject *hist, long long t_us, PyObject *corr, const double *corr_x, double *q,
+                                  PyObject **same)
 {{
+    *same = NULL;
     Py_ssize_t n = PySequence_Size(hist);
     if (n < 0)
         return -1;
@@ -232,6 +238,11 @@ static int history_lookup_{blend}(PyObject *hist, long long t_us, PyObject *corr
         in[22] = c1 != c0 ? 1.0 : 0.0;
     }} else {{
         if (c0 == corr) {{
+            PyObject *e = PySequence_GetItem(hist, i);
+            if (e == NULL)
+                return -1;
+            *same = PyTuple_GET_ITEM(e, 1);  /* borrowed: the history holds the entry */
+            Py_DECREF(e);
             memcpy(q, in, 4 * sizeof(double));
             return 1;
         }}

@@ -8,7 +8,7 @@
 #include <math.h>
 #include <string.h>
 
-static const char SOURCE_DIGEST[] = "46a29e67aca868651d179f2a6594cb91346a8492bcc4aea3c5b8e589c23fd10a";
+static const char SOURCE_DIGEST[] = "468fca43259a4d35bbd62412974b1d5c636dc54b6341b7231f5d4ee2398ef9dd";
 
 /* A tuple of the n doubles x (a new reference), or NULL with an exception set. */
 static inline PyObject *double_tuple(const double *x, int n)
@@ -3036,17 +3036,21 @@ static int history_entry_history_blend(PyObject *hist, Py_ssize_t i, long long *
     if (e == NULL)
         return -1;
     int rc = -1;
-    if (!PyTuple_Check(e) || PyTuple_GET_SIZE(e) != 3 || !PyTuple_Check(PyTuple_GET_ITEM(e, 1))
-            || PyTuple_GET_SIZE(PyTuple_GET_ITEM(e, 1)) != 4 || !PyTuple_Check(PyTuple_GET_ITEM(e, 2))
-            || PyTuple_GET_SIZE(PyTuple_GET_ITEM(e, 2)) != 4) {
-        PyErr_SetString(PyExc_TypeError, "history entries must be tuples (t, q, c), q and c tuples of four numbers");
+    if (!PyTuple_Check(e) || PyTuple_GET_SIZE(e) != 3) {
+        PyErr_SetString(PyExc_TypeError, "history entries must be tuples (t, q, c)");
         goto done;
     }
     if (get_integer(PyTuple_GET_ITEM(e, 0), t, "history", "an entry's time") < 0)
         goto done;
-    if (x != NULL && (get_values(PyTuple_GET_ITEM(e, 1), x, 4, "history", "an entry's q") < 0
-                      || get_values(PyTuple_GET_ITEM(e, 2), x + 4, 4, "history", "an entry's c") < 0))
-        goto done;
+    if (x != NULL) {
+        PyObject *q = PyTuple_GET_ITEM(e, 1), *c = PyTuple_GET_ITEM(e, 2);
+        if (!PyTuple_Check(q) || PyTuple_GET_SIZE(q) != 4 || !PyTuple_Check(c) || PyTuple_GET_SIZE(c) != 4) {
+            PyErr_SetString(PyExc_TypeError, "history entries must hold q and c as tuples of four numbers");
+            goto done;
+        }
+        if (get_values(q, x, 4, "history", "an entry's q") < 0 || get_values(c, x + 4, 4, "history", "an entry's c") < 0)
+            goto done;
+    }
     if (c != NULL)
         *c = PyTuple_GET_ITEM(e, 2);  /* borrowed: the history holds the entry */
     rc = 0;
@@ -3056,9 +3060,11 @@ done:
 }
 
 /* The attitude at t_us from the history, carried forward to corr (whose numbers are corr_x), into q:
- * 1; 0 if before the history; -1 on error. */
-static int history_lookup_history_blend(PyObject *hist, long long t_us, PyObject *corr, const double *corr_x, double *q)
+ * 1; 0 if before the history; -1 on error. *same is the entry's q (borrowed) when that is the answer as it is. */
+static int history_lookup_history_blend(PyObject *hist, long long t_us, PyObject *corr, const double *corr_x, double *q,
+                                  PyObject **same)
 {
+    *same = NULL;
     Py_ssize_t n = PySequence_Size(hist);
     if (n < 0)
         return -1;
@@ -3090,6 +3096,11 @@ static int history_lookup_history_blend(PyObject *hist, long long t_us, PyObject
         in[22] = c1 != c0 ? 1.0 : 0.0;
     } else {
         if (c0 == corr) {
+            PyObject *e = PySequence_GetItem(hist, i);
+            if (e == NULL)
+                return -1;
+            *same = PyTuple_GET_ITEM(e, 1);  /* borrowed: the history holds the entry */
+            Py_DECREF(e);
             memcpy(q, in, 4 * sizeof(double));
             return 1;
         }
@@ -3232,12 +3243,13 @@ static PyObject *py_history_attitude(PyObject *Py_UNUSED(self), PyObject *const 
     if (get_values(args[2], a_corr, 4, "history_attitude", "corr") < 0)
         return NULL;
     double l_q[4];
-    int l_q_found = history_lookup_history_blend(args[0], a_t_us, args[2], a_corr, l_q);
+    PyObject *l_q_same;
+    int l_q_found = history_lookup_history_blend(args[0], a_t_us, args[2], a_corr, l_q, &l_q_same);
     if (l_q_found < 0)
         return NULL;
     if (l_q_found == 0)
         Py_RETURN_NONE;
-    return double_tuple(l_q, 4);
+    return (l_q_same != NULL ? Py_NewRef(l_q_same) : double_tuple(l_q, 4));
 }
 
 PyDoc_STRVAR(pose_step_doc,
@@ -3289,7 +3301,8 @@ static PyObject *py_pose_step(PyObject *Py_UNUSED(self), PyObject *const *args, 
     if (get_number(args[12], &a_dt, "pose_step", "dt") < 0)
         return NULL;
     double l_q[4];
-    int l_q_found = history_lookup_history_blend(args[1], a_t_m, args[10], a_corr, l_q);
+    PyObject *l_q_same;
+    int l_q_found = history_lookup_history_blend(args[1], a_t_m, args[10], a_corr, l_q, &l_q_same);
     if (l_q_found < 0)
         return NULL;
     if (l_q_found == 0)

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import importlib
 import re
 import shutil
@@ -90,8 +89,8 @@ def _resized_navigation() -> b.Extension:
     ext = navigation_kernel.EXTENSION
     n = navigation_kernel.N_CONSTS + 1
     kernel = b.Kernel("figure8", lambda v, ops: navigation_kernel.figure8_point(v, v[n], ops), n + 1)
-    function = dataclasses.replace(ext.functions[0], params=(b.Buffer("consts", n), b.Number("t")))
-    return dataclasses.replace(ext, kernels=(kernel,), functions=(function,))
+    function = ext.functions[0]._replace(params=(b.Buffer("consts", n), b.Number("t")))
+    return ext._replace(kernels=(kernel,), functions=(function,))
 
 
 def test_a_changed_size_constant_or_binding_changes_the_digest_and_the_old_build_is_refused(tmp_path):
@@ -102,10 +101,10 @@ def test_a_changed_size_constant_or_binding_changes_the_digest_and_the_old_build
     # a changed constant (the accelerometer's limit) and a changed binding (a parameter's name)
     ext = estimator_kernel.EXTENSION
     step = ext.functions[0]
-    bounded = dataclasses.replace(step, params=(*step.params[:3], b.Numbers("accel", 3, bound=300.0), step.params[4]))
-    renamed = dataclasses.replace(ext.functions[1], name="output_now", doc="output_now(state) -> tuple")
+    bounded = step._replace(params=(*step.params[:3], b.Numbers("accel", 3, bound=300.0), step.params[4]))
+    renamed = ext.functions[1]._replace(name="output_now", doc="output_now(state) -> tuple")
     for functions in ((bounded, *ext.functions[1:]), (step, renamed, *ext.functions[2:])):
-        digests.add(committed_digest_of(dataclasses.replace(ext, functions=functions).generate_c(), tmp_path))
+        digests.add(committed_digest_of(ext._replace(functions=functions).generate_c(), tmp_path))
     digests.add(committed_digest_of(ext.generate_c(), tmp_path))
     assert len(digests) == 5
     if navigation_kernel.NATIVE is not None:
@@ -178,17 +177,17 @@ def test_the_generator_refuses_inconsistent_declarations():
     ext = navigation_kernel.EXTENSION
     f = ext.functions[0]
     cases = [
-        (dataclasses.replace(f, calls=(b.Call("figure8", (b.Part("consts"),)),)), "are 25 doubles, not 26"),
-        (dataclasses.replace(f, calls=(b.Call("figure8", (b.Part("consts"), b.Part("t")),
+        (f._replace(calls=(b.Call("figure8", (b.Part("consts"),)),)), "are 25 doubles, not 26"),
+        (f._replace(calls=(b.Call("figure8", (b.Part("consts"), b.Part("t")),
                                               stores=(("consts", 0, b.Out("figure8", 0, 3)),)),)),
          "not a writable buffer"),
-        (dataclasses.replace(f, result=b.Floats(b.Out("figure8", 10, 6))), "beyond 15 values"),
-        (dataclasses.replace(f, calls=(b.Call("nothing", ()),)), "no kernel 'nothing'"),
-        (dataclasses.replace(f, result=b.Float(b.Part("speed"))), "no parameter 'speed'"),
+        (f._replace(result=b.Floats(b.Out("figure8", 10, 6))), "beyond 15 values"),
+        (f._replace(calls=(b.Call("nothing", ()),)), "no kernel 'nothing'"),
+        (f._replace(result=b.Float(b.Part("speed"))), "no parameter 'speed'"),
     ]
     for function, message in cases:
         with pytest.raises((ValueError, TypeError), match=message):
-            dataclasses.replace(ext, functions=(function,)).generate_c()
+            ext._replace(functions=(function,)).generate_c()
 
 
 def test_records_need_their_dataclass_fields_in_order():
@@ -196,6 +195,6 @@ def test_records_need_their_dataclass_fields_in_order():
 
     ext = navigation_kernel.EXTENSION
     fields = {"mass_position_m": b.Floats(b.Out("figure8", 0, 2)), "rotor_speed_rad_s": b.Floats(b.Out("figure8", 2, 2))}
-    function = dataclasses.replace(ext.functions[0], result=b.Record(ActuatorCommand, fields))
+    function = ext.functions[0]._replace(result=b.Record(ActuatorCommand, fields))
     with pytest.raises(ValueError, match="needs the fields"):
-        dataclasses.replace(ext, functions=(function,)).generate_c()
+        ext._replace(functions=(function,)).generate_c()

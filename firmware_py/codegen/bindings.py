@@ -18,9 +18,8 @@ from __future__ import annotations
 
 import dataclasses
 import typing
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
+from typing import Callable, NamedTuple
 
 __all__ = [
     "Above", "Arg", "Attr", "Attributes", "Bool", "Buffer", "Call", "Const", "Drain", "Extension", "Flag",
@@ -30,8 +29,7 @@ __all__ = [
 
 
 # ---------------------------------------------------------------------- traced functions
-@dataclass(frozen=True)
-class Kernel:
+class Kernel(NamedTuple):
     """A traced function ``function(inputs, ops)`` of ``n_inputs`` doubles, compiled as ``NAME(in, out)``."""
 
     name: str
@@ -40,8 +38,7 @@ class Kernel:
 
 
 # ---------------------------------------------------------------------- parameters
-@dataclass(frozen=True)
-class Buffer:
+class Buffer(NamedTuple):
     """A contiguous buffer of doubles: exactly ``size`` of them (any number if None), writable if asked."""
 
     name: str
@@ -49,37 +46,32 @@ class Buffer:
     writable: bool = False
 
 
-@dataclass(frozen=True)
-class Number:
+class Number(NamedTuple):
     """A real number (a double)."""
 
     name: str
 
 
-@dataclass(frozen=True)
-class Integer:
+class Integer(NamedTuple):
     """An integer (C ``long long``); ``optional``: None is allowed too (then ``NAME_given`` is 0)."""
 
     name: str
     optional: bool = False
 
 
-@dataclass(frozen=True)
-class Flag:
+class Flag(NamedTuple):
     """Any object, taken for its truth (``NAME_flag``); the object itself is also kept (:class:`Arg`)."""
 
     name: str
 
 
-@dataclass(frozen=True)
-class Object:
+class Object(NamedTuple):
     """Any object, passed through to the result (:class:`Arg`)."""
 
     name: str
 
 
-@dataclass(frozen=True)
-class Numbers:
+class Numbers(NamedTuple):
     """A sequence of exactly ``size`` numbers.
 
     With ``bound``, a sequence that is not ``size`` numbers all inside ``(-bound, bound)`` makes
@@ -91,16 +83,14 @@ class Numbers:
     bound: float | None = None
 
 
-@dataclass(frozen=True)
-class Tuple:
+class Tuple(NamedTuple):
     """A tuple of exactly ``size`` objects (TypeError otherwise), its items passed through (``Arg(name, item=i)``)."""
 
     name: str
     size: int
 
 
-@dataclass(frozen=True)
-class Attributes:
+class Attributes(NamedTuple):
     """An object whose attributes ``fields`` (``(name, size)``: a number if 1, else a sequence) are read.
 
     The attributes named in ``only_when`` are read only if the :class:`Flag` parameter
@@ -113,8 +103,7 @@ class Attributes:
     when: str | None = None
 
 
-@dataclass(frozen=True)
-class Flattened:
+class Flattened(NamedTuple):
     """The remaining arguments: numbers, or tuples or lists of numbers, exactly ``size`` numbers in all."""
 
     name: str
@@ -122,8 +111,7 @@ class Flattened:
 
 
 # ---------------------------------------------------------------------- sources of doubles
-@dataclass(frozen=True)
-class Part:
+class Part(NamedTuple):
     """``size`` doubles of a parameter (a buffer, :class:`Numbers`, :class:`Flattened` or a number) from ``start``.
 
     ``size`` None: to the end of a fixed-size parameter.
@@ -134,8 +122,7 @@ class Part:
     size: int | None = None
 
 
-@dataclass(frozen=True)
-class Row:
+class Row(NamedTuple):
     """``size`` doubles of the buffer ``param`` at ``index * stride + start``, ``index`` an :class:`Integer`.
 
     The buffer must hold them and the whole row ``index`` (``stride`` doubles; ValueError otherwise).
@@ -148,16 +135,14 @@ class Row:
     start: int = 0
 
 
-@dataclass(frozen=True)
-class Attr:
+class Attr(NamedTuple):
     """Attribute ``attribute`` of the :class:`Attributes` parameter ``param``."""
 
     param: str
     attribute: str
 
 
-@dataclass(frozen=True)
-class Out:
+class Out(NamedTuple):
     """Outputs ``start .. start + size - 1`` of the call of ``kernel`` (``indices``: these outputs, in order)."""
 
     kernel: str
@@ -166,8 +151,7 @@ class Out:
     indices: tuple[int, ...] | None = None
 
 
-@dataclass(frozen=True)
-class In:
+class In(NamedTuple):
     """Inputs of the call of ``kernel``, as :class:`Out`."""
 
     kernel: str
@@ -176,15 +160,13 @@ class In:
     indices: tuple[int, ...] | None = None
 
 
-@dataclass(frozen=True)
-class Const:
+class Const(NamedTuple):
     """Constant doubles."""
 
     values: tuple[float, ...]
 
 
-@dataclass(frozen=True)
-class Call:
+class Call(NamedTuple):
     """Run ``kernel`` on its inputs, the sources concatenated in order (they must fill ``in[]``).
 
     ``stores``: ``(buffer, at, source)`` writes the doubles of ``source`` into the writable
@@ -199,37 +181,32 @@ class Call:
 
 
 # ---------------------------------------------------------------------- results
-@dataclass(frozen=True)
-class Float:
+class Float(NamedTuple):
     """A Python float of one double."""
 
     source: object
 
 
-@dataclass(frozen=True)
-class Floats:
+class Floats(NamedTuple):
     """A tuple of Python floats."""
 
     source: object
 
 
-@dataclass(frozen=True)
-class Bool:
+class Bool(NamedTuple):
     """True if the double is not zero."""
 
     source: object
 
 
-@dataclass(frozen=True)
-class Above:
+class Above(NamedTuple):
     """True if the double exceeds ``threshold``."""
 
     source: object
     threshold: float
 
 
-@dataclass(frozen=True)
-class Arg:
+class Arg(NamedTuple):
     """A parameter's object as given, its attribute ``attribute`` or its item ``item`` (a :class:`Tuple`).
 
     ``truth``: True or False by the object's truth.
@@ -241,20 +218,17 @@ class Arg:
     item: int | None = None
 
 
-@dataclass(frozen=True)
-class Pack:
+class Pack(NamedTuple):
     """A tuple of results."""
 
     items: tuple
 
 
-@dataclass(frozen=True)
-class Nothing:
+class Nothing(NamedTuple):
     """None."""
 
 
-@dataclass(frozen=True)
-class Record:
+class Record(NamedTuple):
     """An instance of the dataclass ``cls`` with each field's result (``fields``: field name -> result).
 
     ``param``: the class is that argument (called with the values). Otherwise the class is
@@ -286,8 +260,7 @@ def numeric_fields(cls) -> tuple[tuple[str, int], ...]:
 
 
 # ---------------------------------------------------------------------- loops
-@dataclass(frozen=True)
-class Steps:
+class Steps(NamedTuple):
     """Rows of vehicles times steps (the plant's ``run``): returns ``count`` or the first non-finite step.
 
     Each row of ``consts`` (``consts_size`` doubles) and of ``state`` (``state_size``, writable)
@@ -309,8 +282,7 @@ class Steps:
     count: str
 
 
-@dataclass(frozen=True)
-class Drain:
+class Drain(NamedTuple):
     """Run ``kernel`` on the leading items of the queue ``queue`` (removing them) while their time allows.
 
     Each item is a tuple of ``item_size``: ``item[time_index]`` (an integer) must not exceed
@@ -337,8 +309,7 @@ class Drain:
     store_at: int
 
 
-@dataclass(frozen=True)
-class HistoryLookup:
+class HistoryLookup(NamedTuple):
     """The attitude at the :class:`Integer` ``time`` in the history ``hist``, carried forward to ``corr``.
 
     ``hist`` holds tuples ``(t, q, c)`` in time order (``q`` and ``c`` tuples of four
@@ -357,8 +328,7 @@ class HistoryLookup:
 
 
 # ---------------------------------------------------------------------- functions and extensions
-@dataclass(frozen=True)
-class Function:
+class Function(NamedTuple):
     """A Python function of the extension.
 
     Parameters
@@ -388,8 +358,7 @@ class Function:
     loop: object = None
 
 
-@dataclass(frozen=True)
-class Extension:
+class Extension(NamedTuple):
     """A compiled kernel extension: its module, C file, traced functions and Python functions."""
 
     module: str
@@ -398,7 +367,7 @@ class Extension:
     header: str
     kernels: tuple
     functions: tuple
-    doc: str = field(default="")
+    doc: str = ""
 
     def records(self) -> list[type]:
         """The record classes bound at import (``bind``), in order of first use."""

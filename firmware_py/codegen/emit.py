@@ -139,7 +139,7 @@ class FunctionWriter:
 
     def scalar(self, source) -> str:
         if isinstance(source, b.Part) and source.size is None:
-            source = dataclasses.replace(source, size=1)
+            source = source._replace(size=1)
         pointer, values, n = self.resolve(source)
         if n != 1:
             raise ValueError(f"{self.f.name}: {source} is {n} values, not one")

@@ -29,8 +29,10 @@ from firmware_py.codegen import bindings as b
 from firmware_py.codegen.rotation import quat_multiply, rotate_inverse
 from firmware_py.interface.messages import PoseFix, SensorFrame
 
-__all__ = ["EXTENSION", "FRAME_DRAWS", "N_STATE", "NATIVE", "STATE_FIELDS", "frame", "frame_python", "generate_c", "imu", "mag",
-           "pose", "pose_python", "pose_sample"]
+__all__ = [
+    "EXTENSION", "FRAME_DRAWS", "N_STATE", "NATIVE", "STATE_FIELDS", "frame", "frame_python", "generate_c", "imu",
+    "mag", "pose", "pose_python", "pose_sample",
+]
 
 log = logging.getLogger(__name__)
 

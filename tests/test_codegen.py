@@ -194,7 +194,8 @@ def test_records_need_their_dataclass_fields_in_order():
     from firmware_py.interface.messages import ActuatorCommand
 
     ext = navigation_kernel.EXTENSION
-    fields = {"mass_position_m": b.Floats(b.Out("figure8", 0, 2)), "rotor_speed_rad_s": b.Floats(b.Out("figure8", 2, 2))}
+    fields = {"mass_position_m": b.Floats(b.Out("figure8", 0, 2)),
+              "rotor_speed_rad_s": b.Floats(b.Out("figure8", 2, 2))}
     function = ext.functions[0]._replace(result=b.Record(ActuatorCommand, fields))
     with pytest.raises(ValueError, match="needs the fields"):
         ext._replace(functions=(function,)).generate_c()

@@ -4,14 +4,14 @@ A kernel module describes its compiled extension with an :class:`Extension`: the
 functions (:class:`Kernel`) and the Python functions that call them (:class:`Function`),
 each a list of parameters (:class:`Buffer`, :class:`Number`, :class:`Integer`,
 :class:`Flag`, :class:`Object`, :class:`Numbers`, :class:`Tuple`, :class:`Attributes`,
-:class:`Flattened`),
-the calls that fill a kernel's ``in[]`` from them (:class:`Call`, sources :class:`Part`,
+:class:`Flattened`), the calls that fill a kernel's ``in[]`` from them (:class:`Call`, sources :class:`Part`,
 :class:`Row`, :class:`Attr`, :class:`Out`, :class:`In`, :class:`Const`) and the result
 (:class:`Float`, :class:`Floats`, :class:`Bool`, :class:`Above`, :class:`Arg`,
 :class:`Pack`, :class:`Record`, :class:`Nothing`). A few shapes loop: :class:`Steps` (rows
 of vehicles times steps, the plant's ``run``), :class:`Drain` (consume the leading items of
 a queue) and :class:`HistoryLookup` (an attitude interpolated in a time-ordered history).
 :mod:`.emit` writes all the C from these; sizes and offsets come from the declarations.
+The declarations are named tuples (cheap to create at import; ``_replace`` derives one).
 """
 
 from __future__ import annotations

@@ -171,7 +171,7 @@ def emit_history(ctx, blend: str, helpers: set) -> str:
     if (n_in, n_out) != (24, 4):
         raise ValueError(f"{blend} must take 24 inputs and give 4 outputs (see HistoryLookup)")
     helpers.update({"get_integer", "get_values"})
-    return f"""/* Entry i of the history: (t, q, c) with q and c into x[0 .. 3] and x[4 .. 7] (if x); c's object in *c. */
+    return f"""/* Entry i of the history: (t, q, c), q and c into x[0 .. 3] and x[4 .. 7] (if x), c's object in *c. */
 static int history_entry_{blend}(PyObject *hist, Py_ssize_t i, long long *t, double *x, PyObject **c)
 {{
     PyObject *e = PySequence_GetItem(hist, i);
@@ -190,7 +190,8 @@ static int history_entry_{blend}(PyObject *hist, Py_ssize_t i, long long *t, dou
             PyErr_SetString(PyExc_TypeError, "history entries must hold q and c as tuples of four numbers");
             goto done;
         }}
-        if (get_values(q, x, 4, "history", "an entry's q") < 0 || get_values(c, x + 4, 4, "history", "an entry's c") < 0)
+        if (get_values(q, x, 4, "history", "an entry's q") < 0
+                || get_values(c, x + 4, 4, "history", "an entry's c") < 0)
             goto done;
     }}
     if (c != NULL)

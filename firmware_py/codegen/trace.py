@@ -5,10 +5,11 @@ The equations of motion are written once, in Python (:mod:`sitl.dynamics`,
 taken from an ``ops`` namespace. Running them on :class:`Value` objects with
 :data:`TRACE_OPS` records every arithmetic operation, in the order Python performs it;
 :func:`trace` gives that record as straight-line C (:mod:`.emit` writes the extension
-around it). The C therefore performs the same IEEE operations in the same order as the interpreted code and gives bit-identical
-results (compiled without contraction into fused multiply-adds), while running about a
-hundred times faster. ``python -m firmware_py.codegen`` regenerates every kernel's C; a
-test checks that the committed files are what the current code generates.
+around it). The C therefore performs the same IEEE operations in the same order as the
+interpreted code and gives bit-identical results (compiled without contraction into fused
+multiply-adds), while running about a hundred times faster. ``python -m firmware_py.codegen``
+regenerates every kernel's C; a test checks that the committed files are what the current
+code generates.
 
 Branches that would need a Python ``if`` on a traced value are written with
 ``ops.where`` (both sides evaluated, one selected) or ``ops.cond`` (only the chosen

@@ -451,7 +451,8 @@ bit-identical to the interpreted law.""",
         "step", "step(consts, state, *inputs) -> tuple\n\n"
         "One step of firmware_py.control.law.control_step: consts and state are buffers of doubles\n"
         "(state is updated in place), the inputs numbers or tuples of numbers; returns the results.",
-        params=(b.Buffer("consts", N_CONSTS), b.Buffer("state", N_STATE, writable=True), b.Flattened("inputs", N_INPUTS)),
+        params=(b.Buffer("consts", N_CONSTS), b.Buffer("state", N_STATE, writable=True),
+                b.Flattened("inputs", N_INPUTS)),
         calls=(b.Call("step", (b.Part("consts"), b.Part("state"), b.Part("inputs")),
                       stores=(("state", 0, b.Out("step", 0, N_STATE)),)),),
         result=b.Floats(b.Out("step", N_STATE, None))),),

@@ -8,7 +8,7 @@
 #include <math.h>
 #include <string.h>
 
-static const char SOURCE_DIGEST[] = "468fca43259a4d35bbd62412974b1d5c636dc54b6341b7231f5d4ee2398ef9dd";
+static const char SOURCE_DIGEST[] = "ba38db4bfb95c1e1d877de41127b08f6040ab108a5323a8399041830adfb3637";
 
 /* A tuple of the n doubles x (a new reference), or NULL with an exception set. */
 static inline PyObject *double_tuple(const double *x, int n)
@@ -3029,7 +3029,7 @@ static void mag_heading(const double *restrict in, double *restrict out)
     out[40] = t56;
 }
 
-/* Entry i of the history: (t, q, c) with q and c into x[0 .. 3] and x[4 .. 7] (if x); c's object in *c. */
+/* Entry i of the history: (t, q, c), q and c into x[0 .. 3] and x[4 .. 7] (if x), c's object in *c. */
 static int history_entry_history_blend(PyObject *hist, Py_ssize_t i, long long *t, double *x, PyObject **c)
 {
     PyObject *e = PySequence_GetItem(hist, i);
@@ -3048,7 +3048,8 @@ static int history_entry_history_blend(PyObject *hist, Py_ssize_t i, long long *
             PyErr_SetString(PyExc_TypeError, "history entries must hold q and c as tuples of four numbers");
             goto done;
         }
-        if (get_values(q, x, 4, "history", "an entry's q") < 0 || get_values(c, x + 4, 4, "history", "an entry's c") < 0)
+        if (get_values(q, x, 4, "history", "an entry's q") < 0
+                || get_values(c, x + 4, 4, "history", "an entry's c") < 0)
             goto done;
     }
     if (c != NULL)

@@ -47,9 +47,9 @@ from .kernel_layout import (ACC_LIMIT, ACC_PREV, BG, CONST_FIELDS, F_NED, GYRO_L
 from .position_kernel import delayed_step, fuse_baro, fuse_h_pos, fuse_h_vel, fuse_v_pos, fuse_v_vel
 
 __all__ = [
-    "ACC_LIMIT", "ACC_PREV", "B", "BG", "CONST_FIELDS", "EXTENSION", "F_NED", "GYRO_LIMIT", "GYRO_PREV", "NATIVE", "N_CONSTS",
-    "N_STATE", "OFFSET", "Q", "RATE", "STATE_FIELDS", "XD", "XO", "accel_bias", "accel_bias_step", "advance",
-    "baro_step", "delayed_step", "fuse_baro", "fuse_h_pos", "fuse_h_vel", "fuse_v_pos", "fuse_v_vel", "generate_c",
+    "ACC_LIMIT", "ACC_PREV", "B", "BG", "CONST_FIELDS", "EXTENSION", "F_NED", "GYRO_LIMIT", "GYRO_PREV", "NATIVE",
+    "N_CONSTS", "N_STATE", "OFFSET", "Q", "RATE", "STATE_FIELDS", "XD", "XO", "accel_bias", "accel_bias_step",
+    "advance", "baro_step", "delayed_step", "fuse_baro", "fuse_h_pos", "fuse_h_vel", "fuse_v_pos", "fuse_v_vel", "generate_c",
     "h_pos_step", "h_vel_step", "history_attitude", "history_blend", "imu_sample", "imu_step", "initial_state",
     "mag_heading", "mag_step", "output", "output_step", "pack_consts", "pose_attitude", "pose_attitude_step",
     "pose_step", "rotate", "rotate_step", "step", "v_pos_step", "v_vel_step",
@@ -207,7 +207,8 @@ _ON_STATE = {
                                              "err2", "dt"), "(cw, cx, cy, cz, applied, e2, err2)"),
     "fuse_h_pos": ("h_pos_step", (*_U3, "d", "q_acc", "q_bias", "zn", "ze", "sd", "tau", "an", "ae", "gate2",
                                   "initialised", "big_t"), "(u..., applied, yn, ye)"),
-    "fuse_h_vel": ("h_vel_step", (*_U3, "zn", "ze", "r", "tau", "an", "ae", "gate2", "big_t"), "(u..., applied, yn, ye)"),
+    "fuse_h_vel": ("h_vel_step", (*_U3, "zn", "ze", "r", "tau", "an", "ae", "gate2", "big_t"),
+                   "(u..., applied, yn, ye)"),
     "fuse_v_pos": ("v_pos_step", (*_U4, "d", "q_acc", "q_bias", "q_offset", "zd", "sd", "tau", "ad", "gate2",
                                   "initialised", "big_t"), "(u..., applied, y)"),
     "fuse_v_vel": ("v_vel_step", (*_U4, "zd", "r", "tau", "ad", "gate2", "big_t"), "(u..., applied, y)"),
@@ -235,8 +236,8 @@ def _on_state_function(kernel: str) -> b.Function:
 def _packed_output(state, out, at: int) -> b.Pack:
     """``(finite, position, velocity, quaternion, euler, rate, gyro_bias)`` of a state and :func:`output`'s results."""
     return b.Pack((b.Bool(out(at)), b.Floats(state(0, indices=(XO, XO + 2, XO + 4))),
-                   b.Floats(state(0, indices=(XO + 1, XO + 3, XO + 5))), b.Floats(state(Q, 4)), b.Floats(out(at + 1, 3)),
-                   b.Floats(state(RATE, 3)), b.Floats(state(BG, 3))))
+                   b.Floats(state(0, indices=(XO + 1, XO + 3, XO + 5))), b.Floats(state(Q, 4)),
+                   b.Floats(out(at + 1, 3)), b.Floats(state(RATE, 3)), b.Floats(state(BG, 3))))
 
 
 def _imu_functions() -> tuple:
@@ -257,7 +258,7 @@ def _imu_functions() -> tuple:
                     b.Numbers("accel", 3, bound=ACC_LIMIT), b.Numbers("gyro", 3, bound=GYRO_LIMIT)),
             calls=(b.Call("imu_step", (b.Part("consts"), b.Part("state"), b.Part("dt"), b.Part("accel"),
                                        b.Part("gyro")), stores=(("state", 0, new_state(0, N_STATE)),)),),
-            result=b.Pack((b.Float(new_state(N_STATE)), b.Float(new_state(N_STATE + 1)), b.Float(new_state(N_STATE + 2)),
+            result=b.Pack((*(b.Float(new_state(N_STATE + i)) for i in range(3)),
                            _packed_output(new_state, new_state, N_STATE + 3)))),
         b.Function(
             "output_step", "output_step(state) -> (finite, position, velocity, quaternion, euler, rate, gyro_bias)"

@@ -51,11 +51,11 @@ def delayed_step(s, x, ops=FLOAT_OPS) -> tuple:
 
 # ---------------------------------------------------------------------- position measurements
 # The fusions of the delayed filter (the covariance's propagation, gain and update, then the
-# estimator's corrections, in that order; firmware_py.estimation.kalman holds the covariance). Each takes the axis covariance's upper
-# triangle ``u`` and returns the state, the new ``u``, ``applied`` and the innovations: not
-# applied (state unchanged but for the covariance's propagation) when the measurement is
-# gated, the filter not initialised, or (barometer) the offset not set; the estimator then
-# takes its rare path (resets) in Python.
+# estimator's corrections, in that order; firmware_py.estimation.kalman holds the covariance).
+# Each takes the axis covariance's upper triangle ``u`` and returns the state, the new ``u``,
+# ``applied`` and the innovations: not applied (state unchanged but for the covariance's
+# propagation) when the measurement is gated, the filter not initialised, or (barometer) the
+# offset not set; the estimator then takes its rare path (resets) in Python.
 
 
 def fuse_h_pos(s, c, ops=FLOAT_OPS) -> tuple:

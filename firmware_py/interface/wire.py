@@ -17,8 +17,10 @@ from firmware_py.codegen.bindings import numeric_fields, record_fields
 
 from .messages import ActuatorCommand, SensorFrame
 
-__all__ = ["EXTENSION", "NATIVE", "generate_c", "wire", "wire_command", "wire_command_of", "wire_command_python", "wire_frame",
-           "wire_frame_python"]
+__all__ = [
+    "EXTENSION", "NATIVE", "generate_c", "wire", "wire_command", "wire_command_of", "wire_command_python",
+    "wire_frame", "wire_frame_python",
+]
 
 log = logging.getLogger(__name__)
 

@@ -23,8 +23,10 @@ from pathlib import Path
 from firmware_py.codegen import FLOAT_OPS
 from firmware_py.codegen import bindings as b
 
-__all__ = ["EXTENSION", "FIGURE8_CONSTS", "N_CONSTS", "NATIVE", "figure8", "figure8_envelope", "figure8_point", "figure8_python",
-           "generate_c", "smoothstep9"]
+__all__ = [
+    "EXTENSION", "FIGURE8_CONSTS", "N_CONSTS", "NATIVE", "figure8", "figure8_envelope", "figure8_point",
+    "figure8_python", "generate_c", "smoothstep9",
+]
 
 log = logging.getLogger(__name__)
 

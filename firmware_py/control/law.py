@@ -7,7 +7,7 @@ the low-pass, the thrust and yaw rows, the thrust clamp, the allocation
 (:func:`~firmware_py.control.allocation.allocate_wrench`) and the anti-windup integrals.
 It is scalar Python in the subset :mod:`firmware_py.codegen` traces: the configuration (gains,
 limits, physical constants and the on/off switches) is an input, so one generated C
-function covers every design. ``python -m firmware_py.control.law`` writes
+function covers every design. ``python -m firmware_py.codegen`` writes
 ``firmware_py/control/_native.c``, which the package build compiles into the extension
 ``firmware_py.control._native``; without a C compiler, with a stale build, or with
 ``MMC_NATIVE=0``, :func:`step` is the interpreted :func:`step_python`. Both give
@@ -29,13 +29,15 @@ from array import array
 from pathlib import Path
 from typing import NamedTuple
 
-from firmware_py.codegen import FLOAT_OPS, digest, emit_c, load_native, module_definition, write_or_check
+from firmware_py.codegen import FLOAT_OPS
+from firmware_py.codegen import bindings as b
+from firmware_py.codegen.rotation import rotation_matrix
 from firmware_py.navigation.flatness import flat_state
 
 from .allocation import INVALID_INPUT, NO_COLLECTIVE, AllocationConstants, allocate_wrench, safe_speed
 
 __all__ = [
-    "INPUT_FIELDS", "LawConstants", "LawState", "N_CONSTS", "N_INPUTS", "N_RESULTS", "N_STATE", "NATIVE",
+    "EXTENSION", "INPUT_FIELDS", "LawConstants", "LawState", "N_CONSTS", "N_INPUTS", "N_RESULTS", "N_STATE", "NATIVE",
     "RESULT_FIELDS", "control_step", "generate_c", "initial_state", "pack_consts", "step", "step_python",
 ]
 
@@ -265,12 +267,7 @@ def _valid_step(a: AllocationConstants, c: LawConstants, s: LawState, x, ops) ->
                                                (c, s, thr_ff, tx_ff, ty_ff, tz_ff, n_dot, dt, stepping, ops))
 
     # 2. Errors.
-    xx, yy, zz = qx * qx, qy * qy, qz * qz
-    xy, xz, yz = qx * qy, qx * qz, qy * qz
-    qwx, qwy, qwz = qw * qx, qw * qy, qw * qz
-    r00, r01, r02 = 1.0 - 2.0 * (yy + zz), 2.0 * (xy - qwz), 2.0 * (xz + qwy)
-    r10, r11, r12 = 2.0 * (xy + qwz), 1.0 - 2.0 * (xx + zz), 2.0 * (yz - qwx)
-    r20, r21, r22 = 2.0 * (xz - qwy), 2.0 * (yz + qwx), 1.0 - 2.0 * (xx + yy)
+    r00, r01, r02, r10, r11, r12, r20, r21, r22 = rotation_matrix(qw, qx, qy, qz)
     hn = ops.sqrt(r00 * r00 + r10 * r10)
     ch, sh = ops.cond(hn > 1e-6, _heading_of_body, _heading_of_reference, (r00, r10, hn, ryaw, ops))
     ex, ey, ez_raw = px - rpx, py - rpy, pz - rpz
@@ -442,104 +439,27 @@ def step_python(consts, state, *inputs) -> tuple:
     return out[N_STATE:]
 
 
-# ---------------------------------------------------------------------- code generation
-_TEMPLATE = r"""
-static const char LAW_DIGEST[] = "{digest}";
-
-/* Append obj, a number or a tuple or list of numbers, to x[*n]. */
-static int append_input(PyObject *obj, double *x, int *n)
-{{
-    PyObject *single[1] = {{obj}};
-    PyObject **items = single;
-    Py_ssize_t size = 1;
-    if (PyTuple_Check(obj) || PyList_Check(obj)) {{
-        size = PySequence_Fast_GET_SIZE(obj);
-        items = PySequence_Fast_ITEMS(obj);
-    }}
-    if (*n + size > STEP_INPUTS) {{
-        PyErr_Format(PyExc_ValueError, "step needs %d inputs, got more", STEP_INPUTS);
-        return -1;
-    }}
-    for (Py_ssize_t i = 0; i < size; i++) {{
-        double value = PyFloat_CheckExact(items[i]) ? PyFloat_AS_DOUBLE(items[i]) : PyFloat_AsDouble(items[i]);
-        if (value == -1.0 && PyErr_Occurred())
-            return -1;
-        x[(*n)++] = value;
-    }}
-    return 0;
-}}
-
-PyDoc_STRVAR(step_doc,
-"step(consts, state, *inputs) -> tuple\n\n"
-"One step of firmware_py.control.law.control_step: consts and state are buffers of doubles\n"
-"(state is updated in place), the inputs numbers or tuples of numbers; returns the results.");
-
-static PyObject *py_step(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
-{{
-    if (nargs < 2) {{
-        PyErr_SetString(PyExc_TypeError, "step(consts, state, *inputs)");
-        return NULL;
-    }}
-    double in[STEP_IN], out[STEP_OUT];
-    int n = 0;
-    for (Py_ssize_t i = 2; i < nargs; i++)
-        if (append_input(args[i], in + NC + NS, &n) < 0)
-            return NULL;
-    if (n != STEP_INPUTS) {{
-        PyErr_Format(PyExc_ValueError, "step needs %d inputs, got %d", STEP_INPUTS, n);
-        return NULL;
-    }}
-    Py_buffer cb, sb;
-    if (get_doubles(args[0], &cb, 0, NC, "consts") < 0)
-        return NULL;
-    if (get_doubles(args[1], &sb, 1, NS, "state") < 0) {{
-        PyBuffer_Release(&cb);
-        return NULL;
-    }}
-    memcpy(in, cb.buf, NC * sizeof(double));
-    memcpy(in + NC, sb.buf, NS * sizeof(double));
-    step(in, out);
-    memcpy(sb.buf, out, NS * sizeof(double));
-    PyBuffer_Release(&cb);
-    PyBuffer_Release(&sb);
-    PyObject *result = PyTuple_New(STEP_OUT - NS);
-    for (int i = 0; result != NULL && i < STEP_OUT - NS; i++) {{
-        PyObject *v = PyFloat_FromDouble(out[NS + i]);
-        if (v == NULL) {{
-            Py_CLEAR(result);
-            break;
-        }}
-        PyTuple_SET_ITEM(result, i, v);
-    }}
-    return result;
-}}
-
-"""
-
-#: The extension's method table, module and init function.
-_MODULE = module_definition(
-    "firmware_py.control._native", "Compiled firmware_py.control.law (generated by python -m firmware_py.control.law).",
-    [("step", "py_step", "step_doc")], "law_digest", "LAW_DIGEST")
-
-
-_HEADER = """Generated by `python -m firmware_py.control.law` from firmware_py/control/law.py,
+# ---------------------------------------------------------------------- the compiled extension
+EXTENSION = b.Extension(
+    module="firmware_py.control._native", source=Path(__file__).with_name("_native.c"), what="the control law",
+    header="""Generated by `python -m firmware_py.codegen` from firmware_py/control/law.py,
 firmware_py/control/allocation.py and firmware_py/navigation/flatness.py: do not edit.
 Compile without floating-point contraction (-ffp-contract=off) so that the results are
-bit-identical to the interpreted law."""
+bit-identical to the interpreted law.""",
+    kernels=(b.Kernel("step", _step_flat, N_CONSTS + N_STATE + N_INPUTS),),
+    functions=(b.Function(
+        "step", "step(consts, state, *inputs) -> tuple\n\n"
+        "One step of firmware_py.control.law.control_step: consts and state are buffers of doubles\n"
+        "(state is updated in place), the inputs numbers or tuples of numbers; returns the results.",
+        params=(b.Buffer("consts", N_CONSTS), b.Buffer("state", N_STATE, writable=True),
+                b.Flattened("inputs", N_INPUTS)),
+        calls=(b.Call("step", (b.Part("consts"), b.Part("state"), b.Part("inputs")),
+                      stores=(("state", 0, b.Out("step", 0, N_STATE)),)),),
+        result=b.Floats(b.Out("step", N_STATE, None))),),
+)
+"""The compiled extension: its traced function and its Python function (see :mod:`firmware_py.codegen.bindings`)."""
 
-_SOURCE = Path(__file__).with_name("_native.c")
-
-
-def generate_c() -> str:
-    """The C source of ``firmware_py.control._native`` for the current law."""
-
-    body = emit_c({"step": (_step_flat, N_CONSTS + N_STATE + N_INPUTS)}, _HEADER, "")
-    sizes = f"#define NC {N_CONSTS}\n#define NS {N_STATE}\n#define STEP_INPUTS {N_INPUTS}\n"
-    # The digest covers the bindings too: a build with other call signatures is refused.
-    return body + sizes + _TEMPLATE.format(digest=digest(body + sizes + _TEMPLATE.format(digest="") + _MODULE)) + _MODULE
-
-
-NATIVE = load_native("firmware_py.control._native", _SOURCE, "law_digest", "the control law")
+NATIVE = EXTENSION.load()
 """The compiled law, or None (then :func:`step` is interpreted)."""
 
 step = NATIVE.step if NATIVE is not None else step_python
@@ -549,9 +469,6 @@ step = NATIVE.step if NATIVE is not None else step_python
 list) of numbers, together :data:`INPUT_FIELDS` in order; returns :data:`RESULT_FIELDS`."""
 
 
-def _main(argv=None) -> int:
-    return write_or_check(_SOURCE, generate_c(), argv, "Regenerate firmware_py/control/_native.c from the control law.")
-
-
-if __name__ == "__main__":
-    raise SystemExit(_main())
+def generate_c() -> str:
+    """The C source of ``firmware_py.control._native`` for the current law."""
+    return EXTENSION.generate_c()

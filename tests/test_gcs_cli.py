@@ -442,7 +442,9 @@ def test_quick_start_after_a_long_wait_on_the_ground(tmp_path):
     rms = float(np.sqrt(np.mean(vertical**2)))
     heights = ground - table["truth_z_m"][window]
     assert rms < 0.35, f"true height off the figure-8's by {rms:.2f} m RMS"
-    assert 0.2 < float(heights.min()) and float(heights.max()) < 2.8, (heights.min(), heights.max())
+    # the low point is 0.5 m above the take-off height: the barometer's drift since arming (about 0.2 m, 1 SD,
+    # over the flight) may take some of that, never all of it (0 is the frame centre at rest on its gear)
+    assert 0.05 < float(heights.min()) and float(heights.max()) < 2.8, (heights.min(), heights.max())
     assert table["armed"][-1] == 0
 
 

@@ -1,4 +1,5 @@
-"""Test tiers (markers), the import path of the shared helpers (tests/support/), a private state folder.
+"""Test tiers (markers), the import path of the shared helpers (tests/support/), a private state folder, and the
+in-process vehicle fixtures of the MAVLink protocol tests.
 
 * ``slow``: an in-process flight or a statistics run that takes a second or more;
 * ``process``: starts programs (the SITL, the ground station, a flooder) as child processes;
@@ -42,3 +43,22 @@ def _private_state_folder(tmp_path_factory):
         os.environ.pop("XDG_STATE_HOME", None)
     else:
         os.environ["XDG_STATE_HOME"] = before
+
+
+@pytest.fixture
+def vehicle():
+    """An in-process vehicle with its ground-station service on loopback UDP (tests/support/gcs_harness.py)."""
+    from support.gcs_harness import make_vehicle
+
+    v = make_vehicle()
+    try:
+        yield v
+    finally:
+        v.close()
+
+
+@pytest.fixture
+def flying(vehicle):
+    """The same vehicle, armed and hovering 1.5 m up."""
+    vehicle.arm_and_take_off(1.5)
+    return vehicle

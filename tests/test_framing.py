@@ -1,20 +1,15 @@
-"""The sim link's codec and framing: byte-exact with pymavlink, bad input counted, the UDP endpoint, the options."""
+"""The sim link's codec and framing: byte-exact with pymavlink, bad input counted (transport: test_transport.py)."""
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import math
 import os
 import random
-import socket
 import struct
 import shutil
-import subprocess
 import sys
 import sysconfig
-import threading
-import time
 from pathlib import Path
 
 import numpy as np
@@ -37,8 +32,6 @@ from firmware_py.interface.ids import (
     ID_HIL_ACTUATOR_CONTROLS, ID_HIL_GPS, ID_HIL_SENSOR, ID_HIL_STATE_QUATERNION, ID_STATUSTEXT, VEHICLE_COMPONENT,
 )
 from firmware_py.interface.messages import ActuatorCommand
-from firmware_py.interface.process import SPIN_AUTO_S, format_spin, parse_cpus, parse_spin, pin_cpus
-from firmware_py.interface.transport import LinkError, UdpEndpoint
 from sitl.plant import Plant
 from sitl.sensors import SensorSuite
 
@@ -525,97 +518,3 @@ def test_quantise_functions_equal_encode_then_decode(codec):
         (_, wire), = answers.parse(Packer(1, AUTOPILOT_COMPONENT).pack([command_message(command, k, SCALE)]))
         assert _bits(quantise_command(command, SCALE)) == _bits(command_from_message(wire, SCALE))
         assert wire[0] == k and len(wire) == 19
-
-
-def test_endpoint_receive_waits_within_its_timeout_and_never_blocks_on_zero():
-    stats = LinkStats()
-    endpoint = UdpEndpoint(0, stats)
-    try:
-        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as peer:
-            peer.bind(("127.0.0.1", 0))
-            t0 = time.perf_counter()
-            assert endpoint.receive(0.0) is None
-            assert endpoint.receive(0.03) is None
-            waited = time.perf_counter() - t0
-            assert 0.03 <= waited < 0.5
-            peer.sendto(b"one", endpoint.address)
-            peer.sendto(b"two", endpoint.address)
-            deadline = time.monotonic() + 2.0
-            got = endpoint.receive(1.0)
-            assert got == (b"one", peer.getsockname())
-            while (second := endpoint.receive(0.0)) is None and time.monotonic() < deadline:
-                pass  # loopback delivery is immediate; this only guards a slow machine
-            assert second == (b"two", peer.getsockname())
-            t0 = time.perf_counter()
-            assert endpoint.receive(0.002) is None and time.perf_counter() - t0 < 0.5  # shorter after a longer one
-        endpoint.send(b"x" * 10, ("127.0.0.1", 9))  # nobody listens: the ICMP error is ignored
-        assert endpoint.receive(0.01) is None
-        assert stats.datagrams_in == 2 and stats.datagrams_out == 1 and stats.send_errors == 0
-    finally:
-        endpoint.close()
-
-
-def test_adaptive_spin_stops_while_the_peer_is_slow_and_resumes_when_it_is_quick():
-    endpoint = UdpEndpoint(0, LinkStats(), SPIN_AUTO_S, spin_adaptive=True)
-    fixed = UdpEndpoint(0, LinkStats(), SPIN_AUTO_S)
-    try:
-        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as peer:
-            peer.bind(("127.0.0.1", 0))
-            assert endpoint.spinning and fixed.spinning
-            assert endpoint.receive(0.02) is None and fixed.receive(0.02) is None  # a slow peer (or none)
-            assert not endpoint.spinning and fixed.spinning
-            assert endpoint.receive(0.0) is None and not endpoint.spinning  # a poll decides nothing
-            for _ in range(20):  # a receive preempted for longer than the spin would not count: retry
-                peer.sendto(b"quick", endpoint.address)
-                time.sleep(0.01)  # queued before the receive starts: it completes at once
-                assert endpoint.receive(1.0) == (b"quick", peer.getsockname())
-                if endpoint.spinning:
-                    break
-            assert endpoint.spinning
-            timer = threading.Timer(0.02, peer.sendto, (b"late", endpoint.address))
-            timer.start()
-            try:
-                assert endpoint.receive(1.0) == (b"late", peer.getsockname())  # 20 ms: longer than the spin
-            finally:
-                timer.join()
-            assert not endpoint.spinning
-    finally:
-        endpoint.close()
-        fixed.close()
-    off = UdpEndpoint(0, LinkStats(), 0.0, spin_adaptive=True)
-    try:
-        assert not off.spinning
-    finally:
-        off.close()
-
-
-@pytest.mark.process
-def test_spin_option_takes_auto_or_seconds():
-    assert parse_spin("auto") == (SPIN_AUTO_S, True) == parse_spin(" AUTO ")
-    assert parse_spin("0") == (0.0, False) and parse_spin("0.002") == (0.002, False)
-    for spin in (parse_spin("auto"), parse_spin("0.002"), parse_spin("0")):
-        assert parse_spin(format_spin(spin)) == spin
-    for bad in ("", "fast", "-0.1", "nan", "inf", "2"):
-        with pytest.raises(argparse.ArgumentTypeError):
-            parse_spin(bad)
-    result = subprocess.run([PY, "-m", "sitl.vehicle_main", "--spin", "fast"], cwd=ROOT, capture_output=True,
-                            text=True, timeout=60)
-    assert result.returncode == 2 and "--spin: must be 'auto' or seconds" in result.stderr
-
-
-def test_cpu_lists_parse_like_taskset():
-    assert parse_cpus("0") == {0}
-    assert parse_cpus("0,2-4") == {0, 2, 3, 4}
-    for bad in ("", "a", "-1", "3-1", "0,,1"):
-        with pytest.raises(argparse.ArgumentTypeError):
-            parse_cpus(bad)
-    allowed = os.sched_getaffinity(0)
-    try:
-        pin_cpus(None)
-        assert os.sched_getaffinity(0) == allowed
-        pin_cpus({min(allowed)})
-        assert os.sched_getaffinity(0) == {min(allowed)}
-        with pytest.raises(LinkError, match="cannot pin to CPU 4096"):
-            pin_cpus({4096})
-    finally:
-        os.sched_setaffinity(0, allowed)

@@ -12,6 +12,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 
+
 from firmware_py.autopilot import Autopilot
 from firmware_py.mavlink import GcsService, LinkConfig
 from firmware_py.mavlink.dialect import mavlink
@@ -251,3 +252,14 @@ class Runner:
                 return
             time.sleep(0.01)
         raise AssertionError(f"{what} not met within {timeout_wall_s} s (vehicle t = {self.vehicle.time_s:.2f} s)")
+
+
+# ---------------------------------------------------------------------------------- commands
+def ack_of(vehicle, client, command, since=None, timeout_s=1.0):
+    return vehicle.wait_message(client, "COMMAND_ACK", lambda m: m.command == command, timeout_s, since)
+
+
+def send_command(vehicle, client, command, *params, **kw):
+    since = len(client.received)
+    client.command_long(command, *params, **kw)
+    return ack_of(vehicle, client, command, since)

@@ -5,10 +5,15 @@ A :class:`SensorSuite` turns the plant's :class:`~firmware_py.interface.messages
 (one :meth:`SensorSuite.sample` per IMU frame, 250 Hz by default); the suite decides from
 ``truth.time_s`` when the slower sensors are due:
 
-* IMU, every frame: accelerometer = ``truth.specific_force_imu_frd_m_s2`` (the plant's
-  exact specific force at the IMU) and gyroscope = ``truth.angular_velocity_frd_rad_s``,
-  each plus white noise (a noise density, so the per-sample standard deviation is
-  ``density / sqrt(dt)``), a turn-on bias and a bias random walk.
+* IMU, every frame: accelerometer = the mean specific force at the IMU over the interval
+  since the previous frame (:func:`interval_specific_force`: the change of the IMU point's
+  velocity, as a delta-velocity IMU integrates it; the first frame takes the plant's
+  instantaneous ``truth.specific_force_imu_frd_m_s2``) and gyroscope =
+  ``truth.angular_velocity_frd_rad_s``, each plus white noise (a noise density, so the
+  per-sample standard deviation is ``density / sqrt(dt)``), a turn-on bias and a bias
+  random walk. The interval mean matters because the first-order mass servos change speed
+  abruptly whenever their command steps: the frame recoils with a velocity step (an
+  impulse) that a point sample of the acceleration never sees (docs/sensors-estimation.md).
 * Magnetometer: the home location's earth field, a fixed NED vector, rotated into the
   body, plus a turn-on (hard-iron residual) bias and white noise.
 * Barometer: ISA pressure (:mod:`sitl.atmosphere`) at the true altitude AMSL plus a turn-on
@@ -50,7 +55,8 @@ from firmware_py.interface.geodesy import Home, ned_to_geodetic
 from firmware_py.interface.messages import GpsFix, PoseFix, SensorFrame, TruthState
 from sitl import atmosphere, sensor_kernel
 
-__all__ = ["GnssConfig", "PoseConfig", "PRESETS", "SensorConfig", "SensorSuite", "preset"]
+__all__ = ["GnssConfig", "PoseConfig", "PRESETS", "SensorConfig", "SensorSuite", "imu_motion", "interval_specific_force",
+           "preset"]
 
 log = logging.getLogger(__name__)
 
@@ -270,6 +276,59 @@ def preset(name: str, *, perfect: bool = False, **changes: object) -> SensorConf
     return dataclasses.replace(table[name], perfect=perfect, **changes)
 
 
+def imu_motion(truth: TruthState, imu_frd_m: tuple[float, float, float]) -> tuple[float, ...]:
+    """Velocity of the IMU point (NED) and the attitude: ``(vn, ve, vd, qw, qx, qy, qz)``.
+
+    ``v_imu = v_frame + R (omega x r_imu)``, ``r_imu`` the IMU position from the frame centre (FRD).
+    """
+    rx, ry, rz = imu_frd_m
+    wx, wy, wz = truth.angular_velocity_frd_rad_s
+    cx, cy, cz = wy * rz - wz * ry, wz * rx - wx * rz, wx * ry - wy * rx
+    qw, qx, qy, qz = truth.quaternion_wxyz
+    # R c = c + 2 qw (u x c) + 2 u x (u x c), u = (qx, qy, qz)
+    tx, ty, tz = 2.0 * (qy * cz - qz * cy), 2.0 * (qz * cx - qx * cz), 2.0 * (qx * cy - qy * cx)
+    vn, ve, vd = truth.velocity_ned_m_s
+    return (vn + cx + qw * tx + (qy * tz - qz * ty), ve + cy + qw * ty + (qz * tx - qx * tz),
+            vd + cz + qw * tz + (qx * ty - qy * tx), qw, qx, qy, qz)
+
+
+def interval_specific_force(before: tuple[float, ...], after: tuple[float, ...], dt_s: float,
+                            gravity_m_s2: float) -> tuple[float, float, float]:
+    """Mean specific force at the IMU over an interval (FRD), from :func:`imu_motion` at its ends.
+
+    ``R_mid^T (delta v_imu / dt - g)``, ``R_mid`` the attitude half-way (the normalised sum of
+    the two quaternions): what a delta-velocity accelerometer reports, including the velocity
+    steps of the frame (a mass servo changing speed abruptly) that a point sample misses. The
+    rotation over one IMU period is small, so the mid-interval attitude is exact to its square.
+    """
+    vn0, ve0, vd0, aw, ax, ay, az = before
+    vn1, ve1, vd1, bw, bx, by, bz = after
+    k = 1.0 / dt_s
+    fn, fe, fd = (vn1 - vn0) * k, (ve1 - ve0) * k, (vd1 - vd0) * k - gravity_m_s2
+    if aw * bw + ax * bx + ay * by + az * bz < 0.0:
+        aw, ax, ay, az = -aw, -ax, -ay, -az
+    qw, qx, qy, qz = aw + bw, ax + bx, ay + by, az + bz
+    n = 1.0 / math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+    qw, qx, qy, qz = qw * n, -qx * n, -qy * n, -qz * n  # the conjugate: NED to body
+    tx, ty, tz = 2.0 * (qy * fd - qz * fe), 2.0 * (qz * fn - qx * fd), 2.0 * (qx * fe - qy * fn)
+    return (fn + qw * tx + (qy * tz - qz * ty), fe + qw * ty + (qz * tx - qx * tz),
+            fd + qw * tz + (qx * ty - qy * tx))
+
+
+class _ImuInput:
+    """What the frame arithmetic reads of the truth, with the accelerometer's interval-mean specific force."""
+
+    __slots__ = ("angular_velocity_frd_rad_s", "mass_position_m", "quaternion_wxyz", "rotor_speed_rad_s",
+                 "specific_force_imu_frd_m_s2")
+
+    def __init__(self, truth: TruthState, specific_force: tuple[float, float, float]) -> None:
+        self.angular_velocity_frd_rad_s = truth.angular_velocity_frd_rad_s
+        self.specific_force_imu_frd_m_s2 = specific_force
+        self.mass_position_m = truth.mass_position_m
+        self.rotor_speed_rad_s = truth.rotor_speed_rad_s
+        self.quaternion_wxyz = truth.quaternion_wxyz
+
+
 class SensorSuite:
     """All sensors of the vehicle, sampled once per IMU frame.
 
@@ -278,8 +337,9 @@ class SensorSuite:
     config : SensorConfig or str, optional
         Configuration, or the name of a preset.
     airframe : Airframe, optional
-        The vehicle (its name and IMU position are recorded; the plant has already
-        applied the IMU position to the specific force). Default: the reference airframe.
+        The vehicle (its name and IMU position are recorded; the IMU position and gravity
+        give the accelerometer's interval mean, so they must be the plant's). Default: the
+        reference airframe.
     home : Home, optional
         NED origin for the GNSS conversion and the altitude AMSL.
     seed : int, optional
@@ -347,6 +407,10 @@ class SensorSuite:
         self._baro_walk = k * c.baro_drift_pa_rts
         self._last_us: int | None = None
         self._nominal_dt = 1.0 / c.imu_rate_hz
+        self._imu_m = self.airframe.imu_position_m
+        self._gravity = self.airframe.gravity_m_s2
+        self._imu_before: tuple[float, ...] | None = None  # imu_motion at the previous frame
+        self._imu_before_s = 0.0
 
         self._mag_period_us = max(1, round(1e6 / c.mag_rate_hz))
         self._baro_period_us = max(1, round(1e6 / c.baro_rate_hz))
@@ -399,7 +463,9 @@ class SensorSuite:
         Parameters
         ----------
         truth : TruthState
-            Plant state at the frame's instant; successive calls must not go back in time.
+            Plant state at the frame's instant; successive calls must not go back in time
+            (a call that does restarts the accelerometer's interval: it reads the truth's
+            instantaneous specific force, as in the first frame).
 
         Returns
         -------
@@ -423,7 +489,13 @@ class SensorSuite:
         baro_updated = t_us >= self._baro_due_us
         if baro_updated:
             self._sample_baro(truth, t_us, i)
-        return self._frame(self._state, self._block, i, truth, dt, t_us, mag_updated, baro_updated, self._baro, gps,
+        motion = imu_motion(truth, self._imu_m)
+        before, t_before = self._imu_before, self._imu_before_s
+        self._imu_before, self._imu_before_s = motion, truth.time_s
+        imu_in = truth
+        if before is not None and truth.time_s > t_before:
+            imu_in = _ImuInput(truth, interval_specific_force(before, motion, truth.time_s - t_before, self._gravity))
+        return self._frame(self._state, self._block, i, imu_in, dt, t_us, mag_updated, baro_updated, self._baro, gps,
                            pose)
 
     @property

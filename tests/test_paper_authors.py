@@ -4,14 +4,14 @@ independent re-implementation of the authors' closed loop (bench/authors_model.p
 One module fixture flies the setting under the nominal plant and Table 1's conditions with both
 controllers (ten SITL runs, two at a time). Before issue 13 the paper's controller "diverged"
 under cond1/2/4 (it sagged into the ground of the realistic setting); here it must stay bounded,
-sag by its thrust deficit over its altitude gain, and agree with the re-implementation.
+sag by its thrust deficit over its altitude gain, and agree with the re-implementation, under
+cond3 too (it flipped while the accelerometer was a point sample: tests/test_paper_cond3.py).
 """
 
 from __future__ import annotations
 
 import importlib.util
 import json
-import math
 import os
 import sys
 from pathlib import Path
@@ -24,8 +24,8 @@ from gcs.report import validate_summary
 pytestmark = [pytest.mark.process, pytest.mark.slow]
 
 REPO = Path(__file__).resolve().parents[1]
-#: Conditions whose re-implementation result the SITL must match within 10 %.
-AGREEING = ("nominal", "cond1", "cond2", "cond4")
+#: Conditions whose re-implementation result the SITL must match within 10 %: all of them.
+AGREEING = ("nominal", "cond1", "cond2", "cond3", "cond4")
 
 
 def _authors_model():
@@ -83,9 +83,13 @@ def test_lqr_within_two_centimetres_and_ten_times_better(authors_runs, condition
     assert paper["rmse_m"] >= 10.0 * lqr["rmse_m"]
 
 
-@pytest.mark.xfail(strict=True, reason="cond3: the SITL's baseline diverges from the 5 deg hover roll where the "
-                                       "re-implementation stays bounded (docs/control.md, open)")
-def test_cond3_baseline_stays_bounded(authors_runs):
+def test_cond3_baseline_stays_bounded_from_the_rolled_hover(authors_runs, reimplementation):
+    """cond3's hover is rolled by the tilt; the paper's controller starts there with its masses on the stop."""
     _, _, runs = authors_runs
     run = runs[("cond3", "paper")]
-    assert run["failure"] == "" and run["rmse_m"] < 1.0 and not math.isnan(run["rmse_m"])
+    assert run["failure"] == "" and not run["flipped"] and run["status"] == "ok"
+    assert run["rmse_m"] == pytest.approx(reimplementation["cond3"]["rmse_m"], rel=0.10)
+    # The re-implementation gives the same RMS from the level start (the paper's X(0) = 0) and from the hover.
+    model = _authors_model()
+    hover = model.rms_error(model.simulate("cond3", hover_start=True))
+    assert hover["rmse_m"] == pytest.approx(reimplementation["cond3"]["rmse_m"], rel=0.01)

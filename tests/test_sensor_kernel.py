@@ -16,11 +16,12 @@ import numpy as np
 import pytest
 
 from firmware_py.codegen import load_native, plain_slotted
+from firmware_py.interface.airframe import reference_airframe
 from firmware_py.interface.geodesy import Home, ned_to_geodetic
 from firmware_py.interface.messages import ActuatorCommand, GpsFix, PoseFix, SensorFrame, TruthState
 from sitl import atmosphere, sensor_kernel
 from sitl.plant import Plant
-from sitl.sensors import PRESETS, SensorSuite, preset
+from sitl.sensors import PRESETS, SensorSuite, imu_motion, interval_specific_force, preset
 
 native = pytest.mark.skipif(sensor_kernel.NATIVE is None, reason="sitl._sensors_native is not built here")
 
@@ -29,10 +30,12 @@ _FRAME_BLOCK_ROWS = 1024
 _EVENT_BLOCK = 4096
 _BARO_ALT_MIN_M = -4900.0
 _BARO_ALT_MAX_M = 10900.0
+REFERENCE_IMU_M, REFERENCE_GRAVITY = reference_airframe().imu_position_m, reference_airframe().gravity_m_s2
 
 
 class _ReferenceSuite:
-    """SensorSuite's sampling as it was before sitl.sensor_kernel (pure Python, verbatim)."""
+    """SensorSuite's sampling as it was before sitl.sensor_kernel (pure Python, verbatim), with the
+    accelerometer's input since made the interval mean (sitl.sensors.interval_specific_force)."""
 
     def __init__(self, config, home: Home, seed: int) -> None:
         self.config, self.home, self.seed = config, home, seed
@@ -76,6 +79,8 @@ class _ReferenceSuite:
         self._scales = (0.0, 0.0, 0.0, 0.0)
         self._last_us: int | None = None
         self._nominal_dt = 1.0 / c.imu_rate_hz
+        self._imu_before = None
+        self._imu_before_s = 0.0
 
         self._mag_period_us = max(1, round(1e6 / c.mag_rate_hz))
         self._baro_period_us = max(1, round(1e6 / c.baro_rate_hz))
@@ -163,6 +168,11 @@ class _ReferenceSuite:
         self._accel_bias = (bax, bay, baz)
         wx, wy, wz = truth.angular_velocity_frd_rad_s
         fx, fy, fz = truth.specific_force_imu_frd_m_s2
+        motion = imu_motion(truth, REFERENCE_IMU_M)
+        if self._imu_before is not None and truth.time_s > self._imu_before_s:
+            fx, fy, fz = interval_specific_force(self._imu_before, motion, truth.time_s - self._imu_before_s,
+                                                 REFERENCE_GRAVITY)
+        self._imu_before, self._imu_before_s = motion, truth.time_s
         gyro = (wx + bgx + gs * n0, wy + bgy + gs * n1, wz + bgz + gs * n2)
         accel = (fx + bax + acs * n6, fy + bay + acs * n7, fz + baz + acs * n8)
         chi, ups = truth.mass_position_m

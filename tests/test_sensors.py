@@ -9,9 +9,11 @@ import math
 import numpy as np
 import pytest
 
+from firmware_py.interface.airframe import reference_airframe
 from firmware_py.interface.geodesy import Home, geodetic_to_ned
-from firmware_py.interface.messages import TruthState
+from firmware_py.interface.messages import ActuatorCommand, TruthState
 from sitl import atmosphere
+from sitl.plant import Plant
 from sitl.sensors import PRESETS, GnssConfig, PoseConfig, SensorConfig, SensorSuite, preset
 
 HOME = Home()
@@ -52,6 +54,26 @@ def _rotate_inverse(q, v):
         [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
     ])
     return r.T @ np.asarray(v)
+
+
+def _interval_mean_accel(before: TruthState, after: TruthState, airframe=None) -> np.ndarray:
+    """The mean specific force at the IMU between two truths, by matrices: R_mid^T (delta v_imu / dt - g)."""
+    airframe = airframe or reference_airframe()
+    r_imu = np.array(airframe.imu_position_m)
+
+    def v_imu(t):  # frame-centre velocity + R (omega x r_imu); R = (R^T)^T of the conjugate
+        return np.array(t.velocity_ned_m_s) + _rotate_inverse(_conjugate(t.quaternion_wxyz),
+                                                              np.cross(t.angular_velocity_frd_rad_s, r_imu))
+
+    q = np.array(before.quaternion_wxyz) + np.array(after.quaternion_wxyz)
+    q /= np.linalg.norm(q)
+    a = (v_imu(after) - v_imu(before)) / (after.time_s - before.time_s) - [0.0, 0.0, airframe.gravity_m_s2]
+    return _rotate_inverse(q, a)
+
+
+def _conjugate(q):
+    w, x, y, z = q
+    return (w, -x, -y, -z)
 
 
 # ----------------------------------------------------------------------------- atmosphere
@@ -120,9 +142,13 @@ def test_perfect_mode_reproduces_truth(name):
     config = preset(name, perfect=True)
     suite, truths, frames = _run(config, 2.0)
     n_gps = n_pose = 0
-    for truth, f in zip(truths, frames):
+    for k, (truth, f) in enumerate(zip(truths, frames)):
         assert f.time_us == round(truth.time_s * 1e6)
-        assert f.accel_frd_m_s2 == truth.specific_force_imu_frd_m_s2
+        # the accelerometer: the mean specific force since the previous frame (the first: the truth's own)
+        if k == 0:
+            assert f.accel_frd_m_s2 == truth.specific_force_imu_frd_m_s2
+        else:
+            assert np.allclose(f.accel_frd_m_s2, _interval_mean_accel(truths[k - 1], truth), rtol=0.0, atol=1e-9)
         assert f.gyro_frd_rad_s == truth.angular_velocity_frd_rad_s
         assert f.servo_position_m == truth.mass_position_m
         assert f.rotor_speed_rad_s == truth.rotor_speed_rad_s
@@ -345,3 +371,41 @@ def test_rotor_speed_telemetry_never_negative():
     assert min(min(s) for s in speeds) == 0.0 and max(max(s) for s in speeds) > 0.0
 
 
+
+
+# ----------------------------------------------------------------------------- accelerometer
+def test_accelerometer_integrates_the_recoil_of_a_mass_step():
+    """A first-order servo changes speed abruptly when its command steps: the frame recoils with a
+    velocity step (the CoG does not move). The accelerometer's samples, integrated, give the IMU
+    point's velocity change including that step; a point sample of the acceleration would miss it."""
+    airframe = reference_airframe()
+    plant = Plant(airframe, on_ground=False, position_ned_m=(0.0, 0.0, -10.0))
+    suite = SensorSuite(preset("mocap", perfect=True), airframe, HOME)
+    om = airframe.hover_rotor_speed_rad_s
+    dt = 0.004
+    truths, frames = [plant.truth], [suite.sample(plant.truth)]
+    for k in range(30):  # a 5 cm step of the roll masses at the first frame, held
+        truths.append(plant.step(ActuatorCommand((om, om), (0.0, 0.05)), dt))
+        frames.append(suite.sample(truths[-1]))
+    ups_rate = truths[1].mass_velocity_m_s[1]
+    recoil = 2.0 * airframe.mass_ratio * ups_rate  # the frame's velocity step, m/s
+    assert recoil > 0.01  # 2 mu x (slew-limited) mass speed: far above the accelerometer's resolution here
+    # Over the first frame: the mean specific force is the frame's velocity change over dt.
+    r = _rotate_inverse(truths[1].quaternion_wxyz, [0.0, 0.0, airframe.gravity_m_s2])
+    dv_body = (np.array(frames[1].accel_frd_m_s2) + r) * dt
+    dv_true = _rotate_inverse(truths[1].quaternion_wxyz,
+                              np.subtract(truths[1].velocity_ned_m_s, truths[0].velocity_ned_m_s))
+    assert np.allclose(dv_body, dv_true, atol=1e-6)
+    assert dv_body[1] == pytest.approx(-recoil, rel=0.2)  # mostly the recoil (the rest: the mass decelerating)
+    # The point sample at the end of the frame sees only the smooth part.
+    point = (np.array(truths[1].specific_force_imu_frd_m_s2) + r) * dt
+    assert abs(point[1] - dv_true[1]) > 0.5 * recoil
+    # Integrated over the whole manoeuvre, the samples give the velocity change of the IMU point.
+    g = np.array([0.0, 0.0, airframe.gravity_m_s2])
+    integral = sum(_rotate_inverse(_conjugate(t.quaternion_wxyz), f.accel_frd_m_s2) + g
+                   for t, f in zip(truths[1:], frames[1:])) * dt
+    r_imu = np.array(airframe.imu_position_m)
+    v_imu = [np.array(t.velocity_ned_m_s) + _rotate_inverse(_conjugate(t.quaternion_wxyz),
+                                                            np.cross(t.angular_velocity_frd_rad_s, r_imu))
+             for t in (truths[0], truths[-1])]
+    assert np.allclose(integral, v_imu[1] - v_imu[0], atol=2e-4)

@@ -21,8 +21,19 @@ Model (frames as the paper's: inertial z up; body x, y, z with thrust along +z):
 * kinematics: ZYX Euler angles (eqs. 6-8);
 * actuators: rotors without lag (the Simulink model sets Omega directly); servos
   ``x' = (sat(u) - x) / tau``, their acceleration ``(sat(u)' - x') / tau`` from the
-  derivative of the (continuous) control law, solved by fixed-point iteration because the
-  accelerations it needs depend, through the mass terms, on the servo accelerations.
+  derivative of the (continuous) control law, approximated by three fixed-point iterations
+  because the accelerations it needs depend, through the mass terms, on the servo
+  accelerations. That coupling is not weak: the frame's recoil ``-2 mu Upsilon''`` in y''
+  reaches u2' through the velocity gain K[1][3], a loop gain of ``2 mu K[1][3] / tau`` (0.94
+  nominal, 1.11 under cond2), so the model carries only part of the recoil. Solved exactly,
+  the RMS over the window is the same to 1e-4 (nominal, cond1, cond3, cond4); under cond2 the
+  exact continuous-time loop cannot be integrated (RK45 does not reach t = 0.3 s): the law
+  feeds back the frame-centre velocity, which holds the recoil ``-2 mu Upsilon'``, and so
+  gives the servo an effective time constant ``tau - 2 mu K[1][3]``, 2.5 ms nominal and
+  negative (-4 ms, unstable) under cond2 (docs/control.md sec. 9);
+* the start: the masses' speed jumps at t = 0 (the law's step into a first-order servo) and
+  the frame's recoil at that instant is not applied; with it the first 0.3 s differ (peak
+  roll) but not the RMS over the window (to 1e-4).
 
 Condition 3 tilts the thrust axis by 5 deg about the body x axis (towards +y body). The
 controller's X uses phi and its rate p: in this experiment theta = psi = q = r = 0 hold
@@ -187,7 +198,7 @@ class _ClosedLoop:
         e_theta_dot = -(qq * math.cos(phi) - rr * math.sin(phi))
         chi_cmd_dot = kp * e_theta_dot + ki * e_theta + nf * (kd * e_theta_dot - d_out)
         ups_free, chi_free = abs(u2) < travel, abs(chi_pid) < travel
-        for _ in range(3):  # the servo accelerations need the state's; both depend on each other weakly
+        for _ in range(3):  # the servo accelerations need the state's and vice versa (see the module docstring)
             hd_z = 4 * m * mu * (ups * chi_dd - chi * ups_dd)
             rhs = (rhs0[0], rhs0[1], rhs0[2] - hd_z)
             pd, qd, rd = _matvec(inv, rhs)

@@ -31,7 +31,8 @@ from firmware_py.interface.ids import (
 )
 from firmware_py.interface.messages import ActuatorCommand, SensorFrame
 from firmware_py.interface.process import (
-    StopRequested, add_link_options, install_stop_handlers, parse_home, pin_cpus, write_stats,
+    StopRequested, add_link_options, add_scenario_options, install_stop_handlers, parse_home, pin_cpus,
+    scenario_conflicts, write_stats,
 )
 from firmware_py.interface.transport import LinkError
 
@@ -152,8 +153,33 @@ def build_parser() -> argparse.ArgumentParser:
     add_link_options(parser)
     parser.add_argument("--vehicle-port", type=int, help="override the vehicle's sim port (default 4560 + instance)")
     parser.add_argument("--bind-port", type=int, default=0, help="local sim-link port (default: any free port)")
+    add_scenario_options(parser)
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     return parser
+
+
+#: The options a scenario describes itself (with their defaults): refused next to ``--scenario``.
+SCENARIO_DESCRIBES = {"--airframe": None, "--controller": None, "--script": None, "--autopilot": "real"}
+
+
+def build_scenario(args: argparse.Namespace, home) -> tuple[FlightSoftware, Airframe]:
+    """The flight software of ``--scenario`` (its script first, then the ground-station links) and its airframe.
+
+    Raises
+    ------
+    ValueError
+        For a bad scenario or options it describes itself.
+    """
+    from firmware_py.interface.scenario import Scenario
+    from firmware_py.scenario_flight import build_scenario_software
+
+    problem = scenario_conflicts(args, SCENARIO_DESCRIBES)
+    if problem:
+        raise ValueError(problem)
+    scenario = Scenario.load(args.scenario)
+    software = build_scenario_software(scenario, home, record_path=args.record)
+    software.services.extend(build_services(args, software))
+    return software, scenario.design_airframe()
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -166,6 +192,9 @@ def main(argv: list[str] | None = None) -> int:
         pin_cpus(args.cpu)
         airframe = load_airframe(args.airframe) if args.airframe else reference_airframe()
         home = parse_home(args.home)
+        problem = scenario_conflicts(args, SCENARIO_DESCRIBES)
+        if problem:
+            raise ValueError(problem)
     except (AirframeError, LinkError, ValueError) as exc:
         log.error("%s", exc)
         return EXIT_USAGE
@@ -174,12 +203,19 @@ def main(argv: list[str] | None = None) -> int:
     if args.api_port is None:
         args.api_port = API_PORT + args.instance
     try:
-        software = build_software(args, airframe, home)
+        if args.scenario:
+            software, airframe = build_scenario(args, home)
+        else:
+            software = build_software(args, airframe, home)
+    except ValueError as exc:  # a bad scenario, named in the message
+        log.error("%s", exc)
+        return EXIT_USAGE
     except Exception as exc:  # the stack is built by other modules: report whatever stops it
         log.error("cannot build the flight software (%s: %s)", type(exc).__name__, exc)
         return EXIT_ERROR
+    script = software.services[0] if args.scenario else None
     release_free_memory()
-    links = [s for s in software.services if not isinstance(s, tuple(SCRIPTS.values()))]
+    links = [s for s in software.services if not isinstance(s, tuple(SCRIPTS.values())) and s is not script]
     if not links:
         log.info("no ground-station link services registered")
     try:
@@ -206,6 +242,8 @@ def main(argv: list[str] | None = None) -> int:
         link.message = f"flight software failed: {type(exc).__name__}: {exc}"
         log.exception("%s", link.message)
         link.notify(False, f"autopilot error: {type(exc).__name__}")
+        if script is not None:
+            script.error = f"{type(exc).__name__}: {exc}"
     finally:
         link.close()
         software.close()

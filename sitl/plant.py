@@ -125,6 +125,29 @@ class Plant:
         self._truth = None
         return self.truth
 
+    def disturb(self, velocity_ned_m_s: Sequence[float] = (0.0, 0.0, 0.0), roll_rad: float = 0.0,
+                pitch_rad: float = 0.0) -> TruthState:
+        """An upset: add ``velocity_ned_m_s`` to the velocity and turn the body about its own x axis
+        by ``roll_rad``, then its y axis by ``pitch_rad`` (the centre of gravity stays, the angular
+        momentum too). For scenarios that disperse the attitude and velocity (``sitl.scenario``)."""
+        values = (*velocity_ned_m_s, roll_rad, pitch_rad)
+        if len(values) != 5 or not all(isinstance(v, (int, float)) and math.isfinite(v) for v in values):
+            raise PlantError(f"disturbance must be a velocity 3-vector and two finite angles, got {values!r}")
+        s = self._state
+        for k in range(3):
+            s[3 + k] += float(velocity_ned_m_s[k])
+        w, x, y, z = s[6:10]
+        for axis, angle in ((1, roll_rad), (2, pitch_rad)):
+            c, h = math.cos(angle / 2.0), math.sin(angle / 2.0)
+            if axis == 1:  # q * (c, h, 0, 0)
+                w, x, y, z = w * c - x * h, x * c + w * h, y * c + z * h, z * c - y * h
+            else:  # q * (c, 0, h, 0)
+                w, x, y, z = w * c - y * h, x * c - z * h, y * c + w * h, z * c + x * h
+        norm = math.sqrt(w * w + x * x + y * y + z * z)
+        s[6], s[7], s[8], s[9] = w / norm, x / norm, y / norm, z / norm
+        self._truth = None
+        return self.truth
+
     # ------------------------------------------------------------------ stepping
     def step(self, command: ActuatorCommand | None, duration_s: float) -> TruthState:
         """Hold ``command`` for ``duration_s`` (a whole number of physics steps) and advance.

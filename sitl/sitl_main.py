@@ -26,8 +26,8 @@ from firmware_py.interface.ids import (
     API_PORT, EXIT_ERROR, EXIT_OK, EXIT_PEER_ABORTED, EXIT_USAGE, GCS_PORT, sim_port, system_id,
 )
 from firmware_py.interface.process import (
-    add_lockstep_options, child_env, die_with_parent, format_spin, nonnegative_float, parse_home, pin_cpus,
-    positive_float, python_module,
+    add_lockstep_options, add_scenario_options, child_env, die_with_parent, format_spin, nonnegative_float, parse_home,
+    pin_cpus, positive_float, python_module, scenario_conflicts,
 )
 from firmware_py.interface.transport import PeerAborted
 from .vehicle_main import add_vehicle_options
@@ -57,6 +57,7 @@ def build_parser() -> argparse.ArgumentParser:
                              "lockstep at --speedup 0 on a machine with two free cores, which stay fully busy)")
     parser.add_argument("--log", help="trajectory log file of the vehicle")
     parser.add_argument("--inprocess", action="store_true", help="run vehicle and autopilot in this process")
+    add_scenario_options(parser, launcher=True)
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging in both programs")
     return parser
 
@@ -87,12 +88,28 @@ def _common(args: argparse.Namespace, program: int) -> list[str]:
     return out + (["-v"] if args.verbose else [])
 
 
+#: The options a scenario describes itself (with their defaults): refused next to ``--scenario``.
+SCENARIO_DESCRIBES = {"--airframe": None, "--condition": "nominal", "--wind": "calm", "--seed": 0, "--sensors": "gps",
+                      "--controller": None, "--script": None, "--autopilot": "real", "--log": None}
+
+
+def _scenario_argv(args: argparse.Namespace, program: int) -> list[str]:
+    """``--scenario`` and the program's half of ``--record`` (``program`` 0: vehicle, 1: autopilot)."""
+    from firmware_py.interface.flight_record import record_paths
+
+    if not args.scenario:
+        return []
+    argv = ["--scenario", args.scenario]
+    return argv + (["--record", str(record_paths(args.record)[program])] if args.record else [])
+
+
 def vehicle_argv(args: argparse.Namespace) -> list[str]:
     """Command line of the vehicle child for the launcher's options."""
-    argv = [*python_module("sitl.vehicle_main"), "--condition", args.condition, "--wind", args.wind,
-            "--seed", str(args.seed), "--sensors", args.sensors, "--home", args.home, "--imu-rate", repr(args.imu_rate),
-            "--physics-rate", repr(args.physics_rate), "--truth-rate", repr(args.truth_rate),
-            "--speedup", repr(args.speedup)]
+    described = [] if args.scenario else ["--condition", args.condition, "--wind", args.wind, "--seed", str(args.seed),
+                                          "--sensors", args.sensors]
+    argv = [*python_module("sitl.vehicle_main"), *described, *_scenario_argv(args, 0), "--home", args.home,
+            "--imu-rate", repr(args.imu_rate), "--physics-rate", repr(args.physics_rate),
+            "--truth-rate", repr(args.truth_rate), "--speedup", repr(args.speedup)]
     if args.airframe:
         argv += ["--airframe", args.airframe]
     if args.duration is not None:
@@ -104,8 +121,10 @@ def vehicle_argv(args: argparse.Namespace) -> list[str]:
 
 def autopilot_argv(args: argparse.Namespace) -> list[str]:
     """Command line of the autopilot child for the launcher's options."""
-    argv = [*python_module("firmware_py.autopilot_main"), "--home", args.home,
-            "--autopilot", args.autopilot, "--gcs-port", str(args.gcs_port), "--api-port", str(args.api_port)]
+    argv = [*python_module("firmware_py.autopilot_main"), "--home", args.home, *_scenario_argv(args, 1),
+            "--gcs-port", str(args.gcs_port), "--api-port", str(args.api_port)]
+    if not args.scenario:
+        argv += ["--autopilot", args.autopilot]
     if args.airframe:
         argv += ["--airframe", args.airframe]
     if args.controller:
@@ -118,6 +137,30 @@ def autopilot_argv(args: argparse.Namespace) -> list[str]:
         argv += ["--script", args.script, "--script-alt", repr(args.script_alt),
                  "--script-hover", repr(args.script_hover), "--script-give-up", repr(args.script_give_up)]
     return argv + _common(args, 1)
+
+
+def _fly_scenario_inprocess(args: argparse.Namespace) -> int:
+    """``--inprocess --scenario``: the campaign workers' flight (no ground-station links), its record written."""
+    from firmware_py.interface.flight_record import save_record
+    from firmware_py.interface.scenario import Scenario, ScenarioError
+    from .scenario import fly
+
+    try:
+        pin_cpus(args.cpu)
+        record = fly(Scenario.load(args.scenario), parse_home(args.home))
+    except (ScenarioError, ValueError) as exc:
+        log.error("%s", exc)
+        return EXIT_USAGE
+    if args.record:
+        try:
+            paths = save_record(record, args.record)
+        except OSError as exc:
+            log.error("cannot write the record %s: %s", args.record, exc.strerror or exc)
+            return EXIT_ERROR
+        log.info("record: %s, %s", *paths)
+    log.info("scenario run ended (%s%s): %d frames, %.3f s vehicle time, %.2f s wall", record.ended_by,
+             f": {record.reason}" if record.reason else "", record.frames, record.sim_time_s, record.wall_s)
+    return EXIT_OK if record.ended_by in ("autopilot", "duration", "vehicle") else EXIT_ERROR
 
 
 def _run_inprocess(args: argparse.Namespace) -> int:
@@ -165,6 +208,9 @@ def main(argv: list[str] | None = None) -> int:
         if args.split_cpus is not None and not set(args.split_cpus) <= os.sched_getaffinity(0):
             raise ValueError(f"--split-cpus {args.split_cpus[0]},{args.split_cpus[1]}: CPUs allowed here are "
                              f"{sorted(os.sched_getaffinity(0))}")
+        problem = scenario_conflicts(args, SCENARIO_DESCRIBES)
+        if problem:
+            raise ValueError(problem)
     except ValueError as exc:
         log.error("%s", exc)
         return EXIT_USAGE
@@ -173,7 +219,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.api_port is None:
         args.api_port = API_PORT + args.instance
     if args.inprocess:
-        return _run_inprocess(args)
+        return _fly_scenario_inprocess(args) if args.scenario else _run_inprocess(args)
 
     stop = {"signal": None}
 

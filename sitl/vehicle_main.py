@@ -35,8 +35,8 @@ from firmware_py.interface.ids import (
 )
 from firmware_py.interface.messages import ActuatorCommand, SensorFrame, TruthState
 from firmware_py.interface.process import (
-    StopRequested, add_link_options, install_stop_handlers, nonnegative_float, parse_home, pin_cpus, positive_float,
-    write_stats,
+    StopRequested, add_link_options, add_scenario_options, install_stop_handlers, nonnegative_float, parse_home,
+    pin_cpus, positive_float, scenario_conflicts, write_stats,
 )
 from firmware_py.interface.transport import LinkError, LinkTimeout, PeerAborted
 from .environment import WindConfig
@@ -191,13 +191,17 @@ class VehicleSim:
         Frame rate; must divide the physics rate.
     truth_rate_hz : float
         Rate of HIL_STATE_QUATERNION (0: never); rounded to a divisor of the frame rate.
+    watch : callable, optional
+        ``watch(truth, command)`` after every exchange; a reason it returns ends the run
+        (``ended_by`` ``"vehicle"``): a scenario's end of a lost flight (:class:`sitl.scenario.Watch`).
     """
 
     def __init__(self, plant: Plant, sensors: SensorSuite, home: Home, imu_rate_hz: float = 250.0,
-                 truth_rate_hz: float = 50.0) -> None:
+                 truth_rate_hz: float = 50.0, watch=None) -> None:
         self.plant = plant
         self.sensors = sensors
         self.home = home
+        self.watch = watch
         self.frame_s = 1.0 / imu_rate_hz
         steps = self.frame_s / plant.dt_s
         if abs(steps - round(steps)) > 1e-9 or round(steps) < 1:
@@ -222,7 +226,7 @@ class VehicleSim:
         """
         if not (math.isfinite(speedup) and speedup >= 0.0):
             raise ValueError(f"speedup must be >= 0, got {speedup!r}")
-        plant, sensors = self.plant, self.sensors
+        plant, sensors, watch = self.plant, self.sensors, self.watch
         frame_s, truth_every = self.frame_s, self.truth_every
         clock = time.perf_counter
         wall0 = clock()
@@ -250,6 +254,12 @@ class VehicleSim:
             command, finished = peer.exchange(frame, truth_due)
             if trajectory is not None:
                 trajectory.write(truth, command)
+            if watch is not None:
+                stop = watch(truth, command)
+                if stop:
+                    self.frames += 1
+                    ended_by, reason = "vehicle", stop
+                    break
             plant.step(command, frame_s)
             self.frames += 1
             if finished:
@@ -319,8 +329,30 @@ def build_parser() -> argparse.ArgumentParser:
                         help="wall-clock seconds before an unanswered frame is sent again")
     parser.add_argument("--port", type=int, help="override the sim port (default 4560 + instance)")
     parser.add_argument("--log", help="write the trajectory (truth and commands per frame) to this file")
+    add_scenario_options(parser)
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     return parser
+
+
+def _scenario_vehicle(args: argparse.Namespace):
+    """The :class:`sitl.scenario.ScenarioVehicle` of ``--scenario`` (None without it).
+
+    Raises
+    ------
+    ValueError
+        For options the scenario describes itself, or a bad scenario.
+    """
+    problem = scenario_conflicts(args, {"--airframe": None, "--log": None})
+    if problem:
+        raise ValueError(problem)
+    if not args.scenario:
+        return None
+    from firmware_py.interface.scenario import Scenario
+
+    from .scenario import build_vehicle as build_scenario_vehicle
+
+    return build_scenario_vehicle(Scenario.load(args.scenario), parse_home(args.home), args.imu_rate,
+                                  args.physics_rate, args.truth_rate)
 
 
 def _configure_logging(prog: str, verbose: bool) -> None:
@@ -335,20 +367,26 @@ def main(argv: list[str] | None = None) -> int:
     try:
         system_id(args.instance)
         pin_cpus(args.cpu)
-        sim, scale = build_vehicle(args)
+        scenario = _scenario_vehicle(args)
+        sim, scale = (scenario.sim, scenario.scale) if scenario is not None else build_vehicle(args)
+        duration = args.duration if scenario is None else min(args.duration or math.inf, scenario.duration_s)
         link = VehicleLink(args.instance, args.port, args.resend_timeout, args.peer_timeout, args.start_timeout,
                            args.spin[0], args.test_drop_rate, args.test_drop_seed, spin_adaptive=args.spin[1])
     except (AirframeError, PlantError, LinkError, ValueError) as exc:
         log.error("%s", exc)
         return EXIT_USAGE
     install_stop_handlers()
-    trajectory = TrajectoryLog(args.log) if args.log else None
+    trajectory = TrajectoryLog(args.log) if args.log else scenario.recorder if scenario is not None else None
     status, message, result = EXIT_ERROR, "", None
+    ended = {"ended_by": "exception", "reason": ""}  # the scenario record's end of the run
     try:
         link.wait_for_autopilot()
-        log.info("lockstep started: %g Hz frames, speedup %g, sensors %s, seed %d", 1.0 / sim.frame_s, args.speedup,
-                 args.sensors, args.seed)
-        result = sim.run(LinkPeer(link, scale, sim.home), args.duration, args.speedup, trajectory)
+        described = scenario.scenario if scenario is not None else None
+        log.info("lockstep started: %g Hz frames, speedup %g, sensors %s, seed %d%s", 1.0 / sim.frame_s,
+                 args.speedup, described.sensors.preset if described else args.sensors,
+                 described.seed if described else args.seed, f", scenario {args.scenario}" if described else "")
+        result = sim.run(LinkPeer(link, scale, sim.home), duration, args.speedup, trajectory)
+        ended = {"ended_by": result.ended_by, "reason": result.reason}
         if result.ended_by == "autopilot":
             message = f"autopilot ended the run: {result.reason or 'no reason given'}"
             link.notify(True, "vehicle: end confirmed")
@@ -362,6 +400,7 @@ def main(argv: list[str] | None = None) -> int:
         log.error("%s", message)
     except PeerAborted as exc:
         status, message = EXIT_PEER_ABORTED, str(exc)
+        ended = {"ended_by": "aborted", "reason": str(exc)}
         log.error("%s", message)
     except StopRequested as exc:
         status, message = EXIT_OK, f"stopped by {exc}"
@@ -369,16 +408,24 @@ def main(argv: list[str] | None = None) -> int:
         link.notify(False, f"vehicle stopped by {exc}")
     except PlantError as exc:
         status, message = EXIT_ERROR, f"plant error: {exc}"
+        ended["reason"] = f"{type(exc).__name__}: {exc}"
         log.error("%s", message)
         link.notify(False, "vehicle: plant error")
     except Exception as exc:  # any other fault: tell the autopilot at once, then fail
         status, message = EXIT_ERROR, f"vehicle failed: {type(exc).__name__}: {exc}"
+        ended["reason"] = f"{type(exc).__name__}: {exc}"
         log.exception("%s", message)
         link.notify(False, f"vehicle error: {type(exc).__name__}")
     finally:
         if trajectory is not None:
             trajectory.close()
         link.close()
+        if scenario is not None and args.record:
+            try:
+                scenario.recorder.log.save(args.record, {**ended, "wall_s": result.wall_s if result else None})
+            except OSError as exc:
+                log.error("cannot write the record %s: %s", args.record, exc.strerror or exc)
+                status = EXIT_ERROR
     frames = sim.frames
     sim_time = sim.plant.time_s
     stats = link.stats.as_dict()

@@ -21,9 +21,9 @@ from .geodesy import Home
 from .transport import LinkError
 
 __all__ = [
-    "SPIN_AUTO_S", "StopRequested", "add_link_options", "add_lockstep_options", "child_env", "die_with_parent", "format_spin",
-    "install_stop_handlers", "nonnegative_float", "parse_cpus", "parse_home", "parse_spin", "pin_cpus",
-    "positive_float", "python_module", "write_stats",
+    "SPIN_AUTO_S", "StopRequested", "add_link_options", "add_lockstep_options", "add_scenario_options", "child_env",
+    "die_with_parent", "format_spin", "install_stop_handlers", "nonnegative_float", "parse_cpus", "parse_home",
+    "parse_spin", "pin_cpus", "positive_float", "python_module", "scenario_conflicts", "write_stats",
 ]
 
 log = logging.getLogger(__name__)
@@ -173,6 +173,40 @@ def add_link_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--test-drop-rate", type=float, default=0.0,
                         help="TEST ONLY: drop this fraction of outgoing sim-link datagrams")
     parser.add_argument("--test-drop-seed", type=int, default=1, help="TEST ONLY: seed of the dropped datagrams")
+
+
+def add_scenario_options(parser: argparse.ArgumentParser, *, launcher: bool = False) -> None:
+    """``--scenario FILE`` and ``--record``, shared by ``mmc-vehicle``, ``mmc-autopilot`` and ``mmc-sitl``.
+
+    Parameters
+    ----------
+    parser : argparse.ArgumentParser
+    launcher : bool
+        Word the help for ``mmc-sitl``, which gives both programs the scenario and each its
+        half of the record.
+    """
+    parser.add_argument("--scenario", metavar="FILE",
+                        help="fly this scenario (a JSON run description, firmware_py/interface/scenario.py): it "
+                             "describes the airframe, conditions, wind, seed, sensors, controller and the flight, "
+                             "which ends the run")
+    parser.add_argument("--record", metavar="PREFIX" if launcher else "FILE",
+                        help="with --scenario: write the flight record as PREFIX.vehicle.rec and "
+                             "PREFIX.autopilot.rec" if launcher else
+                             "with --scenario: write this program's half of the flight record to FILE")
+
+
+def scenario_conflicts(args: argparse.Namespace, options: dict[str, object]) -> str | None:
+    """The complaint about options that a scenario describes itself, if any was given with ``--scenario``.
+
+    ``options`` maps an option (``"--airframe"``) to its default (given: it differs).
+    """
+    if not getattr(args, "scenario", None):
+        return "--record needs --scenario" if getattr(args, "record", None) else None
+    given = [name for name, default in options.items()
+             if getattr(args, name.lstrip("-").replace("-", "_"), default) != default]
+    if given:
+        return f"--scenario describes the run: drop {', '.join(given)}"
+    return None
 
 
 def write_stats(path: str | None, payload: dict) -> None:

@@ -397,7 +397,7 @@ def _for_check(reference: Reference) -> list[Reference]:
 
 
 def plan_mission(items: Sequence[MissionItem], ctx: PlanContext, start: TrajectoryPoint,
-                 check: bool = True) -> list[MissionLeg]:
+                 check: bool = True, feasibility: bool = True) -> list[MissionLeg]:
     """Validate ``items`` and turn them into mission legs.
 
     Parameters
@@ -409,6 +409,10 @@ def plan_mission(items: Sequence[MissionItem], ctx: PlanContext, start: Trajecto
         Where the mission would start (the vehicle's reference point now).
     check : bool
         Build every leg along the planned chain and run the feasibility check.
+    feasibility : bool
+        With ``check``: False builds the chain (every item checked from where the one before
+        ends) but skips the feasibility check, for a mission already checked on the ground
+        (a scenario's ``mission_checked``); the legs are the same either way.
 
     Raises
     ------
@@ -431,7 +435,7 @@ def plan_mission(items: Sequence[MissionItem], ctx: PlanContext, start: Trajecto
                 continue
             try:
                 reference = leg.build(point)
-                for part in _for_check(reference):
+                for part in _for_check(reference) if feasibility else ():
                     check_feasibility(part, ctx.airframe, limits, dt_s=0.02)
             except InfeasibleTrajectoryError as exc:
                 result = (_R.MAV_MISSION_INVALID_PARAM1 if item.command in (MAV_CMD_MMC_FIGURE8,

@@ -13,6 +13,10 @@ Subcommands:
     arms, takes off, flies it, lands, disarms, and writes the recording (.tlog, CSV), the
     metrics, Figs. 5-7 and a report into DIR (default ./results/fly).
 
+``mmc-gcs campaign [SPEC.toml] [--out DIR]`` and ``mmc-gcs replay DIR RUN_ID``
+    A Monte Carlo campaign of seeded runs on dask.distributed, and one of its runs flown
+    again as two programs (:mod:`gcs.campaign.cli`, docs/campaigns.md).
+
 Exit statuses: 0 success; 1 the flight or a run failed; 2 bad options (nothing was sent);
 3 no vehicle, or the vehicle was lost; 4 the output folder cannot be written.
 """
@@ -41,6 +45,8 @@ examples:
   mmc-gcs fly --out results/fly          the paper's figure-8 on that SITL
   mmc-gcs fly --plane horizontal --item standard --a1 2 --a2 1 --omega 0.3
   mmc-gcs fly --dry-run --omega 3        check a mission without flying it (this one is refused)
+  mmc-gcs campaign                       200 dispersed runs of the paper mission on a local Dask cluster
+  mmc-gcs replay results/campaign 17     run 17 of it again, as two programs, with a .tlog
 
 exit statuses: 0 ok, 1 flight failed, 2 bad options, 3 no vehicle / vehicle lost, 4 output not writable
 """
@@ -159,6 +165,9 @@ def build_parser() -> argparse.ArgumentParser:
                      help="wall-clock seconds without telemetry before the vehicle counts as lost (default 5)")
     fly.add_argument("--dry-run", action="store_true", help="check and print the mission, do not connect")
     fly.add_argument("--no-progress", action="store_true", help="no progress bar")
+    from .campaign.cli import add_parsers
+
+    add_parsers(sub)
     return parser
 
 
@@ -349,6 +358,10 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_USAGE
     if args.command == "paper":
         return _paper(args)
+    if args.command in ("campaign", "replay"):
+        from .campaign.cli import campaign_main, replay_main
+
+        return campaign_main(args) if args.command == "campaign" else replay_main(args)
     return _fly(args)
 
 

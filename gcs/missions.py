@@ -32,8 +32,10 @@ __all__ = [
     "figure8_items",
     "figure8_spec",
     "figure8_timing",
+    "planned_duration_s",
     "square_items",
     "takeoff_land_items",
+    "waypoint_items",
 ]
 
 #: Height of the frame centre above the ground at rest, reference airframe (m).
@@ -315,6 +317,51 @@ def square_items(side_m: float = 2.0, altitude_m: float = 1.5, hold_s: float = 0
     return _renumber(items)
 
 
+def waypoint_items(waypoints: Sequence[Sequence[float]], speed_m_s: float | None = None, hold_s: float = 0.0,
+                   end: str = "land") -> list[MissionItem]:
+    """Take off to the first waypoint's altitude, fly the waypoints (local NED), then ``end``.
+
+    Parameters
+    ----------
+    waypoints : sequence of (north_m, east_m, altitude_m)
+        Positions about the origin; altitudes above it.
+    speed_m_s : float, optional
+        Speed of the legs (DO_CHANGE_SPEED); default the autopilot's MPC_XY_CRUISE.
+    hold_s : float
+        Hold at each waypoint (s).
+    end : {"land", "rtl", "hold"}
+
+    Raises
+    ------
+    MissionOptionError
+        For bad options, naming the waypoint.
+    """
+    if not waypoints:
+        raise MissionOptionError("a waypoint mission needs at least one waypoint")
+    points = []
+    for k, wp in enumerate(waypoints):
+        if not isinstance(wp, (list, tuple)) or len(wp) != 3:
+            raise MissionOptionError(f"waypoint {k + 1} must be [north_m, east_m, altitude_m], got {wp!r}")
+        points.append((_within(f"waypoint {k + 1} north", wp[0], -1000.0, 1000.0, " m"),
+                       _within(f"waypoint {k + 1} east", wp[1], -1000.0, 1000.0, " m"),
+                       _within(f"waypoint {k + 1} altitude", wp[2], 0.0, 1000.0, " m", low_open=True)))
+    hold = _within("hold", hold_s, 0.0, 3600.0, " s")
+    if end not in ("land", "rtl", "hold"):
+        raise MissionOptionError(f"end must be 'land', 'rtl' or 'hold', got {end!r}")
+    items = [_item(0, mavlink.MAV_CMD_NAV_TAKEOFF, z=-points[0][2])]
+    if speed_m_s is not None:
+        speed = _within("speed", speed_m_s, 0.05, 10.0, " m/s")
+        items.append(_item(0, mavlink.MAV_CMD_DO_CHANGE_SPEED, _MISSION, (1.0, speed, -1.0, 0.0)))
+    for north, east, altitude in points:
+        x, y = _local_xy(north, east)
+        items.append(_item(0, mavlink.MAV_CMD_NAV_WAYPOINT, params=(hold, 0.1, 0.0, _NAN), x=x, y=y, z=-altitude))
+    if end == "land":
+        items.append(_item(0, mavlink.MAV_CMD_NAV_LAND, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT))
+    elif end == "rtl":
+        items.append(_item(0, mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH, _MISSION))
+    return _renumber(items)
+
+
 def takeoff_land_items(altitude_m: float = 1.5, hold_s: float = 3.0) -> list[MissionItem]:
     """Take off to ``altitude_m`` above the origin, hold ``hold_s`` seconds, land.
 
@@ -383,3 +430,30 @@ def check_mission(items: Sequence[MissionItem], params: Mapping[str, float] | No
         result = mavlink.enums["MAV_MISSION_RESULT"].get(exc.result)
         raise MissionOptionError(f"the autopilot would refuse {what} (item {exc.seq}, "
                                  f"{result.name if result else exc.result}): {str(exc).split(': ', 1)[-1]}") from exc
+
+
+def planned_duration_s(items: Sequence[MissionItem], params: Mapping[str, float] | None = None, airframe=None,
+                       home_height_m: float | None = None) -> float:
+    """Vehicle time the references of ``items`` take, planned from home as the autopilot plans them (s).
+
+    Arming, the estimator's convergence and the disarm delay are not included
+    (:func:`firmware_py.navigation.mission_plan.planned_duration_s`).
+
+    Raises
+    ------
+    MissionOptionError
+        If the autopilot would refuse the mission.
+    """
+    from firmware_py.interface.airframe import reference_airframe
+    from firmware_py.mavlink.mission_items import MissionError
+    from firmware_py.navigation.mission_plan import planned_duration_s as plan_duration
+    from firmware_py.params import all_param_defs
+
+    airframe = airframe if airframe is not None else reference_airframe()
+    values = {d.name: d.default for d in all_param_defs()}
+    values.update(params or {})
+    height = getattr(airframe, "gear_height_m", DEFAULT_HOME_HEIGHT_M) if home_height_m is None else home_height_m
+    try:
+        return plan_duration(items, values, airframe, (0.0, 0.0, -float(height)))
+    except MissionError as exc:
+        raise MissionOptionError(f"the autopilot would refuse the mission: {exc}") from exc

@@ -51,7 +51,7 @@ from firmware_py.mavlink.mission_items import (
 from .feasibility import FeasibilityLimits, InfeasibleTrajectoryError, check_feasibility
 from .trajectory import Figure8, Hover, Land, Reference, TakeOff, TrajectoryError, TrajectoryPoint, WaypointPath
 
-__all__ = ["Chain", "PlanContext", "plan_mission", "preflight_check"]
+__all__ = ["Chain", "PlanContext", "plan_mission", "planned_duration_s", "preflight_check"]
 
 _R = mavlink  # MAV_MISSION_RESULT values
 
@@ -475,3 +475,30 @@ def preflight_check(items: Sequence[MissionItem], params: Mapping, airframe, hom
     ctx = PlanContext(origin=origin if origin is not None else Home(), params=params, airframe=airframe,
                       home=lambda: home)
     plan_mission(list(items), ctx, TrajectoryPoint(home))
+
+
+def planned_duration_s(items: Sequence[MissionItem], params: Mapping, airframe,
+                       home_ned_m: tuple[float, float, float], origin: Home | None = None) -> float:
+    """Vehicle time the legs of ``items`` take when flown from home, at rest (for a ground station's timing).
+
+    A landing counts until its reference reaches the resting height (the land detector ends
+    it about then), not its overrun below the ground.
+
+    Raises
+    ------
+    MissionError
+        For the first item the autopilot would refuse (the feasibility check is not run).
+    """
+    home = tuple(float(v) for v in home_ned_m)
+    ctx = PlanContext(origin=origin if origin is not None else Home(), params=params, airframe=airframe,
+                      home=lambda: home)
+    point, total = TrajectoryPoint(home), 0.0
+    for leg in plan_mission(list(items), ctx, point, feasibility=False):
+        reference = leg.build(point)
+        if isinstance(reference, Land):
+            total += max(0.0, home[2] - reference.start.position[2]) / float(params["MPC_LAND_SPEED"])
+        else:
+            total += reference.duration_s
+        end = reference.end
+        point = TrajectoryPoint(end.position, yaw=end.yaw)
+    return total

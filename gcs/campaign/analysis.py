@@ -30,7 +30,7 @@ from firmware_py.interface.scenario import Scenario
 
 from ..metrics import MetricsError, compute_metrics
 
-__all__ = ["LIFTOFF_GRACE_S", "OUTCOMES", "ROW_COLUMNS", "analyse", "failed_row"]
+__all__ = ["LIFTOFF_GRACE_S", "OUTCOMES", "ROW_COLUMNS", "analyse", "failed_row", "item_span"]
 
 #: Outcomes, from the worst.
 OUTCOMES = ("exception", "flip", "ground_strike", "failsafe", "timeout", "aborted", "ok")
@@ -63,6 +63,14 @@ def failed_row(reason: str, outcome: str = "exception") -> dict[str, Any]:
     row.update(outcome=outcome, reason=reason, success=False, criteria="", failsafes="", ended_by="none",
                frames=0, window_complete=False)
     return row
+
+
+def item_span(scenario: Scenario, record: FlightRecord) -> tuple[float, float] | None:
+    """Vehicle times of the first and last frame flying the window's mission items (ramps included)."""
+    w = scenario.window
+    seq, t = record.columns["mission_seq"], record.columns["time_s"]
+    inside = (seq >= w.from_item) & (seq < (w.to_item if w.to_item is not None else w.from_item + 1))
+    return (float(t[inside][0]), float(t[inside][-1])) if inside.any() else None
 
 
 def _window(scenario: Scenario, t: np.ndarray, seq: np.ndarray) -> tuple[float, float, bool] | None:

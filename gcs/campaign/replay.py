@@ -25,7 +25,7 @@ from typing import Any, Sequence
 from firmware_py.interface.flight_record import RecordError, load_record
 from firmware_py.interface.scenario import Scenario, Timeouts
 
-from .analysis import ROW_COLUMNS, analyse
+from .analysis import ROW_COLUMNS, analyse, item_span
 from .store import ResultStore, json_safe
 
 __all__ = ["ReplayError", "ReplayResult", "replay"]
@@ -153,7 +153,7 @@ def replay(campaign_dir: str | Path, run_id: int, out_dir: str | Path | None = N
                              "log": sitl.log_path}
     try:
         table = load_table(recorder.csv_path)
-        t_range = (record.columns["time_s"][0], record.columns["time_s"][-1])
+        t_range = item_span(scenario, record) or (record.columns["time_s"][0], record.columns["time_s"][-1])
         files.update(plot_run(table, folder, t_range=t_range, travel_limit_m=scenario.plant_airframe().mass_travel_m,
                               label=f"run {run_id} (replay)"))
     except Exception as exc:  # the comparison matters more than the pictures

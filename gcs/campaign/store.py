@@ -107,6 +107,7 @@ class ResultStore:
                                                               sort_keys=True) + "\n")
         rows = self.read_journal()
         try:
+            self._cut_torn_tail()
             self._journal = open(self.journal_path, "a", encoding="utf-8")
         except OSError as exc:
             raise StoreError(f"cannot write {self.journal_path}: {exc.strerror or exc}") from None
@@ -128,6 +129,15 @@ class ResultStore:
                     continue
                 rows.setdefault(run_id, row)
         return rows
+
+    def _cut_torn_tail(self) -> None:
+        """Drop a last line without its newline (a write cut by a kill), so that new lines start clean."""
+        if not self.journal_path.exists():
+            return
+        with open(self.journal_path, "rb+") as f:
+            data = f.read()
+            if data and not data.endswith(b"\n"):
+                f.truncate(data.rfind(b"\n") + 1)
 
     # ------------------------------------------------------------------ writing
     def append(self, rows: Iterable[Mapping[str, Any]]) -> None:

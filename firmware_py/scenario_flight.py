@@ -37,6 +37,7 @@ log = logging.getLogger(__name__)
 
 _NAN3 = (math.nan, math.nan, math.nan)
 _UNKNOWN_MODE = 99
+_MISSION_CODE = MODE_CODES["mission"]
 
 
 class ScenarioScript:
@@ -59,6 +60,7 @@ class ScenarioScript:
         self.items = [MissionItem(*item) for item in scenario.mission]
         self.record_path = None if record_path is None else Path(record_path)
         self.log = ColumnLog(AUTOPILOT_COLUMNS)
+        self._extend = self.log.extend
         self.phase = "wait"
         self.error: str | None = None
         self._settle_end_s = 0.0
@@ -76,19 +78,24 @@ class ScenarioScript:
         t_us = frame.time_us
         if self.phase != "done":
             self._advance(software, ap, commander, t_us * 1e-6)
-        self._battery_step(ap, commander)
         est = ap.estimate
+        if est is not None and est.time_us >= self._next_battery_us:
+            self._battery_step(ap, commander, est)
         ref = ap.reference
         mode = self._modes.get(commander.mode)
         if mode is None:
             mode = self._modes[commander.mode] = MODE_CODES.get(commander.mode.value, _UNKNOWN_MODE)
-        seq = commander.mission[commander.mission_leg].index if mode == 4 and commander.mission else -1
+        seq = commander.mission[commander.mission_leg].index if mode == _MISSION_CODE and commander.mission else -1
         failsafes = commander.active_failsafes
-        self.log.extend((t_us * 1e-6, *(ref.position if ref is not None else _NAN3),
-                         *(est.position_ned_m if est is not None else _NAN3),
-                         *(est.velocity_ned_m_s if est is not None else _NAN3),
-                         *(est.euler_rad if est is not None else _NAN3), mode, seq,
-                         failsafe_mask(failsafes) if failsafes else 0))
+        mask = failsafe_mask(failsafes) if failsafes else 0
+        if est is not None and ref is not None:
+            self._extend((t_us * 1e-6, *ref.position, *est.position_ned_m, *est.velocity_ned_m_s, *est.euler_rad, mode,
+                          seq, mask))
+        else:
+            self._extend((t_us * 1e-6, *(ref.position if ref is not None else _NAN3),
+                          *(est.position_ned_m if est is not None else _NAN3),
+                          *(est.velocity_ned_m_s if est is not None else _NAN3),
+                          *(est.euler_rad if est is not None else _NAN3), mode, seq, mask))
 
     def _advance(self, software, ap, commander, t: float) -> None:
         phase = self.phase
@@ -161,14 +168,9 @@ class ScenarioScript:
         self.phase = "done"
         software.request_finish(reason, ok=ok)
 
-    def _battery_step(self, ap, commander) -> None:
-        """The ground-station service's battery estimate and its reports, on the same schedule."""
-        est = ap.estimate
-        if est is None:
-            return
+    def _battery_step(self, ap, commander, est) -> None:
+        """The ground-station service's battery estimate and its reports, on the same schedule (every 20 ms)."""
         t_us = est.time_us
-        if t_us < self._next_battery_us:
-            return
         if self._battery is None:
             from firmware_py.battery import SimulatedBattery
 

@@ -97,9 +97,13 @@ class Wind:
         sig = self.config.turbulence_sigma_m_s
         if self._active:
             self._turb = [s * self._rng.gauss(0.0, 1.0) for s in sig]
+        self._held: tuple[float, float, float] | None = None  # turbulence without gusts: the value until the update
 
     def at(self, t_s: float) -> tuple[float, float, float]:
         """Air velocity (NED, m/s) at time ``t_s``."""
+        held = self._held
+        if held is not None and t_s < self._next_update_s:
+            return held
         cfg = self.config
         if self._active:
             sig = cfg.turbulence_sigma_m_s
@@ -117,4 +121,6 @@ class Wind:
                 wn += k * gust.peak_ned_m_s[0]
                 we += k * gust.peak_ned_m_s[1]
                 wd += k * gust.peak_ned_m_s[2]
+        if self._active and not cfg.gusts:
+            self._held = (wn, we, wd)
         return (wn, we, wd)

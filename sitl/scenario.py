@@ -11,8 +11,9 @@ vehicle times. ``mmc-vehicle --scenario FILE`` uses it as one program.
 :func:`fly` runs the same vehicle against the autopilot's end
 (:func:`firmware_py.scenario_flight.build_scenario_software`) exactly as ``mmc-sitl
 --inprocess`` does (:class:`~sitl.vehicle_main.InProcessPeer`: quantised as on the wire, no
-sockets, no ground-station links) and returns the :class:`FlightRecord`: the entry point
-campaigns name (``"sitl.scenario:fly"``), and :func:`check` the one they validate with.
+sockets, no ground-station links) and returns the :class:`FlightRecord`: the simulator
+campaigns name (``"sitl.scenario"``: :func:`fly`, :func:`check` to validate with, :func:`prepare`
+to import and build everything once in a new worker).
 """
 
 from __future__ import annotations
@@ -36,7 +37,7 @@ from .sensors import PRESETS, SensorConfig, SensorSuite, preset
 from .vehicle_main import InProcessPeer, VehicleSim
 
 __all__ = ["CRASH_SPEED_M_S", "FAULTS", "ScenarioVehicle", "VehicleRecorder", "Watch", "build_vehicle", "check",
-           "fly", "sensor_config", "wind_config"]
+           "fly", "prepare", "sensor_config", "wind_config"]
 
 log = logging.getLogger(__name__)
 
@@ -236,6 +237,14 @@ def build_vehicle(scenario: Scenario | Mapping | str, home: Home | None = None, 
 
 def _replace_airframe(design, overrides: Mapping[str, float]):
     return dataclasses.replace(design, **overrides) if overrides else design
+
+
+def prepare() -> None:
+    """Import and build everything a flight needs once (a campaign worker calls it before its first run)."""
+    from firmware_py.scenario_flight import build_scenario_software
+
+    vehicle = build_vehicle(Scenario())
+    build_scenario_software(vehicle.scenario, vehicle.sim.home)
 
 
 def fly(scenario: Scenario | Mapping | str, home: Home | None = None) -> FlightRecord:

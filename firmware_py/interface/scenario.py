@@ -34,6 +34,7 @@ values naming the field):
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 from dataclasses import dataclass, field
@@ -58,6 +59,8 @@ ITEM_FIELDS = ("seq", "frame", "command", "current", "autocontinue", "param1", "
                "x", "y", "z")
 _INT_ITEM_FIELDS = frozenset(("seq", "frame", "command", "current", "autocontinue", "x", "y"))
 _AIRFRAME_ATTRS = frozenset(f.attr for f in AIRFRAME_SCHEMA)
+#: The reference airframe, read once (it is immutable; every scenario starts from it).
+_reference = functools.cache(reference_airframe)
 
 
 class ScenarioError(ValueError):
@@ -395,7 +398,7 @@ class Scenario:
         ScenarioError
             If an override is out of the airframe's range.
         """
-        return _replace(reference_airframe(), self.airframe, "airframe")
+        return _replace(_reference(), self.airframe, "airframe")
 
     def plant_airframe(self) -> Airframe:
         """The vehicle as simulated: the design with ``plant`` and the conditions applied."""

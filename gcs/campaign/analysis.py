@@ -115,8 +115,10 @@ def analyse(scenario: Scenario, record: FlightRecord, criteria: Mapping[str, flo
     if window is not None:
         t0, t1, complete = window
         row["window_complete"] = complete
+        rows = (t >= t0) & (t <= t1)  # the window's rows only: the same metrics, a third of the work
         try:
-            m = compute_metrics(c, t_start=t0, t_end=t1, travel_limit_m=plant.mass_travel_m,
+            m = compute_metrics({k: v[rows] for k, v in c.items()}, t_start=t0, t_end=t1,
+                                travel_limit_m=plant.mass_travel_m,
                                 rotor_min_rad_s=plant.rotor_speed_min_rad_s, rotor_max_rad_s=plant.rotor_speed_max_rad_s,
                                 energy_coeff=coeff)
         except MetricsError:

@@ -17,6 +17,7 @@ machine is shared: the load average is printed with the figures.
 from __future__ import annotations
 
 import argparse
+import logging
 import os
 import statistics
 import sys
@@ -27,8 +28,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from gcs.campaign import default_spec, run_campaign  # noqa: E402
-from gcs.campaign.worker import resident_mb  # noqa: E402
+from gcs.campaign import default_spec, run_campaign
+from gcs.campaign.worker import resident_mb
 
 
 def _load() -> str:
@@ -39,7 +40,7 @@ def _client(workers: int):
     from distributed import Client, LocalCluster
 
     cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
-                           dashboard_address=None)
+                           dashboard_address=None, silence_logs=logging.ERROR)
     return Client(cluster), cluster
 
 
@@ -107,8 +108,8 @@ def main(argv=None) -> int:
                   f"the call, {ex['wall_s']:.1f} s in the engine, overhead {ex['overhead_share']:.1%}, load {_load()}")
         if args.runs:
             rows.append(campaign(args.runs, 2, tmp / "long", sample_rss_s=15.0))
-    print(f"\n| runs | workers | wall (s) | runs/s | in the engine: runs/s | outside the runs | runs per task "
-          f"| mean run (s) | x real time in a worker | ok | load |")
+    print("\n| runs | workers | wall (s) | runs/s | in the engine: runs/s | outside the runs | runs per task "
+          "| mean run (s) | x real time in a worker | ok | load |")
     print("|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(f"| {r['runs']} | {r['workers']} | {r['wall_s']:.1f} | {r['runs_per_s']:.2f} | "

@@ -91,7 +91,8 @@ def sensor_config(spec: SensorSpec, imu_rate_hz: float = 250.0) -> SensorConfig:
 def wind_config(spec: WindSpec) -> WindConfig:
     """The plant's wind for a scenario's."""
     try:
-        return WindConfig(steady_ned_m_s=tuple(spec.mean_ned_m_s), turbulence_sigma_m_s=tuple(spec.turbulence_sigma_ned_m_s),
+        return WindConfig(steady_ned_m_s=tuple(spec.mean_ned_m_s),
+                          turbulence_sigma_m_s=tuple(spec.turbulence_sigma_ned_m_s),
                           turbulence_length_m=spec.turbulence_length_m, update_rate_hz=spec.update_rate_hz,
                           gusts=tuple(Gust(g.start_s, g.duration_s, tuple(g.peak_ned_m_s)) for g in spec.gusts))
     except ValueError as exc:

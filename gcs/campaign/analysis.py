@@ -118,9 +118,8 @@ def analyse(scenario: Scenario, record: FlightRecord, criteria: Mapping[str, flo
         rows = (t >= t0) & (t <= t1)  # the window's rows only: the same metrics, a third of the work
         try:
             m = compute_metrics({k: v[rows] for k, v in c.items()}, t_start=t0, t_end=t1,
-                                travel_limit_m=plant.mass_travel_m,
-                                rotor_min_rad_s=plant.rotor_speed_min_rad_s, rotor_max_rad_s=plant.rotor_speed_max_rad_s,
-                                energy_coeff=coeff)
+                                travel_limit_m=plant.mass_travel_m, rotor_min_rad_s=plant.rotor_speed_min_rad_s,
+                                rotor_max_rad_s=plant.rotor_speed_max_rad_s, energy_coeff=coeff)
         except MetricsError:
             m = None
         if m is not None:

@@ -60,6 +60,8 @@ class Execution:
     tasks: int = 0
     runs_flown: int = 0
     run_wall_s: float = 0.0
+    run_cpu_s: float = 0.0
+    run_vehicle_s: float = 0.0
     runs_resumed: int = 0
     wall_s: float = math.nan
     retried_batches: int = 0
@@ -142,10 +144,14 @@ def batch_size(runs: int, workers: int, run_vehicle_s: float, requested: int = 0
 
 
 # ---------------------------------------------------------------------------------- running
-def _check_scenarios(client, simulator: str, runs: Sequence[Run], payload: dict[int, str]) -> None:
+def _check_scenarios(client, simulator: str, runs: Sequence[Run], payload: dict[int, str], workers: int) -> None:
+    """The simulator's own validation of every run, split among the workers, before anything flies."""
     from .worker import check_batch
 
-    problems = client.submit(check_batch, simulator, [payload[r.run_id] for r in runs], pure=False).result()
+    size = math.ceil(len(runs) / max(1, workers))
+    parts = [runs[k:k + size] for k in range(0, len(runs), size)]
+    futures = [client.submit(check_batch, simulator, [payload[r.run_id] for r in part], pure=False) for part in parts]
+    problems = [p for fut in futures for p in fut.result()]
     bad = [(r.run_id, p) for r, p in zip(runs, problems) if p]
     if bad:
         shown = "; ".join(f"run {i}: {p}" for i, p in bad[:3])
@@ -161,7 +167,7 @@ def _execute(client, simulator: str, runs: Sequence[Run], criteria: dict, size: 
     from .worker import fly_batch
 
     payload = {r.run_id: r.scenario.to_json() for r in runs}
-    _check_scenarios(client, simulator, runs, payload)
+    _check_scenarios(client, simulator, runs, payload, execution.workers)
     batches = [list(runs[k:k + size]) for k in range(0, len(runs), size)]
     futures = {}
 
@@ -187,7 +193,7 @@ def _execute(client, simulator: str, runs: Sequence[Run], criteria: dict, size: 
                         pending.add(submit([run]))
                     continue
                 rows = [{**failed_row("its worker died each time it flew this run (KilledWorker)"),
-                         "run_id": batch[0].run_id, "wall_s": math.nan, "worker": ""}]
+                         "run_id": batch[0].run_id, "wall_s": math.nan, "cpu_s": math.nan, "worker": ""}]
             except Exception as exc:  # a task that failed as a whole (the simulator cannot be imported)
                 raise CampaignError(f"a batch failed on its worker: {type(exc).__name__}: {exc}") from exc
             on_rows(rows)
@@ -211,7 +217,8 @@ def fly_runs(runs: Sequence[Run | Scenario], client=None, *, out_dir: str | Path
         Default: a cluster of ``workers`` local processes, or the scheduler at ``scheduler``.
     out_dir : path-like, optional
         Write the journal and the tables there, and skip the runs already in its journal
-        (the folder must hold the same ``identity``; without one, the runs' scenarios).
+        (the folder must hold the same ``identity``, default the simulator and the criteria, and
+        each run found there the same scenario).
     simulator : str
         The simulator module the workers import (:mod:`gcs.campaign.worker`).
     criteria : dict, optional
@@ -241,7 +248,7 @@ def fly_runs(runs: Sequence[Run | Scenario], client=None, *, out_dir: str | Path
                             say=say)
     from ..console import Progress
     from .spec import diff
-    from .store import ResultStore
+    from .store import ResultStore, SpecChanged
 
     started = time.monotonic()
     inputs = list(dict.fromkeys(k for r in runs for k in r.inputs))
@@ -252,9 +259,12 @@ def fly_runs(runs: Sequence[Run | Scenario], client=None, *, out_dir: str | Path
     if out_dir is not None:
         store = ResultStore(out_dir)
         if identity is None:
-            identity = {"simulator": simulator, "criteria": criteria or {},
-                        "runs": {str(r.run_id): r.scenario.to_dict() for r in runs}}
+            identity = {"simulator": simulator, "criteria": criteria or {}}
         done = {i: row for i, row in store.open(identity, diff).items() if i in by_id}
+        changed = [i for i, row in done.items() if row.get("scenario") != by_id[i].scenario.to_json()]
+        if changed:  # the journal's run is not the one asked for (another list of runs, or another sampling)
+            store.close()
+            raise SpecChanged(store.folder, [f"run {i}: its scenario differs from the journal's" for i in changed])
     todo = [r for r in runs if r.run_id not in done]
     from .worker import warm_up
 
@@ -291,7 +301,11 @@ def fly_runs(runs: Sequence[Run | Scenario], client=None, *, out_dir: str | Path
                 done[row["run_id"]] = row
                 counts["ok" if row.get("success") else "failed"] += 1
             execution.runs_flown += len(rows)
-            execution.run_wall_s += sum(r["wall_s"] for r in rows if math.isfinite(r.get("wall_s", math.nan)))
+            for r in rows:
+                for key, total in (("wall_s", "run_wall_s"), ("cpu_s", "run_cpu_s"), ("sim_s", "run_vehicle_s")):
+                    value = r.get(key, math.nan)
+                    if isinstance(value, (int, float)) and math.isfinite(value):
+                        setattr(execution, total, getattr(execution, total) + value)
             if store is not None:
                 store.append(rows)
                 if time.monotonic() - last_table[0] >= TABLE_INTERVAL_S:

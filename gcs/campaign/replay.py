@@ -33,7 +33,7 @@ __all__ = ["ReplayError", "ReplayResult", "replay"]
 log = logging.getLogger(__name__)
 
 #: Columns that depend on the wall clock, not on the flight.
-WALL_CLOCK_COLUMNS = ("wall_s", "worker")
+WALL_CLOCK_COLUMNS = ("wall_s", "cpu_s", "worker")
 #: Telemetry the recording asks for (Hz of vehicle time), as ``mmc-gcs fly`` does.
 RECORDING_RATES = {"POSITION_TARGET_LOCAL_NED": 50.0, "LOCAL_POSITION_NED": 50.0, "SYS_STATUS": 10.0}
 
@@ -145,7 +145,8 @@ def replay(campaign_dir: str | Path, run_id: int, out_dir: str | Path | None = N
     try:
         record = load_record(prefix)
     except RecordError as exc:
-        raise ReplayError(f"the SITL (exit status {status}) left no usable record: {exc}; see {sitl.log_path}") from None
+        raise ReplayError(f"the SITL (exit status {status}) left no usable record: {exc}; "
+                          f"see {sitl.log_path}") from None
     replayed = analyse(scenario, record, _criteria(store))
     replayed.update(run_id=run_id, wall_s=record.wall_s)
     differences = compare(recorded, json_safe(replayed))

@@ -88,7 +88,8 @@ def _split_key(text: str) -> tuple[str, ...]:
 
 
 _HEADER = re.compile(r"^\s*\[\[?\s*([^\]]+?)\s*\]\]?\s*(?:#.*)?$")
-_KEY = re.compile(r"^\s*((?:[A-Za-z0-9_\-]+|\"[^\"]*\"|'[^']*')(?:\s*\.\s*(?:[A-Za-z0-9_\-]+|\"[^\"]*\"|'[^']*'))*)\s*=")
+_BARE_OR_QUOTED = r"(?:[A-Za-z0-9_\-]+|\"[^\"]*\"|'[^']*')"
+_KEY = re.compile(rf"^\s*({_BARE_OR_QUOTED}(?:\s*\.\s*{_BARE_OR_QUOTED})*)\s*=")
 _INLINE_KEY = re.compile(r"([A-Za-z0-9_\-]+)\s*=")
 
 
@@ -436,7 +437,8 @@ def _criteria(r: _Reader, d: Any) -> Criteria:
 _FIGURE8_KEYS = tuple(f.name for f in dataclasses.fields(Figure8Spec))
 
 
-def _mission(r: _Reader, d: Any, base_dir: Path, params: Mapping[str, float], design: Mapping[str, float]) -> MissionSpec:
+def _mission(r: _Reader, d: Any, base_dir: Path, params: Mapping[str, float],
+             design: Mapping[str, float]) -> MissionSpec:
     from firmware_py.interface.airframe import reference_airframe
 
     from ..mission_files import WAYPOINT_KEYS, load_mission_file, waypoint_file_items

@@ -9,8 +9,9 @@
   (``measured``: how many);
 * ``worst``: the ten worst runs (failures first, then by RMS error), with seeds and the
   command that replays each;
-* ``execution``: wall time, runs per second, workers, batch size, and the share of the
-  workers' time not spent in runs (scheduling, imports, start-up).
+* ``execution``: wall time, runs per second, workers, batch size, the share of the workers'
+  time not spent in runs (scheduling, imports, start-up), and how fast the runs flew (vehicle
+  seconds per wall-clock and per processor second in the workers).
 """
 
 from __future__ import annotations
@@ -98,6 +99,9 @@ def summarise(frame: pd.DataFrame, spec=None, execution: Mapping[str, Any] | Non
             "batch_size": execution.get("batch_size"),
             "tasks": execution.get("tasks"),
             "mean_run_wall_s": _number(run_wall / n) if n else None,
+            "vehicle_s_per_wall_s": _number(execution.get("run_vehicle_s", 0.0) / flown_wall) if flown else None,
+            "vehicle_s_per_cpu_s": (_number(execution.get("run_vehicle_s", 0.0) / execution["run_cpu_s"])
+                                    if flown and execution.get("run_cpu_s") else None),
             "overhead_share": (_number(1.0 - flown_wall / (wall * workers))
                                if wall and workers and flown and math.isfinite(flown_wall) else None),
             "scheduler": execution.get("scheduler"),

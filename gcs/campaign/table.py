@@ -1,9 +1,10 @@
 """The results table: one row per run, as a pandas DataFrame.
 
 Columns, in order: ``run_id``, ``seed``, the sampled inputs (named as their dispersions),
-the outcome and metrics of :data:`gcs.campaign.analysis.ROW_COLUMNS`, ``wall_s`` (the run's
-wall-clock time in its worker: build, flight and analysis), ``worker`` (host:pid) and
-``scenario`` (the run's scenario as JSON, for replay).
+the outcome and metrics of :data:`gcs.campaign.analysis.ROW_COLUMNS`, ``wall_s`` and ``cpu_s``
+(the run's wall-clock and processor time in its worker: build, flight and analysis; on a busy
+machine the second is the one to compare), ``worker`` (host:pid) and ``scenario`` (the run's
+scenario as JSON, for replay).
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ from .analysis import ROW_COLUMNS
 __all__ = ["TAIL_COLUMNS", "results_frame", "table_columns"]
 
 #: The columns after the metrics.
-TAIL_COLUMNS = ("wall_s", "worker", "scenario")
+TAIL_COLUMNS = ("wall_s", "cpu_s", "worker", "scenario")
 
 
 def table_columns(inputs: Sequence[str]) -> list[str]:

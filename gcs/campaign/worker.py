@@ -8,7 +8,11 @@ offer ``fly(scenario) -> FlightRecord`` and ``check(scenario)`` (raising
 the plant, and a worker imports the simulator once and flies many runs.
 
 Each run's record is analysed where it was flown (:func:`gcs.campaign.analysis.analyse`) and
-dropped: a batch returns one small row per run, never the per-frame records.
+dropped: a batch returns one small row per run, never the per-frame records. A collection after
+each run frees the reference cycles a flight leaves (the autopilot and its parameter callbacks,
+the flight software and its services) at once: left to the collector's thresholds they pile up
+for hundreds of runs and the worker's memory grows (measured: 160 MB flat with it, +30 MB per
+120 runs without).
 """
 
 from __future__ import annotations
@@ -96,7 +100,7 @@ def fly_batch(name: str, batch: Sequence[tuple[int, str]], criteria: Mapping[str
     where = f"{socket.gethostname()}:{os.getpid()}"
     rows = []
     for run_id, text in batch:
-        started = time.perf_counter()
+        started, cpu = time.perf_counter(), time.process_time()
         try:
             scenario = Scenario.from_json(text)
             record = sim.fly(scenario)
@@ -105,6 +109,8 @@ def fly_batch(name: str, batch: Sequence[tuple[int, str]], criteria: Mapping[str
         except Exception as exc:  # a run's failure is its result; the batch goes on
             log.warning("run %d failed: %s: %s", run_id, type(exc).__name__, exc)
             row = failed_row(f"{type(exc).__name__}: {exc}")
-        row.update(run_id=int(run_id), wall_s=time.perf_counter() - started, worker=where)
+        row.update(run_id=int(run_id), wall_s=time.perf_counter() - started, cpu_s=time.process_time() - cpu,
+                   worker=where)
         rows.append(row)
+        gc.collect()  # a run leaves reference cycles (the autopilot and its parameter callbacks): free them now
     return rows

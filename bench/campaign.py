@@ -77,7 +77,8 @@ def campaign(runs: int, workers: int, folder: Path, sample_rss_s: float = 0.0) -
     return {"runs": runs, "workers": workers, "wall_s": wall, "engine_wall_s": ex["wall_s"],
             "runs_per_s": runs / wall, "engine_runs_per_s": ex["runs_per_s"], "overhead": ex["overhead_share"],
             "batch": ex["batch_size"], "mean_run_s": float(frame["wall_s"].mean()),
-            "speed_x": vehicle / float(frame["wall_s"].sum()), "ok": int((frame["outcome"] == "ok").sum()),
+            "mean_cpu_s": float(frame["cpu_s"].mean()), "speed_x": vehicle / float(frame["wall_s"].sum()),
+            "cpu_speed_x": vehicle / float(frame["cpu_s"].sum()), "ok": int((frame["outcome"] == "ok").sum()),
             "rss": samples, "load": _load()}
 
 
@@ -109,12 +110,12 @@ def main(argv=None) -> int:
         if args.runs:
             rows.append(campaign(args.runs, 2, tmp / "long", sample_rss_s=15.0))
     print("\n| runs | workers | wall (s) | runs/s | in the engine: runs/s | outside the runs | runs per task "
-          "| mean run (s) | x real time in a worker | ok | load |")
+          "| mean run wall / cpu (s) | x real time in a worker, wall / cpu | ok | load |")
     print("|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(f"| {r['runs']} | {r['workers']} | {r['wall_s']:.1f} | {r['runs_per_s']:.2f} | "
-              f"{r['engine_runs_per_s']:.2f} | {r['overhead']:.1%} | {r['batch']} | {r['mean_run_s']:.3f} | "
-              f"{r['speed_x']:.0f} | {r['ok']} | {r['load']} |")
+              f"{r['engine_runs_per_s']:.2f} | {r['overhead']:.1%} | {r['batch']} | {r['mean_run_s']:.3f} / "
+              f"{r['mean_cpu_s']:.3f} | {r['speed_x']:.0f} / {r['cpu_speed_x']:.0f} | {r['ok']} | {r['load']} |")
     for r in rows:
         if r["rss"]:
             first, last = r["rss"][0], r["rss"][-1]

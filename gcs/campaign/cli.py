@@ -42,7 +42,7 @@ def add_parsers(sub) -> None:
         description="Fly many seeded, independent SITL runs of one mission with dispersed airframe, conditions, "
                     "sensors, wind and initial state, on dask.distributed (a local cluster of one process per core "
                     "by default), and write results.parquet/.csv (one row per run), summary.json and report.md "
-                    "with plots into --out. Without SPEC, the built-in campaign: the paper mission with +-20 %% on "
+                    "with plots into --out. Without SPEC, the built-in campaign: the paper mission with +-20 % on "
                     "masses, inertias, thrust coefficient and servo and motor time constants, light turbulence, "
                     "motion-capture sensors, 200 runs.")
     p.add_argument("spec", nargs="?", help="campaign spec (TOML; default: the built-in campaign)")

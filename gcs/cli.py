@@ -22,6 +22,10 @@ Subcommands:
 ``mmc-gcs animate RUN_DIR|FLIGHT_FILE [--out FILE.gif|.mp4]``
     An animation of the vehicle drawn to scale as it flew.
 
+``mmc-gcs campaign [SPEC.toml] [--out DIR]`` and ``mmc-gcs replay DIR RUN_ID``
+    A Monte Carlo campaign of seeded runs on dask.distributed, and one of its runs flown
+    again as two programs (:mod:`gcs.campaign.cli`, docs/campaigns.md).
+
 Exit statuses: 0 success; 1 the flight or a run failed; 2 bad options (nothing was sent);
 3 no vehicle, or the vehicle was lost; 4 the output folder cannot be written.
 """
@@ -52,6 +56,8 @@ examples:
   mmc-gcs fly --dry-run --omega 3        check a mission without flying it (this one is refused)
   mmc-gcs plot results/fly/flight.ulg    Figs. 5-9 and metrics of any recorded flight
   mmc-gcs animate results/fly --speedup 2 --out fly.gif
+  mmc-gcs campaign                       200 dispersed runs of the paper mission on a local Dask cluster
+  mmc-gcs replay results/campaign 17     run 17 of it again, as two programs, with a .tlog
 
 exit statuses: 0 ok, 1 flight failed, 2 bad options, 3 no vehicle / vehicle lost, 4 output not writable
 """
@@ -202,6 +208,9 @@ def build_parser() -> argparse.ArgumentParser:
     anim.add_argument("--plane", default="auto", help="plane of the plane view: auto, east-up, north-up, north-east")
     anim.add_argument("--t-start", type=_number, help="first vehicle time to show, s")
     anim.add_argument("--t-end", type=_number, help="last vehicle time to show, s")
+    from .campaign.cli import add_parsers
+
+    add_parsers(sub)
     return parser
 
 
@@ -399,6 +408,10 @@ def main(argv: list[str] | None = None) -> int:
         from .offline import animate_command, plot_command
 
         return (plot_command if args.command == "plot" else animate_command)(args)
+    if args.command in ("campaign", "replay"):
+        from .campaign.cli import campaign_main, replay_main
+
+        return campaign_main(args) if args.command == "campaign" else replay_main(args)
     return _fly(args)
 
 

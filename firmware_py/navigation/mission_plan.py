@@ -53,7 +53,7 @@ from firmware_py.mavlink.mission_items import (
 from .feasibility import FeasibilityLimits, InfeasibleTrajectoryError, check_feasibility
 from .trajectory import Figure8, Hover, Land, Reference, TakeOff, TrajectoryError, TrajectoryPoint, WaypointPath
 
-__all__ = ["Chain", "PlanContext", "plan_mission", "preflight_check"]
+__all__ = ["Chain", "PlanContext", "plan_mission", "planned_duration_s", "preflight_check"]
 
 _R = mavlink  # MAV_MISSION_RESULT values
 
@@ -408,7 +408,7 @@ def _for_check(reference: Reference) -> list[Reference]:
 
 
 def plan_mission(items: Sequence[MissionItem], ctx: PlanContext, start: TrajectoryPoint,
-                 check: bool = True) -> list[MissionLeg]:
+                 check: bool = True, feasibility: bool = True) -> list[MissionLeg]:
     """Validate ``items`` and turn them into mission legs.
 
     Parameters
@@ -420,6 +420,10 @@ def plan_mission(items: Sequence[MissionItem], ctx: PlanContext, start: Trajecto
         Where the mission would start (the vehicle's reference point now).
     check : bool
         Build every leg along the planned chain and run the feasibility check.
+    feasibility : bool
+        With ``check``: False builds the chain (every item checked from where the one before
+        ends) but skips the feasibility check, for a mission already checked on the ground
+        (a scenario's ``mission_checked``); the legs are the same either way.
 
     Raises
     ------
@@ -442,7 +446,7 @@ def plan_mission(items: Sequence[MissionItem], ctx: PlanContext, start: Trajecto
                 continue
             try:
                 reference = leg.build(point)
-                for part in _for_check(reference):
+                for part in _for_check(reference) if feasibility else ():
                     check_feasibility(part, ctx.airframe, limits, dt_s=0.02)
             except InfeasibleTrajectoryError as exc:
                 result = (_R.MAV_MISSION_INVALID_PARAM1 if item.command in (MAV_CMD_MMC_FIGURE8,
@@ -482,3 +486,30 @@ def preflight_check(items: Sequence[MissionItem], params: Mapping, airframe, hom
     ctx = PlanContext(origin=origin if origin is not None else Home(), params=params, airframe=airframe,
                       home=lambda: home)
     plan_mission(list(items), ctx, TrajectoryPoint(home))
+
+
+def planned_duration_s(items: Sequence[MissionItem], params: Mapping, airframe,
+                       home_ned_m: tuple[float, float, float], origin: Home | None = None) -> float:
+    """Vehicle time the legs of ``items`` take when flown from home, at rest (for a ground station's timing).
+
+    A landing counts until its reference reaches the resting height (the land detector ends
+    it about then), not its overrun below the ground.
+
+    Raises
+    ------
+    MissionError
+        For the first item the autopilot would refuse (the feasibility check is not run).
+    """
+    home = tuple(float(v) for v in home_ned_m)
+    ctx = PlanContext(origin=origin if origin is not None else Home(), params=params, airframe=airframe,
+                      home=lambda: home)
+    point, total = TrajectoryPoint(home), 0.0
+    for leg in plan_mission(list(items), ctx, point, feasibility=False):
+        reference = leg.build(point)
+        if isinstance(reference, Land):
+            total += max(0.0, home[2] - reference.start.position[2]) / float(params["MPC_LAND_SPEED"])
+        else:
+            total += reference.duration_s
+        end = reference.end
+        point = TrajectoryPoint(end.position, yaw=end.yaw)
+    return total

@@ -29,7 +29,10 @@ from firmware_py.mavlink import GcsService, LinkConfig
 from support.gcs_harness import LOOPBACK, Runner, Vehicle, free_udp_port, make_vehicle
 from support.processes import kill_groups
 
-MAVPROXY = shutil.which("mavproxy.py") or str(Path(sys.executable).with_name("mavproxy.py"))
+# the script installed beside this interpreter first (a venv's, even when it is not on PATH: another
+# Python's mavproxy.py, or a pyenv shim, would run outside the test environment)
+_BESIDE = Path(sys.executable).with_name("mavproxy.py")
+MAVPROXY = str(_BESIDE) if _BESIDE.exists() else (shutil.which("mavproxy.py") or str(_BESIDE))
 pytestmark = [pytest.mark.process, pytest.mark.client,
               pytest.mark.skipif(not Path(MAVPROXY).exists(), reason="MAVProxy is not installed")]
 

@@ -169,6 +169,19 @@ def test_design_report_ranks_poles_and_gains():
     assert "roll" in text and "ctrb rank 6/6" in text
 
 
+def test_gains_equal_python_controls_lqr_to_the_bit():
+    """The design's LQR is python-control's arithmetic without importing it (and matplotlib) in the autopilot."""
+    import control
+
+    report = design(AIRFRAME, defaults())
+    for ch in report.channels.values():
+        k, _, poles = control.lqr(np.array(ch.A), np.array(ch.B), np.array(ch.Q), np.array(ch.R))
+        assert tuple(np.asarray(k)[0].tolist()) == ch.gain
+        assert sorted((complex(p) for p in poles.tolist()), key=lambda p: (p.real, p.imag)) == list(ch.poles)
+        assert ch.ctrb_rank == np.linalg.matrix_rank(control.ctrb(np.array(ch.A), np.array(ch.B)))
+        assert ch.obsv_rank == np.linalg.matrix_rank(control.obsv(np.array(ch.A), np.array(ch.C)))
+
+
 def test_design_recomputes_on_weight_and_airframe_changes():
     store = ParamStore(PARAMS)
     ctrl = Controller(AIRFRAME, store)

@@ -30,10 +30,10 @@ import time
 from dataclasses import dataclass, field
 from typing import Mapping
 
-import control
 import numpy as np
+import scipy.linalg
 
-__all__ = ["ChannelDesign", "ChannelModel", "DesignError", "DesignReport", "channel_models", "design", "design_channel"]
+__all__ = ["ChannelDesign", "ChannelModel", "DesignError", "DesignReport", "channel_models", "design", "design_channel", "lqr"]
 
 log = logging.getLogger(__name__)
 
@@ -231,14 +231,14 @@ def design_channel(model: ChannelModel, Q, R) -> ChannelDesign:
     q_eig = np.linalg.eigvalsh(q)
     if q_eig.min() < -1e-9 * max(1.0, abs(q_eig).max()):
         raise DesignError(f"{where}: Q is not positive semi-definite (eigenvalue {q_eig.min():.3g})")
-    ctrb_rank = int(np.linalg.matrix_rank(control.ctrb(a, b)))
+    ctrb_rank = int(np.linalg.matrix_rank(_krylov(a, b)))
     if ctrb_rank < n:
         raise DesignError(f"{where}: the model is not controllable (controllability rank {ctrb_rank} < {n}); "
                           "check gravity, inertia and actuator time constants")
-    obsv_rank = int(np.linalg.matrix_rank(control.obsv(a, model.C)))
+    obsv_rank = int(np.linalg.matrix_rank(_krylov(a.T, np.asarray(model.C, float).T).T))
     try:
-        k, _, poles = control.lqr(a, b, q, r)
-    except Exception as exc:  # python-control raises several types for an ill-posed Riccati equation
+        k, poles = lqr(a, b, q, r)
+    except (np.linalg.LinAlgError, ValueError) as exc:  # an ill-posed Riccati equation
         raise DesignError(f"{where}: the Riccati equation has no stabilising solution ({exc}); "
                           "a state with zero weight may be undetectable") from exc
     k = np.asarray(k, float)
@@ -257,6 +257,34 @@ def design_channel(model: ChannelModel, Q, R) -> ChannelDesign:
         ctrb_rank=ctrb_rank, obsv_rank=obsv_rank, n_states=n,
         design_time_s=time.perf_counter() - started,
     )
+
+
+def _krylov(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``[B, AB, ..., A^(n-1) B]``: the controllability matrix (of ``(A^T, C^T)``: the observability one, transposed)."""
+    blocks = [b]
+    for _ in range(a.shape[0] - 1):
+        blocks.append(a @ blocks[-1])
+    return np.hstack(blocks)
+
+
+def lqr(a: np.ndarray, b: np.ndarray, q: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Continuous-time LQR gain and closed-loop poles: ``K = R^-1 B^T X``, X the stabilising CARE solution.
+
+    The arithmetic of ``control.lqr(a, b, q, r)`` without Slycot (``scipy.linalg.solve_continuous_are``,
+    then the same solve and eigenvalues), so the gain is the same to the last bit (tests/test_control.py
+    checks it against python-control); calling SciPy directly keeps python-control, which imports
+    matplotlib.pyplot when imported (about 0.9 s and 10 MB), out of the autopilot.
+
+    Returns
+    -------
+    k : ndarray, shape (m, n)
+    poles : ndarray of complex, shape (n,)
+    """
+    a, b, q, r = (np.array(x, ndmin=2, dtype=float) for x in (a, b, q, r))
+    x = scipy.linalg.solve_continuous_are(a, b, q, r)
+    k = np.linalg.solve(r, b.T @ x)
+    poles, _ = np.linalg.eig(a - b @ k)
+    return k, poles
 
 
 def design(airframe, params: Mapping) -> DesignReport:

@@ -119,11 +119,11 @@ def main(argv=None) -> int:
     parser.add_argument("--workload", choices=WORKLOADS, action="append", help="only these (default: all)")
     parser.add_argument("--python", default=sys.executable, help="the interpreter (default: this one)")
     args = parser.parse_args(argv)
-    results = {kind: per_frame(args.tree.resolve(), kind, args.frames, args.python)
-               for kind in (args.workload or WORKLOADS)}
-    print(f"instructions per 250 Hz frame, {args.tree.resolve()}")
-    for kind, value in results.items():
-        print(f"| {kind} | {value:,.0f} |")
+    print(f"instructions per 250 Hz frame, {args.tree.resolve()}", flush=True)
+    results = {}
+    for kind in args.workload or WORKLOADS:
+        results[kind] = per_frame(args.tree.resolve(), kind, args.frames, args.python)
+        print(f"| {kind} | {results[kind]:,.0f} |", flush=True)
     if set(WORKLOADS) <= results.keys():
         print(f"| autopilot (loop - plant - sensors) | {results['loop'] - results['plant'] - results['sensors']:,.0f} |")
     if {"hover", "hover-logged"} <= results.keys():

@@ -121,18 +121,25 @@ def _rss_kb(pid: int) -> int | None:
 
 
 def bench_two_process(sim_s: float, autopilot: str, spin: str = "auto", rss_every_s: float | None = None,
-                      cpu: str | tuple[str, str] | None = None, log_dir: str | None = None) -> dict:
+                      cpu: str | tuple[str, str] | None = None, log_dir: str | None = None,
+                      params: dict[str, float] | None = None) -> dict:
     """Run a two-process flight of ``sim_s`` vehicle seconds; RTF and (optionally) RSS samples.
 
     ``spin``: the ``--spin`` of both programs. ``cpu``: the ``--cpu`` of both programs, or
     ``(vehicle's, autopilot's)`` (as ``mmc-sitl --split-cpus``); None: the scheduler places them.
-    ``log_dir``: the autopilot's ``--log-dir`` (ULog flight logging on).
+    ``log_dir``: the autopilot's ``--log-dir`` (ULog flight logging on). ``params``: parameters
+    the autopilot starts with (through a ``--param-file``), e.g. ``{"SIM_BAT_DRAIN": 0}`` for a
+    flight the battery failsafe does not end.
     """
     sensors = "mocap" if autopilot == "standin" else "gps"
     port = _free_port()
     cpus = (cpu, cpu) if cpu is None or isinstance(cpu, str) else cpu
     with tempfile.TemporaryDirectory() as tmp:
         vstats = Path(tmp) / "v.json"
+        param_args = []
+        if params:
+            (Path(tmp) / "params.json").write_text(json.dumps(params))
+            param_args = ["--param-file", str(Path(tmp) / "params.json")]
         common = ["--spin", spin, "--peer-timeout", "5"]
         vehicle = subprocess.Popen(
             [PY, "-m", "sitl.vehicle_main", "--sensors", sensors, "--speedup", "0", "--duration", repr(sim_s),
@@ -143,7 +150,7 @@ def bench_two_process(sim_s: float, autopilot: str, spin: str = "auto", rss_ever
             [PY, "-m", "firmware_py.autopilot_main", "--autopilot", autopilot, "--script", "takeoff-hover-land",
              "--script-hover", repr(sim_s), "--script-give-up", repr(sim_s + 60), "--vehicle-port", str(port),
              *common] + (["--cpu", cpus[1]] if cpus[1] is not None else [])
-            + (["--log-dir", log_dir] if log_dir is not None and autopilot == "real" else []),
+            + (["--log-dir", log_dir] if log_dir is not None and autopilot == "real" else []) + param_args,
             cwd=ROOT, start_new_session=True, stderr=subprocess.DEVNULL)
         samples = []
         try:

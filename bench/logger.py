@@ -170,7 +170,8 @@ def main(argv=None) -> int:
             from bench.lockstep import bench_two_process
 
             logs = Path(tmp) / "rss"
-            run = bench_two_process(args.rss, "real", rss_every_s=2.0, log_dir=str(logs))
+            # the pack never drains: the battery failsafe would land the hover after about 300 s
+            run = bench_two_process(args.rss, "real", rss_every_s=2.0, log_dir=str(logs), params={"SIM_BAT_DRAIN": 0.0})
             rss = [(t, v, a) for t, v, a in run["rss"] if v and a]
             size = sum(f.stat().st_size for f in logs.glob("*.ulg"))
             if rss:
@@ -179,7 +180,8 @@ def main(argv=None) -> int:
                 amax = max(a for _, _, a in rss)
                 print(f"RSS with logging over {args.rss:.0f} s simulated ({run['wall_s']:.0f} s wall, "
                       f"{run['rtf']:.1f}x): autopilot {first[2] / 1024:.1f} -> {last[2] / 1024:.1f} MB "
-                      f"(max {amax / 1024:.1f}); log {size / 1e6:.1f} MB")
+                      f"(max {amax / 1024:.1f}); log {size / 1e6:.1f} MB, "
+                      f"{sum(_armed_span_s(f) for f in logs.glob('*.ulg')):.0f} s armed")
     return 0
 
 

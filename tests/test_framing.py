@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from support.bits import bits as _bits
+from support.codec import frames as _frames, pymavlink_pack as _pymavlink_pack
 
 from pymavlink.dialects.v20 import common as mavlink2
 from pymavlink.generator import mavcrc
@@ -50,28 +51,6 @@ def codec(request, monkeypatch):
 
 
 # ---------------------------------------------------------------------------------- codec
-def _frames(preset: str, n: int, seed: int = 3):
-    plant = Plant(on_ground=False, position_ned_m=(1.0, -2.0, -3.0))
-    sensors = SensorSuite(preset, seed=seed)
-    hover = plant.airframe.hover_rotor_speed_rad_s
-    out = []
-    for k in range(n):
-        out.append(sensors.sample(plant.truth))
-        plant.step(ActuatorCommand((hover + (k % 7), hover), (0.001 * (k % 5), -0.002)), 0.004)
-    return out
-
-
-def _pymavlink_pack(system: int, component: int, messages, seq: int = 0, **options) -> bytes:
-    """The reference encoder: pymavlink packs ``(id, wire values)`` messages or pymavlink objects."""
-    mav = mavlink2.MAVLink(None, system, component)
-    mav.seq = seq
-    out = b""
-    for m in messages:
-        out += (m if isinstance(m, mavlink2.MAVLink_message) else pymavlink_message(*m)).pack(mav, **options)
-        mav.seq = (mav.seq + 1) & 0xFF
-    return out
-
-
 def _every_message_kind(n: int):
     """``n`` frames' worth of every message of the sim link, both directions, as datagrams."""
     plant = Plant(on_ground=False, position_ned_m=(1.0, -2.0, -3.0))

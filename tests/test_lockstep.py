@@ -25,12 +25,12 @@ import numpy as np
 import pytest
 
 from support.processes import kill_groups
+from support.codec import frames as _frames, pymavlink_pack as _pymavlink_pack
 from pymavlink.dialects.v20 import common as mavlink2
 
 from firmware_py.autopilot_main import add_software_options, build_software
 from firmware_py.hil_link import FlightSoftware
 from firmware_py.interface.airframe import reference_airframe
-from firmware_py.interface.framing import pymavlink_message
 from firmware_py.interface.hil_codec import (
     ActuatorScale, command_message, frame_messages,
 )
@@ -39,8 +39,6 @@ from firmware_py.interface.ids import (
 )
 from firmware_py.interface.messages import ActuatorCommand
 from sitl.inprocess import InProcessSim, QuantisedAutopilot
-from sitl.plant import Plant
-from sitl.sensors import SensorSuite
 from sitl.vehicle_main import InProcessPeer, TrajectoryLog, build_parser, build_vehicle, read_trajectory
 
 pytestmark = pytest.mark.process
@@ -152,28 +150,6 @@ def _software(extra=()) -> FlightSoftware:
 
 
 # ---------------------------------------------------------------------------------- codec
-def _frames(preset: str, n: int, seed: int = 3):
-    plant = Plant(on_ground=False, position_ned_m=(1.0, -2.0, -3.0))
-    sensors = SensorSuite(preset, seed=seed)
-    hover = plant.airframe.hover_rotor_speed_rad_s
-    out = []
-    for k in range(n):
-        out.append(sensors.sample(plant.truth))
-        plant.step(ActuatorCommand((hover + (k % 7), hover), (0.001 * (k % 5), -0.002)), 0.004)
-    return out
-
-
-def _pymavlink_pack(system: int, component: int, messages, seq: int = 0, **options) -> bytes:
-    """The reference encoder: pymavlink packs ``(id, wire values)`` messages or pymavlink objects."""
-    mav = mavlink2.MAVLink(None, system, component)
-    mav.seq = seq
-    out = b""
-    for m in messages:
-        out += (m if isinstance(m, mavlink2.MAVLink_message) else pymavlink_message(*m)).pack(mav, **options)
-        mav.seq = (mav.seq + 1) & 0xFF
-    return out
-
-
 # ---------------------------------------------------------------------------------- flights
 def test_two_process_takeoff_hover_land(baseline):
     f = baseline

@@ -10,7 +10,6 @@ import argparse
 import io
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -25,9 +24,10 @@ from support.processes import kill_groups  # noqa: E402
 
 from firmware_py.autopilot_main import add_software_options, build_software  # noqa: E402
 from firmware_py.interface.airframe import reference_airframe  # noqa: E402
-from firmware_py.logger import FlightLogger  # noqa: E402
-from firmware_py.interface.ulog_topics import PROFILE_DEFAULT, PROFILE_ESTIMATOR, PROFILE_GROUNDTRUTH, TOPICS, topics_for  # noqa: E402,E501
 from firmware_py.interface.ulog import Batch, Topic, UlogError, UlogWriter  # noqa: E402
+from firmware_py.interface.ulog_topics import PROFILE_DEFAULT, PROFILE_ESTIMATOR, PROFILE_GROUNDTRUTH, TOPICS, topics_for  # noqa: E402,E501
+from firmware_py.logger import FlightLogger  # noqa: E402
+from gcs.sitl_process import free_instance
 
 ROOT = Path(__file__).resolve().parent.parent
 PY = sys.executable
@@ -245,22 +245,11 @@ def test_an_unwritable_log_dir_is_reported_and_the_flight_goes_on(tmp_path, capl
 
 
 # ---------------------------------------------------------------------------------- a killed autopilot
-def _free_instance() -> int:
-    for n in range(41, 250, 7):
-        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-            try:
-                s.bind(("127.0.0.1", 4560 + n))
-            except OSError:
-                continue
-        return n
-    pytest.skip("no free sim port")
-
-
 @pytest.mark.process
 def test_a_killed_autopilot_leaves_a_readable_log(tmp_path):
     from gcs.ulog_reader import read_ulog
 
-    n = _free_instance()
+    n = free_instance()
     logs = tmp_path / "logs"
     common = ["-i", str(n), "--peer-timeout", "5"]
     procs = []

@@ -24,6 +24,7 @@ import pytest
 
 from firmware_py.interface.process import parse_home
 from firmware_py.mavlink import key_from_passphrase, save_key
+from gcs.sitl_process import free_instance
 
 from support.processes import kill_groups
 from support.signed_traffic import MixedTraffic, StrictReceiver
@@ -33,20 +34,6 @@ pytestmark = pytest.mark.process
 ROOT = Path(__file__).resolve().parent.parent
 KEY = key_from_passphrase("moving mass")
 HOME = "47.397742,8.545594,488.0"
-
-
-def _free_instance() -> int:
-    """An instance whose sim port and GCS local port are free right now."""
-    for n in range(43, 250, 11):
-        try:
-            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as a, \
-                    socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as b:
-                a.bind(("127.0.0.1", 4560 + n))
-                b.bind(("127.0.0.1", 18570 + n))
-        except OSError:
-            continue
-        return n
-    pytest.skip("no free instance")
 
 
 def _socket_drops(sock: socket.socket) -> int:
@@ -63,7 +50,7 @@ def _socket_drops(sock: socket.socket) -> int:
 def test_a_keyed_receiver_takes_every_frame_for_a_minute_of_mixed_traffic(tmp_path, speedup):
     key_file = tmp_path / "gcs.key"
     save_key(key_file, KEY)
-    n = _free_instance()
+    n = free_instance()
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
     sock.bind(("127.0.0.1", 0))

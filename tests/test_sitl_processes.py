@@ -21,6 +21,7 @@ import pytest
 from support.processes import kill_groups
 
 from firmware_py.interface.ids import EXIT_PEER_TIMEOUT, EXIT_USAGE
+from gcs.sitl_process import free_instance
 from sitl.vehicle_main import read_trajectory
 
 pytestmark = pytest.mark.process
@@ -45,18 +46,6 @@ def _ours(pid: int) -> bool:
     except OSError:
         return False
     return b"sitl.vehicle_main" in cmdline or b"firmware_py.autopilot_main" in cmdline
-
-
-def _free_instance() -> int:
-    """An instance whose sim port is free right now."""
-    for n in range(37, 250, 7):
-        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-            try:
-                s.bind(("127.0.0.1", 4560 + n))
-            except OSError:
-                continue
-        return n
-    pytest.skip("no free sim port")
 
 
 class Launcher:
@@ -118,7 +107,7 @@ def _wait_gone(pids, timeout_s: float = 3.0) -> bool:
 
 
 def test_launcher_runs_an_instance_and_matches_the_inprocess_mode(launcher, tmp_path):
-    n = _free_instance()
+    n = free_instance()
     two = launcher.start("sitl", ["-m", "sitl.sitl_main", *FLIGHT, "--speedup", "0", "-i", str(n),
                                   "--log", str(tmp_path / "two.traj")])
     pids = launcher.banner_pids("sitl")
@@ -138,7 +127,7 @@ def test_launcher_runs_an_instance_and_matches_the_inprocess_mode(launcher, tmp_
 
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
 def test_launcher_stops_both_children_on_a_signal(launcher, sig):
-    n = _free_instance()
+    n = free_instance()
     p = launcher.start("sitl", ["-m", "sitl.sitl_main", "--sensors", "mocap", "--autopilot", "standin",
                                 "--speedup", "1", "-i", str(n)])
     pids = launcher.banner_pids("sitl")
@@ -153,7 +142,7 @@ def test_launcher_stops_both_children_on_a_signal(launcher, sig):
 
 
 def test_children_die_with_a_killed_launcher(launcher):
-    n = _free_instance()
+    n = free_instance()
     p = launcher.start("sitl", ["-m", "sitl.sitl_main", "--sensors", "mocap", "--autopilot", "standin",
                                 "--speedup", "1", "-i", str(n)])
     pids = launcher.banner_pids("sitl")
@@ -164,7 +153,7 @@ def test_children_die_with_a_killed_launcher(launcher):
 
 
 def test_a_missing_peer_is_a_clear_error(launcher):
-    n = _free_instance()
+    n = free_instance()
     vehicle = launcher.start("vehicle", ["-m", "sitl.vehicle_main", "-i", str(n), "--start-timeout", "0.5"])
     pilot = launcher.start("autopilot", ["-m", "firmware_py.autopilot_main", "--autopilot", "standin",
                                          "--vehicle-port", "9", "--start-timeout", "0.5"])
@@ -193,7 +182,7 @@ def _placement_of_children(launcher, *placement: str, spins: list | None = None)
 
     ``spins``, if given, receives the children's ``--spin``."""
     p = launcher.start("sitl", ["-m", "sitl.sitl_main", "--sensors", "mocap", "--autopilot", "standin",
-                                "--speedup", "1", "-i", str(_free_instance()), *placement])
+                                "--speedup", "1", "-i", str(free_instance()), *placement])
     pids = launcher.banner_pids("sitl")
     deadline = time.monotonic() + 20
     while "lockstep started" not in launcher.text("sitl", "err"):

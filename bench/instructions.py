@@ -30,6 +30,7 @@ import tempfile
 from pathlib import Path
 
 _WORKLOAD = r'''
+import os
 import sys
 try:
     from firmware_py.interface.messages import ActuatorCommand
@@ -74,7 +75,7 @@ elif kind in ("hover", "hover-logged"):
     sim.run(InProcessPeer(software, scale, sim.home), 20.0 + frames * 0.004, 0.0)
     software.close()
 elif kind == "plant":
-    omega = plant.nominal_airframe.hover_rotor_speed_rad_s()
+    omega = plant.nominal_airframe.hover_rotor_speed_rad_s
     command = ActuatorCommand(rotor_speed_rad_s=(omega, omega), mass_position_m=(0.0, 0.0), armed=True)
     for _ in range(frames):
         plant.step(command, 0.004)
@@ -84,6 +85,7 @@ elif kind == "sensors":
         sensors.sample(truth)
 else:
     raise SystemExit(f"unknown workload {kind!r}")
+os._exit(0)  # no interpreter teardown: its cost grows with what the run allocated, not with the frames
 '''
 
 WORKLOADS = ("loop", "plant", "sensors", "hover", "hover-logged")

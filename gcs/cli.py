@@ -70,6 +70,17 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def _instance(text: str) -> int:
+    """``--instance``: a SITL instance number, 0 .. 253."""
+    try:
+        value = int(text)
+    except ValueError:
+        value = -1
+    if not 0 <= value <= 253:
+        raise argparse.ArgumentTypeError(f"must be an instance number within [0, 253], got {text!r}")
+    return value
+
+
 def _number(text: str) -> float:
     try:
         value = float(text)
@@ -149,10 +160,14 @@ def build_parser() -> argparse.ArgumentParser:
         epilog="the figure-8: p(t) = centre + A1 sin(w t) h + A2 sin(2 w t) v, h to the right of the heading, v up "
                "(vertical) or forward (horizontal).\nThe mission is checked with the autopilot's own planner before "
                "anything is sent.")
-    fly.add_argument("--connect", default="udpin:127.0.0.1:14540",
+    fly.add_argument("--connect", default=None,
                      help="udpin:HOST:PORT to listen on (default udpin:127.0.0.1:14540, the SITL's API link), or "
                           "udpout:HOST:PORT to send to")
-    fly.add_argument("--out", default="results/fly", help="output folder (default: ./results/fly)")
+    fly.add_argument("-i", "--instance", type=_instance, default=None, metavar="N",
+                     help="fly SITL instance N (of `mmc-sitl -i N` or `--count`): listen on its API link, "
+                          "udpin:127.0.0.1:14540+N unless --connect is given, and command system id 1+N only")
+    fly.add_argument("--out", default=None,
+                     help="output folder (default: ./results/fly, ./results/fly-iN with --instance)")
     fly.add_argument("--plane", default="vertical", choices=("vertical", "horizontal"),
                      help="plane of the figure-8 (default vertical, the paper's)")
     fly.add_argument("--item", default="mmc", choices=("mmc", "standard"),
@@ -283,18 +298,21 @@ def _summary_table(runs) -> str:
 
 # ---------------------------------------------------------------------------------- fly
 def _fly(args: argparse.Namespace) -> int:
+    from firmware_py.interface.ids import api_port, system_id
+    from firmware_py.interface.process import parse_home
+
     from .connection import Connection, GcsError, VehicleLost, parse_endpoint
     from .console import Progress
-    from .missions import MissionOptionError, check_mission, describe_items, figure8_items, figure8_spec
     from .flight import analyse_run, controller_of, expected_flight_s, fly_mission
+    from .missions import MissionOptionError, check_mission, describe_items, figure8_items, figure8_spec
     from .recorder import Recorder, RecorderError
     from .report import write_summary
-
-    from firmware_py.interface.process import parse_home
 
     params = dict(args.param)
     try:
         home = parse_home(args.home) if args.home else None
+        if args.connect is None:
+            args.connect = f"udpin:127.0.0.1:{api_port(args.instance or 0)}"
         endpoint = parse_endpoint(args.connect)
         ramp = args.ramp
         if ramp is None and args.item == "mmc":
@@ -310,6 +328,8 @@ def _fly(args: argparse.Namespace) -> int:
     if args.dry_run:
         print(describe_items(items))
         return EXIT_OK
+    if args.out is None:
+        args.out = "results/fly" if args.instance is None else f"results/fly-i{args.instance}"
     out = Path(args.out).resolve()
     started = time.monotonic()
     try:
@@ -323,7 +343,8 @@ def _fly(args: argparse.Namespace) -> int:
     phase = {"name": "connecting"}
     try:
         try:
-            conn = Connection(endpoint, recorder=recorder, stall_timeout_s=args.link_timeout)
+            conn = Connection(endpoint, recorder=recorder, stall_timeout_s=args.link_timeout,
+                              target_system=None if args.instance is None else system_id(args.instance))
         except GcsError as exc:
             return _error(str(exc), EXIT_VEHICLE)
         with conn, Progress(expected, "fly", unit="s", precision=1, enabled=not args.no_progress) as bar:

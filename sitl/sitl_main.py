@@ -8,6 +8,10 @@ also get SIGTERM if the launcher itself dies (``PR_SET_PDEATHSIG``), so none is 
 When one child ends (end of the run, or an error), the other is given the time to
 notice and end too, then stopped.
 
+``--count N`` starts N such pairs, instances ``-i`` .. ``-i`` + N - 1 on PX4's port scheme
+(sim link 4560 + i, system id 1 + i, API link 14540 + i, QGroundControl 14550), each its
+own lockstep; when one pair ends the others keep flying (:mod:`sitl.instances`).
+
 ``--inprocess`` runs the same vehicle and flight software in this one process instead,
 with no sockets (batch work; same trajectory for the same seed).
 """
@@ -20,24 +24,30 @@ import os
 import signal
 import subprocess
 import sys
-import time
 
-from firmware_py.interface.ids import (
-    API_PORT, EXIT_ERROR, EXIT_OK, EXIT_PEER_ABORTED, EXIT_USAGE, GCS_PORT, sim_port, system_id,
-)
+from firmware_py.interface.ids import EXIT_ERROR, EXIT_OK, EXIT_PEER_ABORTED, EXIT_USAGE, sim_port, system_id
 from firmware_py.interface.process import (
-    add_lockstep_options, add_scenario_options, child_env, die_with_parent, format_spin, nonnegative_float, parse_home,
-    pin_cpus, positive_float, python_module, scenario_conflicts,
+    add_lockstep_options,
+    add_scenario_options,
+    child_env,
+    die_with_parent,
+    format_spin,
+    nonnegative_float,
+    parse_home,
+    pin_cpus,
+    positive_float,
+    python_module,
+    scenario_conflicts,
 )
 from firmware_py.interface.transport import PeerAborted
 from firmware_py.mavlink.signing_options import gcs_signing_argv, prepare_gcs_signing
+
+from .instances import Pair, instance_args, stop_all, supervise
 from .vehicle_main import add_vehicle_options
 
 __all__ = ["autopilot_argv", "build_parser", "main", "vehicle_argv"]
 
 log = logging.getLogger("mmc-sitl")
-
-_GRACE_S = 3.0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -49,6 +59,9 @@ def build_parser() -> argparse.ArgumentParser:
     add_software_options(parser)
     parser.add_argument("-i", "--instance", type=int, default=0,
                         help="instance N: sim port 4560+N, system id 1+N, MAVSDK port 14540+N")
+    parser.add_argument("--count", type=_count, default=1, metavar="N",
+                        help="start N vehicle/autopilot pairs, instances -i .. -i+N-1 (PX4's ports: sim 4560+i, "
+                             "API 14540+i, QGroundControl 14550 shared; --log, --record and --log-dir per instance)")
     parser.add_argument("--speedup", type=nonnegative_float, default=1.0,
                         help="1: real time (default), N: N times faster, 0: as fast as possible")
     parser.add_argument("--duration", type=positive_float, help="stop after this many seconds of vehicle time")
@@ -61,6 +74,17 @@ def build_parser() -> argparse.ArgumentParser:
     add_scenario_options(parser, launcher=True)
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging in both programs")
     return parser
+
+
+def _count(text: str) -> int:
+    """``--count``: a whole number of instances >= 1."""
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be a whole number >= 1, got {text!r}")
+    return value
 
 
 def _cpu_pair(text: str) -> tuple[int, int]:
@@ -80,6 +104,8 @@ def _common(args: argparse.Namespace, program: int) -> list[str]:
     spin = args.spin
     if spin[1] and args.split_cpus is None and args.cpu is not None and len(args.cpu) == 1:
         spin = (0.0, False)  # both programs on one CPU: a busy-poll would only hold the other one up
+    if spin[1] and getattr(args, "count", 1) > 1 and 2 * args.count > len(os.sched_getaffinity(0)):
+        spin = (0.0, False)  # more programs than CPUs: a busy-poll takes a core another pair needs
     out = ["-i", str(args.instance), "--peer-timeout", repr(args.peer_timeout),
            "--start-timeout", repr(args.start_timeout), "--spin", format_spin(spin)]
     if args.split_cpus is not None:
@@ -146,6 +172,7 @@ def _fly_scenario_inprocess(args: argparse.Namespace) -> int:
     """``--inprocess --scenario``: the campaign workers' flight (no ground-station links), its record written."""
     from firmware_py.interface.flight_record import save_record
     from firmware_py.interface.scenario import Scenario, ScenarioError
+
     from .scenario import fly
 
     try:
@@ -168,8 +195,8 @@ def _fly_scenario_inprocess(args: argparse.Namespace) -> int:
 
 def _run_inprocess(args: argparse.Namespace) -> int:
     from firmware_py.autopilot_main import build_software
-
     from firmware_py.interface.airframe import load_airframe, reference_airframe
+
     from .vehicle_main import InProcessPeer, TrajectoryLog, build_vehicle
 
     try:
@@ -204,27 +231,28 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="%(asctime)s mmc-sitl %(levelname)s: %(message)s", stream=sys.stderr)
     try:
-        sysid = system_id(args.instance)
+        system_id(args.instance)
+        system_id(args.instance + args.count - 1)
         parse_home(args.home)
         if args.split_cpus is not None and (args.cpu is not None or args.inprocess):
             raise ValueError("--split-cpus places the two programs: it goes with neither --cpu nor --inprocess")
+        if args.count > 1 and (args.inprocess or args.split_cpus is not None):
+            raise ValueError("--count starts pairs of programs: it goes with neither --inprocess nor --split-cpus")
         if args.split_cpus is not None and not set(args.split_cpus) <= os.sched_getaffinity(0):
             raise ValueError(f"--split-cpus {args.split_cpus[0]},{args.split_cpus[1]}: CPUs allowed here are "
                              f"{sorted(os.sched_getaffinity(0))}")
-        signing_note = prepare_gcs_signing(args, args.instance)
         problem = scenario_conflicts(args, SCENARIO_DESCRIBES)
         if problem:
             raise ValueError(problem)
+        each = [instance_args(args, k) for k in range(args.count)]
+        notes = [prepare_gcs_signing(one, one.instance) for one in each]
     except ValueError as exc:
         log.error("%s", exc)
         return EXIT_USAGE
-    if args.gcs_port is None:
-        args.gcs_port = GCS_PORT
-    if args.api_port is None:
-        args.api_port = API_PORT + args.instance
     if args.inprocess:
-        if signing_note:
-            log.info("%s", signing_note)
+        args = each[0]
+        if notes[0]:
+            log.info("%s", notes[0])
         return _fly_scenario_inprocess(args) if args.scenario else _run_inprocess(args)
 
     stop = {"signal": None}
@@ -234,61 +262,46 @@ def main(argv: list[str] | None = None) -> int:
 
     for signum in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
         signal.signal(signum, on_signal)
-    children: dict[str, subprocess.Popen] = {}
+    pairs: list[Pair] = []
     try:
         env = child_env()
-        children["vehicle"] = subprocess.Popen(vehicle_argv(args), process_group=0, preexec_fn=die_with_parent,
-                                               env=env)
-        group = children["vehicle"].pid
-        children["autopilot"] = subprocess.Popen(autopilot_argv(args), process_group=group,
-                                                 preexec_fn=die_with_parent, env=env)
+        for one in each:
+            children = {}
+            pairs.append(Pair(one.instance, children, args.peer_timeout + 1.0 + 0.5 * (args.count - 1)))
+            children["vehicle"] = subprocess.Popen(vehicle_argv(one), process_group=0, preexec_fn=die_with_parent,
+                                                   env=env)
+            children["autopilot"] = subprocess.Popen(autopilot_argv(one), process_group=children["vehicle"].pid,
+                                                     preexec_fn=die_with_parent, env=env)
     except OSError as exc:
         log.error("cannot start the simulation: %s", exc)
-        _stop(children, 0.0)
+        stop_all(pairs)
         return EXIT_ERROR
-    print(f"mmc-sitl: instance {args.instance}, system id {sysid}; vehicle pid {children['vehicle'].pid}, "
-          f"autopilot pid {children['autopilot'].pid}, process group {group}\n"
-          f"  sim link:       udp 127.0.0.1:{sim_port(args.instance)} (vehicle) <-> autopilot\n"
-          f"  QGroundControl: UDP {args.gcs_port} (QGroundControl's default; it connects by itself)\n"
-          f"  MAVSDK:         udpin://0.0.0.0:{args.api_port}\n"
-          f"  signing:        {signing_note or 'no GCS link'}\n"
-          f"  speedup {args.speedup:g}; Ctrl-C stops both", flush=True)
-    while stop["signal"] is None:
-        done = [name for name, p in children.items() if p.poll() is not None]
-        if done:
-            log.info("%s exited with status %d", done[0], children[done[0]].returncode)
-            _stop(children, args.peer_timeout + 1.0)
-            break
-        time.sleep(0.05)
-    if stop["signal"] is not None:
-        log.info("stopping (%s)", signal.Signals(stop["signal"]).name)
-        _stop(children, 0.0)
-        return EXIT_OK
-    for name in ("vehicle", "autopilot"):
-        code = children[name].returncode
-        if code:
-            log.error("%s exited with status %d", name, code)
-            return code if code > 0 else EXIT_ERROR
-    return EXIT_OK
+    print(_banner(args, each, pairs, notes), flush=True)
+    return supervise(pairs, lambda: stop["signal"])
 
 
-def _stop(children: dict[str, subprocess.Popen], patience_s: float) -> None:
-    """Wait ``patience_s`` for the children to end, then SIGTERM them, then SIGKILL them."""
-    deadline = time.monotonic() + patience_s
-    while time.monotonic() < deadline and any(p.poll() is None for p in children.values()):
-        time.sleep(0.05)
-    for sig in (signal.SIGTERM, signal.SIGKILL):
-        alive = [p for p in children.values() if p.poll() is None]
-        if not alive:
-            return
-        for p in alive:
-            p.send_signal(sig)
-        deadline = time.monotonic() + _GRACE_S
-        while time.monotonic() < deadline and any(p.poll() is None for p in alive):
-            time.sleep(0.05)
-    for p in children.values():
-        if p.poll() is None:
-            log.error("child %d did not stop", p.pid)
+def _banner(args: argparse.Namespace, each: list[argparse.Namespace], pairs: list[Pair], notes: list) -> str:
+    """Where to connect: one block for one instance, a line per instance for several."""
+    def ids(one, pair) -> str:
+        return (f"instance {one.instance}, system id {system_id(one.instance)}; vehicle pid "
+                f"{pair.children['vehicle'].pid}, autopilot pid {pair.children['autopilot'].pid}, process group "
+                f"{pair.children['vehicle'].pid}")
+
+    if len(pairs) == 1:
+        one = each[0]
+        return (f"mmc-sitl: {ids(one, pairs[0])}\n"
+                f"  sim link:       udp 127.0.0.1:{sim_port(one.instance)} (vehicle) <-> autopilot\n"
+                f"  QGroundControl: UDP {one.gcs_port} (QGroundControl's default; it connects by itself)\n"
+                f"  MAVSDK:         udpin://0.0.0.0:{one.api_port}\n"
+                f"  signing:        {notes[0] or 'no GCS link'}\n"
+                f"  speedup {args.speedup:g}; Ctrl-C stops both")
+    lines = [f"mmc-sitl: {len(pairs)} instances, {each[0].instance} to {each[-1].instance}; QGroundControl: UDP "
+             f"{each[0].gcs_port} (all of them)"]
+    for one, pair, note in zip(each, pairs, notes):
+        lines.append(f"  {ids(one, pair)}; sim link udp 127.0.0.1:{sim_port(one.instance)}; MAVSDK "
+                     f"udpin://0.0.0.0:{one.api_port}; signing: {note or 'no GCS link'}")
+    lines.append(f"  speedup {args.speedup:g}; when one instance ends the others keep flying; Ctrl-C stops all")
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":

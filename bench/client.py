@@ -5,7 +5,9 @@ flight of ``bench/client_flight.py`` on its API link (14540 + N): arm, take-off,
 ``--hover`` seconds of vehicle time, landing, every message read. The real-time factor is the
 client's: vehicle time over wall time from the arm command to the disarm. Meanwhile the CPU
 time of the vehicle, the autopilot and the client is sampled from /proc, so that the table
-shows where the two cores go (CPU seconds per wall second of the flight: 1.0 is one core).
+shows where the two cores go (CPU seconds per wall second of the flight: 1.0 is one core),
+and the CPU milliseconds per vehicle second of each, user and system (the figure that stays
+comparable on a shared machine).
 
 ``--clients pymavlink,mavsdk,gcs`` picks the clients, ``--repeat`` the runs of each (the
 median is shown), ``--sitl`` passes options on to ``mmc-sitl`` (e.g. ``--sitl=--spin=0``),
@@ -52,13 +54,13 @@ def _py_spy() -> str:
     return str(beside) if beside.exists() else "py-spy"
 
 
-def cpu_s(pid: int) -> float | None:
-    """User + system CPU seconds of process ``pid`` (None once it is gone)."""
+def cpu_s(pid: int) -> tuple[float, float] | None:
+    """User and system CPU seconds of process ``pid`` (None once it is gone)."""
     try:
         fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
     except OSError:
         return None
-    return (int(fields[11]) + int(fields[12])) / _TICKS
+    return int(fields[11]) / _TICKS, int(fields[12]) / _TICKS
 
 
 def _children(launcher: subprocess.Popen, out_path: Path, timeout_s: float = 10.0) -> tuple[int, int]:
@@ -121,8 +123,14 @@ def run_once(client: str, hover_s: float, sitl_options: list[str], profile: Path
         window = [(t, c) for t, c in samples if result["wall_start"] <= t <= result["wall_start"] + result["wall_s"]]
         if len(window) >= 2:
             (t0, c0), (t1, c1) = window[0], window[-1]
-            result["cores"] = {name: ((c1[name] - c0[name]) / (t1 - t0) if c0[name] is not None
-                                      and c1[name] is not None else None) for name in c0}
+            result["cores"], result["cpu_ms_per_vehicle_s"] = {}, {}
+            for name in c0:
+                if c0[name] is None or c1[name] is None:
+                    continue
+                user, system = c1[name][0] - c0[name][0], c1[name][1] - c0[name][1]
+                result["cores"][name] = (user + system) / (t1 - t0)
+                scale = 1e3 * result["wall_s"] / (t1 - t0) / result["vehicle_s"]
+                result["cpu_ms_per_vehicle_s"][name] = {"user": user * scale, "system": system * scale}
     return result
 
 
@@ -156,6 +164,9 @@ def main(argv: list[str] | None = None) -> int:
               f"{', '.join(format(r['rtf'], '.1f') for r in good)}); flight {mid['vehicle_s']:.1f} s vehicle in "
               f"{mid['wall_s']:.2f} s wall; {per_s:.0f} messages per vehicle second; cores used: "
               + ", ".join(f"{n} {v:.2f}" for n, v in cores.items() if v is not None)
+              + "; CPU ms per vehicle second (user+system): "
+              + ", ".join(f"{n} {c['user']:.1f}+{c['system']:.1f}" for n, c in mid.get("cpu_ms_per_vehicle_s",
+                                                                                     {}).items())
               + (f"; failed: {failed}" if failed else ""), flush=True)
     print(f"load average at the end {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
     if args.json:

@@ -15,7 +15,7 @@ import pytest
 
 from firmware_py.interface.framing import LinkStats
 from firmware_py.interface.process import SPIN_AUTO_S, format_spin, parse_cpus, parse_spin, pin_cpus
-from firmware_py.interface.transport import LinkError, UdpEndpoint
+from firmware_py.interface.transport import CoreWatch, LinkError, UdpEndpoint, runnable_tasks
 
 ROOT = Path(__file__).resolve().parent.parent
 PY = sys.executable
@@ -81,6 +81,33 @@ def test_adaptive_spin_stops_while_the_peer_is_slow_and_resumes_when_it_is_quick
         assert not off.spinning
     finally:
         off.close()
+
+
+def test_core_watch_says_free_only_while_no_reading_found_more_tasks_than_cpus():
+    readings = iter([1, 2, 3, 2, 2, 2, None, 2, 5, 1, 1, 1, 1])
+    watch = CoreWatch(2, read=lambda: next(readings), every=1, window=2)
+    seen = [watch.free() for _ in range(13)]
+    assert seen == [True, True, False, False, True, True, True, True, False, False, True, True, True]
+    slow = CoreWatch(2, read=lambda: 9, every=3, window=1)
+    assert [slow.free() for _ in range(4)] == [True, True, False, False]  # read on every third call
+    with open("/proc/loadavg", "rb") as f:
+        assert runnable_tasks(f.fileno()) >= 1  # the reader itself runs
+    assert runnable_tasks(-1) is None
+
+
+def test_adaptive_spin_does_not_busy_poll_while_the_cores_are_taken():
+    for free, spins in ((True, True), (False, False)):
+        endpoint = UdpEndpoint(0, LinkStats(), 0.005, spin_adaptive=True,
+                               core_watch=CoreWatch(2, read=lambda free=free: 1 if free else 3, every=1))
+        tries = []
+        plain = endpoint._try_recv
+        endpoint._try_recv = lambda flags=socket.MSG_DONTWAIT, tries=tries, plain=plain: tries.append(flags) or plain(flags)
+        try:
+            assert endpoint.receive(0.02) is None
+            polled = sum(1 for flags in tries if flags == socket.MSG_DONTWAIT)
+            assert (polled > 5) == spins, f"free {free}: {polled} non-blocking polls"
+        finally:
+            endpoint.close()
 
 
 @pytest.mark.process

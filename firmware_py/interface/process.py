@@ -102,8 +102,8 @@ SPIN_AUTO_S = 0.0002
 def parse_spin(text: str) -> tuple[float, bool]:
     """argparse type of ``--spin``: ``auto`` or seconds >= 0, as ``(seconds, adaptive)``.
 
-    ``auto`` busy-polls :data:`SPIN_AUTO_S` while the peer answers within it (see
-    :class:`UdpEndpoint`); seconds busy-poll that long before every blocking receive.
+    ``auto`` busy-polls :data:`SPIN_AUTO_S` while the peer answers within it and a core is
+    free (see :class:`UdpEndpoint`); seconds busy-poll that long before every blocking receive.
     """
     if text.strip().lower() == "auto":
         return SPIN_AUTO_S, True
@@ -140,9 +140,9 @@ _LOCKSTEP_OPTIONS = (
      "wall-clock seconds the programs wait for each other at start"),
     ("--spin", {"type": parse_spin, "default": (SPIN_AUTO_S, True), "metavar": "auto|S"},
      ("busy-poll the socket before blocking: auto (default: 0.2 ms while the peer answers within it, as at "
-      "--speedup 0), S seconds before every receive, 0 never"),
+      "--speedup 0, and a core is free), S seconds before every receive, 0 never"),
      ("busy-poll of each program's socket before blocking: auto (default: 0.2 ms while the peer answers within "
-      "it, as at --speedup 0), S seconds before every receive, 0 never")),
+      "it, as at --speedup 0, and a core is free), S seconds before every receive, 0 never")),
     ("--cpu", {"type": parse_cpus},
      ("pin the program to these CPUs, e.g. 0 (give both programs the same ones: a hand-over between two CPUs "
       "costs a wake-up; default: the scheduler places them)"),

@@ -13,7 +13,7 @@ import time
 from .framing import LinkStats
 from .ids import HOST
 
-__all__ = ["LinkError", "LinkTimeout", "PeerAborted", "UdpEndpoint"]
+__all__ = ["CoreWatch", "LinkError", "LinkTimeout", "PeerAborted", "UdpEndpoint", "runnable_tasks"]
 
 log = logging.getLogger(__name__)
 
@@ -32,6 +32,72 @@ class LinkTimeout(LinkError):
 class PeerAborted(LinkError):
     """The peer announced that it is stopping before the end of the run."""
 
+
+
+def runnable_tasks(fd: int) -> int | None:
+    """Tasks runnable on the machine now, from the open ``/proc/loadavg`` ``fd`` (None: unknown).
+
+    The fourth field of ``/proc/loadavg`` is ``running/total``; the count includes the reader.
+    """
+    try:
+        fields = os.pread(fd, 128, 0).split()
+        return int(fields[3].split(b"/")[0])
+    except (OSError, IndexError, ValueError):
+        return None
+
+
+class CoreWatch:
+    """Whether a busy-poll would take a core nobody else wants: no more runnable tasks than CPUs.
+
+    The lockstep's two programs each need a core to spin; a third busy program (a client
+    parsing the telemetry, another simulation, a test suite) that finds both cores spinning
+    waits for a spin to end. The count of runnable tasks is read every ``every`` calls of
+    :meth:`free` (a ``pread`` of ``/proc/loadavg``, about 2 µs), and the answer is yes only if
+    none of the last ``window`` readings found more runnable tasks than the machine has CPUs.
+
+    Parameters
+    ----------
+    cpus : int
+        CPUs of the machine (``os.cpu_count()``).
+    read : callable, optional
+        Returns the runnable tasks now, or None if unknown (default: :func:`runnable_tasks`
+        on ``/proc/loadavg``; without it the answer is always yes).
+    every, window : int
+    """
+
+    def __init__(self, cpus: int, read=None, every: int = 8, window: int = 4) -> None:
+        self.cpus = max(1, int(cpus))
+        self._fd = None
+        if read is None:
+            try:
+                self._fd = os.open("/proc/loadavg", os.O_RDONLY)
+            except OSError:
+                self._fd = None
+            read = (lambda: runnable_tasks(self._fd)) if self._fd is not None else (lambda: None)
+        self._read = read
+        self.every = every
+        self.window = window
+        self._calls = 0
+        self._busy_readings = 0  # readings since the last one that found more tasks than CPUs, capped
+        self._free = True
+
+    def free(self) -> bool:
+        """True while the recent readings found a core free (or could not tell)."""
+        self._calls += 1
+        if self._calls >= self.every:
+            self._calls = 0
+            running = self._read()
+            if running is not None and running > self.cpus:
+                self._busy_readings = self.window
+            elif self._busy_readings:
+                self._busy_readings -= 1
+            self._free = self._busy_readings == 0
+        return self._free
+
+    def close(self) -> None:
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd = None
 
 
 class UdpEndpoint:
@@ -53,7 +119,11 @@ class UdpEndpoint:
     spin_adaptive : bool
         Spin only while the peer answers within ``spin_s``: a receive that waited longer
         (real-time pacing, a paused peer) turns spinning off until one completes within
-        ``spin_s`` again, so a program waiting out a 4 ms frame does not busy-poll.
+        ``spin_s`` again, so a program waiting out a 4 ms frame does not busy-poll; and only
+        while a core is free (:class:`CoreWatch`): with more runnable tasks than CPUs (a
+        client, another simulation) a spin would hold up the task that needs the core.
+    core_watch : CoreWatch, optional
+        The adaptive spin's check of a free core (default: one on ``/proc/loadavg``).
     drop_rate : float
         Test only: probability of dropping each outgoing datagram.
     drop_seed : int
@@ -61,7 +131,7 @@ class UdpEndpoint:
     """
 
     def __init__(self, port: int, stats: LinkStats, spin_s: float = 0.0, drop_rate: float = 0.0,
-                 drop_seed: int = 0, spin_adaptive: bool = False) -> None:
+                 drop_seed: int = 0, spin_adaptive: bool = False, core_watch: CoreWatch | None = None) -> None:
         if not 0.0 <= drop_rate < 1.0:
             raise ValueError(f"drop rate must be within [0, 1), got {drop_rate!r}")
         if not 0.0 <= spin_s <= 1.0:
@@ -69,6 +139,7 @@ class UdpEndpoint:
         self.stats = stats
         self.spin_s = spin_s
         self.spin_adaptive = spin_adaptive
+        self.core_watch = core_watch if core_watch is not None or not spin_adaptive else CoreWatch(os.cpu_count() or 1)
         #: Whether the next waiting receive spins first (adaptive: the last one was quick).
         self.spinning = spin_s > 0.0
         self.drop_rate = drop_rate
@@ -122,7 +193,7 @@ class UdpEndpoint:
         clock = time.perf_counter
         start = clock()
         deadline = start + timeout_s
-        if self.spinning:
+        if self.spinning and (self.core_watch is None or self.core_watch.free()):
             spin_end = start + min(self.spin_s, timeout_s)
             yield_cpu = os.sched_yield
             while clock() < spin_end:
@@ -153,3 +224,5 @@ class UdpEndpoint:
     def close(self) -> None:
         """Close the socket."""
         self.sock.close()
+        if self.core_watch is not None:
+            self.core_watch.close()

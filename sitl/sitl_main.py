@@ -49,6 +49,9 @@ __all__ = ["autopilot_argv", "build_parser", "main", "vehicle_argv"]
 
 log = logging.getLogger("mmc-sitl")
 
+#: ``--start-timeout``'s default; with ``--count`` it grows with the programs per CPU.
+_DEFAULT_START_TIMEOUT_S = 30.0
+
 
 def build_parser() -> argparse.ArgumentParser:
     """Command line of ``mmc-sitl``."""
@@ -106,8 +109,12 @@ def _common(args: argparse.Namespace, program: int) -> list[str]:
         spin = (0.0, False)  # both programs on one CPU: a busy-poll would only hold the other one up
     if spin[1] and getattr(args, "count", 1) > 1 and 2 * args.count > len(os.sched_getaffinity(0)):
         spin = (0.0, False)  # more programs than CPUs: a busy-poll takes a core another pair needs
+    start_timeout = args.start_timeout
+    if getattr(args, "count", 1) > 1 and start_timeout == _DEFAULT_START_TIMEOUT_S:
+        # the pairs start at once and share the cores: the start-up (imports, LQR design) takes longer
+        start_timeout *= max(1.0, 2 * args.count / len(os.sched_getaffinity(0)))
     out = ["-i", str(args.instance), "--peer-timeout", repr(args.peer_timeout),
-           "--start-timeout", repr(args.start_timeout), "--spin", format_spin(spin)]
+           "--start-timeout", repr(start_timeout), "--spin", format_spin(spin)]
     if args.split_cpus is not None:
         out += ["--cpu", str(args.split_cpus[program])]
     elif args.cpu is not None:

@@ -75,6 +75,15 @@ def test_several_pairs_do_not_busy_poll_cores_they_share():
     assert _option(sitl_main.vehicle_argv(one), "--spin") == format_spin(one.spin) == "auto"
 
 
+def test_many_pairs_wait_longer_for_each_other_at_start():
+    cpus = len(os.sched_getaffinity(0))
+    eight = instance_args(_args("--count", "8"), 0)
+    assert float(_option(sitl_main.autopilot_argv(eight), "--start-timeout")) == 30.0 * max(1.0, 16 / cpus)
+    given = instance_args(_args("--count", "8", "--start-timeout", "5"), 0)
+    assert _option(sitl_main.vehicle_argv(given), "--start-timeout") == "5.0"
+    assert _option(sitl_main.vehicle_argv(instance_args(_args(), 0)), "--start-timeout") == "30.0"
+
+
 @pytest.mark.parametrize("argv, message", [
     (["--count", "2", "--inprocess"], "goes with neither --inprocess nor --split-cpus"),
     (["--count", "2", "--split-cpus", "0,1"], "goes with neither --inprocess nor --split-cpus"),

@@ -167,6 +167,7 @@ def main(argv: list[str] | None = None) -> int:
               + "; CPU ms per vehicle second (user+system): "
               + ", ".join(f"{n} {c['user']:.1f}+{c['system']:.1f}" for n, c in mid.get("cpu_ms_per_vehicle_s",
                                                                                      {}).items())
+              + (f"; {mid['lost']} frames lost" if "lost" in mid else "")
               + (f"; failed: {failed}" if failed else ""), flush=True)
     print(f"load average at the end {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
     if args.json:

@@ -15,7 +15,8 @@ the forwarded ground truth) and counting them by type. Three clients fly the sam
 
 At the end one JSON object goes to ``--json`` (or stdout): the vehicle time and wall time of
 the flight from the arm command to the disarm (its real-time factor), the messages per type
-(pymavlink and gcs), the client's CPU time, and whether every phase completed. The timeouts
+(pymavlink and gcs), the frames pymavlink found missing by their sequence numbers (a client
+that cannot keep up loses datagrams in its socket's buffer), the client's CPU time, and whether every phase completed. The timeouts
 are vehicle time; a wall-clock guard (``--wall-guard``) ends a stuck client with an error.
 """
 
@@ -108,12 +109,14 @@ def fly_pymavlink(port: int, altitude_m: float, hover_s: float, guard: _Guard) -
             acks[msg.command] = msg.result
 
     def wait(predicate, timeout_s: float, what: str) -> None:
+        """Pump until ``predicate()``; a timeout in vehicle time (checked after the predicate: a
+        client that could not keep up may have lost datagrams, and its clock then jumps)."""
         start = state["t"]
         while not predicate():
             pump(what)
             if start is None:
                 start = state["t"]
-            elif state["t"] is not None and state["t"] - start > timeout_s:
+            elif state["t"] is not None and state["t"] - start > timeout_s and not predicate():
                 raise ClientError(f"{what}: not within {timeout_s:g} s of vehicle time (t = {state['t']:.2f} s)")
 
     def command(cmd: int, *params: float, what: str) -> None:
@@ -133,7 +136,7 @@ def fly_pymavlink(port: int, altitude_m: float, hover_s: float, guard: _Guard) -
     try:
         wait(lambda: state["target"] is not None, math.inf, "waiting for the autopilot's heartbeat")
         wait(lambda: state["prearm"], 60.0, "waiting for the pre-arm checks")
-        t0, wall0, cpu0, counted0 = state["t"], time.perf_counter(), _cpu_s(), dict(counts)
+        t0, wall0, cpu0, counted0, lost0 = state["t"], time.perf_counter(), _cpu_s(), dict(counts), mav.mav_loss
         command(m.MAV_CMD_COMPONENT_ARM_DISARM, 1.0, what="arming")
         command(m.MAV_CMD_NAV_TAKEOFF, 0.0, 0.0, 0.0, math.nan, math.nan, math.nan, altitude_m, what="take-off")
         wait(lambda: state["mode"] == _HOLD_CUSTOM_MODE and state["alt"] is not None
@@ -145,7 +148,7 @@ def fly_pymavlink(port: int, altitude_m: float, hover_s: float, guard: _Guard) -
         wall, cpu = time.perf_counter() - wall0, _cpu_s() - cpu0
         flown = {k: v - counted0.get(k, 0) for k, v in counts.items() if v - counted0.get(k, 0)}
         return {"vehicle_s": state["t"] - t0, "wall_s": wall, "cpu_s": cpu, "messages": flown,
-                "_perf_end": wall0 + wall}
+                "lost": mav.mav_loss - lost0, "_perf_end": wall0 + wall}
     finally:
         mav.close()
 

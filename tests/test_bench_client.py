@@ -30,7 +30,7 @@ def test_the_pymavlink_client_flies_and_reads_every_stream():
     assert result["ok"], result.get("error")
     assert result["vehicle_s"] > 1.0 + 1.0  # take-off, the hover, landing
     assert _STREAMED <= set(result["messages"]), sorted(result["messages"])
-    assert result["messages"].get("BAD_DATA", 0) == 0
+    assert result["messages"].get("BAD_DATA", 0) == 0 and result["lost"] >= 0
     assert set(result["cores"]) == {"vehicle", "autopilot", "client"}
 
 

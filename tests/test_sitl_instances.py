@@ -3,13 +3,16 @@
 The options of each pair (unit); then programs: the ports and system ids each instance
 answers on, one instance crashing while the others keep flying (the launcher says which),
 one clean stop for all, the same flight on every instance bit for bit, and a MAVSDK client on
-each of four instances flying a take-off and a landing. Every process is started in its own
+each of four instances flying a take-off and a landing, and ``mmc-gcs fly --instance`` flying a
+figure-8 on the instance it is given. Every process is started in its own
 session and killed by pid or process group at teardown; every wait has a wall-clock guard.
 """
 
 from __future__ import annotations
 
 import asyncio
+import csv
+import json
 import os
 import re
 import signal
@@ -21,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink2
 from support.processes import kill_groups
 
@@ -329,4 +333,36 @@ def test_a_mavsdk_client_on_each_of_four_instances_takes_off_and_lands(sitl_runs
     tops = asyncio.run(everyone())
     assert all(abs(top - 1.5) < 0.2 for top in tops)
     os.kill(run.proc.pid, signal.SIGINT)
+    assert run.proc.wait(15) == 0
+
+
+@pytest.mark.process
+def test_mmc_gcs_flies_a_figure8_on_the_instance_it_is_given(sitl_runs, tmp_path):
+    base = _free_run(2)
+    socks = _bound_run(2)  # mmc-gcs fly binds the API port itself
+    api = socks[0].getsockname()[1]
+    for s in socks:
+        s.close()
+    run = sitl_runs(["--count", "2", "-i", str(base), "--speedup", "0", "--api-port", str(api), "--gcs-port", "9",
+                     "--sensors", "mocap", "--duration", "300"])
+    run.wait_pairs(2)
+    out = tmp_path / "fly"
+    fly = subprocess.run([PY, "-m", "gcs.cli", "fly", "--instance", str(base + 1), "--connect",
+                          f"udpin:127.0.0.1:{api + 1}", "--omega", "1.0", "--a1", "0.4", "--a2", "0.3", "--ramp", "0",
+                          "--centre", "0,2,1.5", "--out", str(out), "--no-progress", "--connect-timeout", "60"],
+                         cwd=ROOT, capture_output=True, text=True, timeout=240, check=False)
+    assert fly.returncode == 0, fly.stderr[-3000:]
+    summary = json.loads((out / "summary.json").read_text())["runs"][0]
+    assert summary["status"] == "ok"
+    log = mavutil.mavlink_connection(str(out / "flight.tlog"))
+    systems = set()
+    while (msg := log.recv_match(type="HEARTBEAT")) is not None:
+        if msg.get_srcComponent() == 1:
+            systems.add(msg.get_srcSystem())
+    assert systems == {base + 2}  # the instance asked for, not its neighbour
+    with open(out / "flight.csv", newline="") as f:
+        rows = [r for r in csv.DictReader(f) if r["ref_y_m"]]
+    east = [float(r["truth_y_m"]) for r in rows if r["truth_y_m"]]
+    assert max(east) > 2.2 and min(e for e in east[len(east) // 3:]) > -0.3  # the figure-8 2 m east of home
+    os.kill(run.proc.pid, signal.SIGTERM)
     assert run.proc.wait(15) == 0

@@ -298,15 +298,15 @@ def _summary_table(runs) -> str:
 
 # ---------------------------------------------------------------------------------- fly
 def _fly(args: argparse.Namespace) -> int:
-    from firmware_py.interface.ids import api_port, system_id
-    from firmware_py.interface.process import parse_home
-
     from .connection import Connection, GcsError, VehicleLost, parse_endpoint
     from .console import Progress
-    from .flight import analyse_run, controller_of, expected_flight_s, fly_mission
     from .missions import MissionOptionError, check_mission, describe_items, figure8_items, figure8_spec
+    from .flight import analyse_run, controller_of, expected_flight_s, fly_mission
     from .recorder import Recorder, RecorderError
     from .report import write_summary
+
+    from firmware_py.interface.ids import api_port, system_id
+    from firmware_py.interface.process import parse_home
 
     params = dict(args.param)
     try:

@@ -27,21 +27,11 @@ import sys
 
 from firmware_py.interface.ids import EXIT_ERROR, EXIT_OK, EXIT_PEER_ABORTED, EXIT_USAGE, sim_port, system_id
 from firmware_py.interface.process import (
-    add_lockstep_options,
-    add_scenario_options,
-    child_env,
-    die_with_parent,
-    format_spin,
-    nonnegative_float,
-    parse_home,
-    pin_cpus,
-    positive_float,
-    python_module,
-    scenario_conflicts,
+    add_lockstep_options, add_scenario_options, child_env, die_with_parent, format_spin, nonnegative_float, parse_home,
+    pin_cpus, positive_float, python_module, scenario_conflicts,
 )
 from firmware_py.interface.transport import PeerAborted
 from firmware_py.mavlink.signing_options import gcs_signing_argv, prepare_gcs_signing
-
 from .instances import Pair, instance_args, stop_all, supervise
 from .vehicle_main import add_vehicle_options
 

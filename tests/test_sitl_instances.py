@@ -222,7 +222,7 @@ def test_instances_answer_on_their_ports_and_one_crash_leaves_the_others_flying(
             assert f"sim link udp 127.0.0.1:{4560 + i}; MAVSDK udpin://0.0.0.0:{api + i - base}" in run.text("out")
         run.wait_log("lockstep started", 3)
         for k, sock in enumerate(socks):
-            systems, times = _heartbeat_times(sock, 1.5)
+            systems, times = _heartbeat_times(sock, 3.0)  # HEARTBEAT at 1 Hz: a margin for a loaded machine
             assert systems == {1 + base + k}, f"instance {base + k} heard as {systems}"
             assert times, "no message with a boot time"
         for i in pairs:  # the vehicles hold their sim ports
@@ -235,7 +235,7 @@ def test_instances_answer_on_their_ports_and_one_crash_leaves_the_others_flying(
         assert not _alive(pairs[base + 1][1])
         for k in (0, 2):
             before = _heartbeat_times(socks[k], 0.3)[1]
-            systems, after = _heartbeat_times(socks[k], 1.0)
+            systems, after = _heartbeat_times(socks[k], 3.0)
             assert systems == {1 + base + k} and after and max(after) > max(before or [0]), \
                 f"instance {base + k} stopped flying"
             assert _alive(pairs[base + k][1]) and _alive(pairs[base + k][2])

@@ -92,6 +92,9 @@ class Plant:
         self._wind = Wind(self.wind_config, seed)
         self._step_consts = step_constants(self.limits, self.dt_s)
         self._steps_of: dict[float, int] = {}  # frame duration -> physics steps, once validated
+        #: Actuator faults (:class:`sitl.faults.FaultModel`), or None: while one acts, each physics
+        #: step holds the set-points the model gives.
+        self.faults = None
         self.reset(position_ned_m, yaw_rad, on_ground)
 
     # ------------------------------------------------------------------ set-up
@@ -191,7 +194,11 @@ class Plant:
                 t += h
             if len(self._winds) != 3 * steps:
                 self._winds = array("d", constant * steps)
-        done = kernel.run(self._consts, self._state, self._winds, steps)
+        faults = self.faults
+        if faults is not None and faults.acts_on_plant:
+            done = self._run_faulty(faults, steps)
+        else:
+            done = kernel.run(self._consts, self._state, self._winds, steps)
         self._truth = None
         if done < steps:
             for _ in range(done):
@@ -202,6 +209,22 @@ class Plant:
         self._wind_row = row = steps - 1
         self._truth = truth = kernel.truth(self._consts, self._state, self._winds, row, t, TruthState)
         return truth
+
+    def _run_faulty(self, faults, steps: int) -> int:
+        """``kernel.run`` one physics step at a time, each with the set-points of the fault model."""
+        consts, state, winds = self._consts, self._state, self._winds
+        p, sc, h, t = self.params, self._step_consts, self.dt_s, self.time_s
+        at = _CMD_AT
+        for i in range(steps):
+            row = winds[3 * i:3 * i + 3]
+            truth = kernel.truth(consts, state, row, 0, t, TruthState)
+            cmd = faults.physics_command(self._cmd, state, consts, p, sc, truth, h)
+            consts[at], consts[at + 1], consts[at + 2], consts[at + 3] = cmd
+            if kernel.run(consts, state, row, 1) < 1:
+                return i
+            t += h
+        consts[at], consts[at + 1], consts[at + 2], consts[at + 3] = self._cmd
+        return steps
 
     # ------------------------------------------------------------------ outputs
     @property

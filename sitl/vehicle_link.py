@@ -9,10 +9,12 @@ from typing import Callable, Sequence
 
 from pymavlink.dialects.v20 import common as mavlink2
 
+from firmware_py.interface.faults import FaultError, fault_from_command
 from firmware_py.interface.framing import DatagramParser, LinkStats, Packer
 from firmware_py.interface.hil_codec import heartbeat_status, notice_messages, statustext_text
 from firmware_py.interface.ids import (
-    AUTOPILOT_COMPONENT, ID_HEARTBEAT, ID_HIL_ACTUATOR_CONTROLS, ID_STATUSTEXT, VEHICLE_COMPONENT, sim_port, system_id,
+    AUTOPILOT_COMPONENT, ID_COMMAND_LONG, ID_HEARTBEAT, ID_HIL_ACTUATOR_CONTROLS, ID_STATUSTEXT, VEHICLE_COMPONENT,
+    sim_port, system_id,
 )
 from firmware_py.interface.transport import LinkError, LinkTimeout, PeerAborted, UdpEndpoint
 
@@ -57,7 +59,8 @@ class VehicleLink:
         self.stats = LinkStats()
         self.packer = Packer(self.system, VEHICLE_COMPONENT)
         self.parser = DatagramParser(self.system, AUTOPILOT_COMPONENT,
-                                     (ID_HIL_ACTUATOR_CONTROLS, ID_HEARTBEAT, ID_STATUSTEXT), self.stats)
+                                     (ID_HIL_ACTUATOR_CONTROLS, ID_HEARTBEAT, ID_STATUSTEXT, ID_COMMAND_LONG),
+                                     self.stats)
         self.endpoint = UdpEndpoint(sim_port(instance) if port is None else port, self.stats, spin_s,
                                     drop_rate, drop_seed, spin_adaptive)
         self.address = self.endpoint.address
@@ -65,6 +68,8 @@ class VehicleLink:
         #: Set when the autopilot announced the end of the run: its STATUSTEXT, or "".
         self.peer_finished: str | None = None
         self._peer_text = ""
+        #: Faults the autopilot forwarded (MAV_CMD_INJECT_FAILURE) with the last answer: :meth:`take_fault_requests`.
+        self.fault_requests: list = []
 
     def wait_for_autopilot(self) -> tuple[str, int]:
         """Wait for the autopilot's HEARTBEAT and lock onto its address.
@@ -148,6 +153,7 @@ class VehicleLink:
             self.stats.foreign_source += 1
             return None
         answer = None
+        commands = []
         for msg_id, values in msgs:
             if msg_id == ID_HIL_ACTUATOR_CONTROLS:
                 t = values[0]
@@ -162,15 +168,35 @@ class VehicleLink:
                     self.stats.unexpected_message += 1
             elif msg_id == ID_STATUSTEXT:
                 self._peer_text = statustext_text(values)
+            elif msg_id == ID_COMMAND_LONG:
+                commands.append(values)
             elif msg_id == ID_HEARTBEAT:
                 status = heartbeat_status(values)
                 if status == mavlink2.MAV_STATE_POWEROFF:
                     self.peer_finished = self._peer_text
                 elif status == mavlink2.MAV_STATE_FLIGHT_TERMINATION:
                     raise PeerAborted(f"autopilot aborted the run: {self._peer_text or 'no reason given'}")
+        if commands and answer is not None:  # only with the answer accepted: a re-sent answer repeats them
+            for values in commands:
+                self._forwarded_command(values)
         if answer is None and self.peer_finished is not None:
             raise PeerAborted(f"autopilot ended the run outside the lockstep: {self.peer_finished or 'no reason'}")
         return answer
+
+    def _forwarded_command(self, values: tuple) -> None:
+        """A COMMAND_LONG of the answer: only MAV_CMD_INJECT_FAILURE is forwarded (docs/protocol.md)."""
+        if values[7] != mavlink2.MAV_CMD_INJECT_FAILURE:
+            self.stats.unexpected_message += 1
+            return
+        try:
+            self.fault_requests.append(fault_from_command(values[0], values[1], values[2]))
+        except FaultError as exc:
+            log.warning("forwarded failure injection ignored: %s", exc)
+
+    def take_fault_requests(self) -> list:
+        """The forwarded faults since the last call."""
+        out, self.fault_requests = self.fault_requests, []
+        return out
 
     def notify(self, finished: bool, text: str, repeats: int = 3) -> None:
         """Tell the autopilot the run ended (``finished``) or is aborted; sent a few times."""

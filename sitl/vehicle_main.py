@@ -121,6 +121,8 @@ class LinkPeer:
         self.home = home
         self._truth: TruthState | None = None  # to encode while waiting for the answer
         self._truth_msg: tuple | None = None  # encoded, for the next datagram
+        #: The vehicle's :class:`sitl.faults.FaultModel`: injections forwarded with an answer act from its frame.
+        self.faults = None
 
     @property
     def finish_reason(self) -> str:
@@ -135,6 +137,8 @@ class LinkPeer:
             self._truth_msg = None
         self._truth = truth
         answer = self.link.exchange(msgs, frame.time_us, self._encode_truth if truth is not None else None)
+        if self.link.fault_requests:
+            _forwarded(self.faults, self.link.take_fault_requests())
         return command_from_message(answer, self.scale), self.link.peer_finished is not None
 
     def _encode_truth(self) -> None:
@@ -160,6 +164,8 @@ class InProcessPeer:
         self.scale = scale
         self.home = home
         self._truth: TruthState | None = None  # for the next frame
+        #: The vehicle's :class:`sitl.faults.FaultModel` (see :class:`LinkPeer`).
+        self.faults = None
 
     @property
     def finish_reason(self) -> str:
@@ -174,9 +180,20 @@ class InProcessPeer:
         self._truth = truth
         finished = software.finished  # as behind the link: a request from frame k ends the run at k + 1
         command = quantise_command(software.step(quantise_frame(frame)), self.scale)
+        if getattr(software, "fault_requests", None):  # as behind the link: with the answer they travel with
+            _forwarded(self.faults, software.fault_requests)
         if finished and not software.finish_ok:
             raise PeerAborted(f"autopilot aborted the run: {software.finish_reason}")
         return command, finished
+
+
+def _forwarded(model, faults) -> None:
+    """Apply the injections the autopilot forwarded (logged and dropped without a fault model)."""
+    for fault in faults:
+        if model is None:
+            log.warning("autopilot forwarded fault %s, but this vehicle has no fault model", fault)
+        else:
+            model.inject(fault)
 
 
 class VehicleSim:
@@ -210,6 +227,8 @@ class VehicleSim:
             raise ValueError("truth rate must be >= 0")
         self.truth_every = max(1, round(imu_rate_hz / truth_rate_hz)) if truth_rate_hz > 0 else 0
         self.frames = 0
+        #: The :class:`sitl.faults.FaultModel` (:func:`sitl.faults.install`), or None.
+        self.faults = None
 
     def run(self, peer, duration_s: float | None = None, speedup: float = 1.0,
             trajectory: TrajectoryLog | None = None) -> RunResult:
@@ -228,6 +247,7 @@ class VehicleSim:
             raise ValueError(f"speedup must be >= 0, got {speedup!r}")
         plant, sensors, watch = self.plant, self.sensors, self.watch
         frame_s, truth_every = self.frame_s, self.truth_every
+        peer.faults = self.faults
         clock = time.perf_counter
         wall0 = clock()
         anchor_wall, anchor_sim = wall0, plant.time_s
@@ -298,6 +318,11 @@ def add_vehicle_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--imu-rate", type=float, default=250.0, help="frame (IMU) rate in Hz")
     parser.add_argument("--physics-rate", type=float, default=1000.0, help="RK4 rate in Hz")
     parser.add_argument("--truth-rate", type=float, default=50.0, help="HIL_STATE_QUATERNION rate in Hz (0: off)")
+    parser.add_argument("--fault", action="append", default=[], metavar="UNIT[N]:TYPE@T",
+                        help="a fault of the vehicle at vehicle time T s, e.g. servo2:stuck@12.5, gps:off@20 "
+                             "(repeatable; docs/faults.md)")
+    parser.add_argument("--sim-param", action="append", default=[], metavar="NAME=VALUE",
+                        help="a SIM_* parameter of the fault physics, e.g. SIM_SRV_FRIC=0.2 (repeatable)")
 
 
 def build_vehicle(args: argparse.Namespace) -> tuple[VehicleSim, ActuatorScale]:
@@ -314,7 +339,26 @@ def build_vehicle(args: argparse.Namespace) -> tuple[VehicleSim, ActuatorScale]:
                   physics_rate_hz=args.physics_rate)
     sensors = SensorSuite(preset(args.sensors, imu_rate_hz=args.imu_rate), airframe, home, seed=args.seed)
     sim = VehicleSim(plant, sensors, home, args.imu_rate, args.truth_rate)
+    add_faults(sim, args)
     return sim, ActuatorScale.from_airframe(airframe)
+
+
+def add_faults(sim: VehicleSim, args: argparse.Namespace, scheduled=()) -> None:
+    """Give ``sim`` its fault model: the ``--fault`` options (vehicle units only) and ``scheduled``, the
+    ``--sim-param`` physics. Every vehicle has one (injections may be forwarded by the autopilot).
+
+    Raises
+    ------
+    ValueError
+        For a malformed or unsupported fault or parameter.
+    """
+    from firmware_py.interface.faults import VEHICLE_UNITS, parse_faults
+
+    from .faults import FaultModel, install, parse_sim_params
+
+    faults = [f for f in parse_faults(getattr(args, "fault", ())) if f.unit in VEHICLE_UNITS]
+    install(sim, FaultModel(sim.plant.airframe, [*faults, *scheduled], parse_sim_params(getattr(args, "sim_param", ())),
+                            seed=getattr(args, "seed", 0)))
 
 
 def build_parser() -> argparse.ArgumentParser:

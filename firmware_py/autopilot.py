@@ -18,7 +18,7 @@ from firmware_py.interface.airframe import Airframe, reference_airframe
 from firmware_py.interface.geodesy import Home
 from firmware_py.interface.messages import ActuatorCommand, SensorFrame, TruthState
 
-from firmware_py.commander import Commander
+from firmware_py.commander import ACTION_LAND, ACTION_NONE, ACTION_TERMINATE, Commander
 from firmware_py.estimation.state import EstimatorState
 from firmware_py.params import ParamStore
 
@@ -27,6 +27,7 @@ __all__ = ["Autopilot"]
 log = logging.getLogger(__name__)
 
 _STOP = ActuatorCommand((0.0, 0.0), (0.0, 0.0), armed=False)
+_SOURCE = {"gps": "GNSS", "vio": "motion capture / vision"}
 _INF, _NINF = math.inf, -math.inf
 
 
@@ -79,6 +80,13 @@ class Autopilot:
         self._last_control_us: int | None = None
         self.frames = 0
         self.control_steps = 0
+        from firmware_py.failure_detection import FailureDetector
+        from firmware_py.failure_injection import FailureInjection
+
+        #: MAV_CMD_INJECT_FAILURE requests (docs/faults.md) and the failure detector.
+        self.failures = FailureInjection(self.params)
+        self.detector = FailureDetector(self.airframe, self.params)
+        self._was_armed = False
         self._on_param("SYS_CTRL_RATE", self.params["SYS_CTRL_RATE"])
         self._on_param("SYS_CTRL_MODE", self.params["SYS_CTRL_MODE"])
         self.params.subscribe(self._on_param)
@@ -95,10 +103,50 @@ class Autopilot:
         """The active position/attitude controller."""
         return self._controller
 
+    def _respond(self, failures) -> None:
+        """The commander's action on each newly declared failure (docs/faults.md)."""
+        from firmware_py.failure_detection import one_rotor_verdict
+
+        c, p, seen = self.commander, self.params, self.detector
+        for name, text in failures:
+            if name.startswith("servo"):
+                c.report_failure(name, int(p["FD_SRV_ACT"]), f"{text}: landing on the remaining masses",
+                                 float(p["FD_SRV_LND_V"]))
+            elif name.endswith("-degraded"):
+                c.report_failure(name, ACTION_LAND, f"{text}: landing")
+            elif name.startswith("motor"):
+                possible, why = one_rotor_verdict(self.airframe)
+                c.report_failure(name, ACTION_LAND if possible else ACTION_TERMINATE,
+                                 f"{text}: {why}: " + ("descending on one rotor" if possible else "disarmed, falling"))
+            elif name in ("gyro", "accel"):
+                c.report_failure(name, ACTION_TERMINATE, f"{text}: no second IMU: flight terminated (disarmed)")
+            elif name in ("gps", "vio"):
+                other = "vio" if name == "gps" else "gps"
+                if seen.has_source(other):
+                    c.report_failure(name, ACTION_NONE, f"{text}: position from {_SOURCE[other]} alone")
+                else:
+                    c.report_failure(name, int(p["FD_GPS_ACT"]), f"{text}: no other position source: landing")
+            elif name == "baro":
+                if seen.has_source("gps") or seen.has_source("vio"):
+                    c.report_failure(name, ACTION_NONE, f"{text}: height from "
+                                     + ("GNSS" if seen.has_source("gps") else "the pose"))
+                else:
+                    c.report_failure(name, ACTION_LAND, f"{text}: no other height source: landing")
+            else:
+                c.report_failure(name, ACTION_NONE, f"{text}: heading from the other aiding")
+
     def step(self, frame: SensorFrame) -> ActuatorCommand:
         """Consume one IMU frame; return the actuator command to hold until the next frame."""
         self.frames += 1
+        detector = self.detector
+        frame = detector.check(frame, self.command, self.estimator.counters)
         est = self.estimator.update(frame)
+        if detector._new:
+            self._respond(detector.pop_new())
+        if detector.recovered:
+            for name in detector.recovered:
+                self.commander.clear_failsafe(name)
+            detector.recovered.clear()
         if self.truth_source is not None:
             est = self._from_truth(self.truth_source())
         self.estimate = est
@@ -121,6 +169,10 @@ class Autopilot:
         om1, om2 = previous.rotor_speed_rad_s
         thrust_ratio = (om1 * om1 + om2 * om2) * self._thrust_per_omega2 if previous.armed else 0.0
         commander = self.commander
+        armed = commander.armed
+        if armed and not self._was_armed:
+            detector.reset()
+        self._was_armed = armed
         point, enabled = commander.update(t_us * 1e-6, est, thrust_ratio)
         self.reference = point
         if commander.landed is not self._landed:

@@ -56,6 +56,8 @@ LAND_STALL_M = 0.5
 
 #: Failsafe action parameter values.
 ACTION_NONE, ACTION_HOLD, ACTION_RETURN, ACTION_LAND = 0, 1, 2, 3
+#: Failsafe action of a failure nothing can fly through (a lost motor or IMU): stop the rotors.
+ACTION_TERMINATE = 4
 
 
 @dataclass(frozen=True)
@@ -256,14 +258,15 @@ class Commander:
         self._fly(Hover(here.position, here.yaw), Mode.HOLD)
         return Result(True)
 
-    def land(self) -> Result:
-        """Descend at MPC_LAND_SPEED until landed, then disarm after COM_DISARM_LAND."""
+    def land(self, speed_m_s: float | None = None) -> Result:
+        """Descend at MPC_LAND_SPEED (or ``speed_m_s``) until landed, then disarm after COM_DISARM_LAND."""
         if not self.flying:
             return Result(False, "land denied: not flying")
-        if self.mode is Mode.LAND:
+        if self.mode is Mode.LAND and speed_m_s is None:
             return Result(True, "already landing")
         here = self._here()
-        self._fly(Land(here.position, float(self.params["MPC_LAND_SPEED"]), float(self.params["MPC_ACC_MAX"]),
+        speed = float(self.params["MPC_LAND_SPEED"]) if speed_m_s is None else float(speed_m_s)
+        self._fly(Land(here.position, speed, max(float(self.params["MPC_ACC_MAX"]), speed),
                        ground_down_m=self._ground_down_m(here), yaw_rad=here.yaw), Mode.LAND)
         return Result(True)
 
@@ -369,6 +372,8 @@ class Commander:
                 self.land()
         elif action == ACTION_LAND:
             self.land()
+        elif action == ACTION_TERMINATE:
+            self.disarm(force=True)
 
     @property
     def active_failsafes(self) -> frozenset[str]:
@@ -402,6 +407,18 @@ class Commander:
     def report_link_lost(self) -> None:
         """The ground-station link timed out (COM_DL_LOSS_T)."""
         self._failsafe("link", int(self.params["NAV_DLL_ACT"]), "ground-station link lost")
+
+    def report_failure(self, name: str, action: int, text: str, land_speed_m_s: float | None = None) -> None:
+        """A failure the detector declared (docs/faults.md): announce it and act (once per failure and arming);
+        a landing it starts descends at ``land_speed_m_s`` (default MPC_LAND_SPEED)."""
+        if name in self._failsafes:
+            return
+        if action == ACTION_LAND and land_speed_m_s is not None and self.flying:
+            self._failsafes.add(name)
+            self._announce("critical", f"failsafe: {text}")
+            self.land(land_speed_m_s)
+            return
+        self._failsafe(name, action, text)
 
     def report_battery(self, remaining: float) -> None:
         """Remaining battery fraction, for the low- and critical-battery failsafes."""

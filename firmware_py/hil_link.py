@@ -21,8 +21,8 @@ from pymavlink.dialects.v20 import common as mavlink2
 from firmware_py.interface.framing import DatagramParser, LinkStats, Packer
 from firmware_py.interface.geodesy import Home
 from firmware_py.interface.hil_codec import (
-    ActuatorScale, HilTruth, command_message, frame_from_messages, heartbeat_message, heartbeat_status, notice_messages,
-    statustext_text, truth_from_message, truth_message,
+    ActuatorScale, HilTruth, command_message, failure_message, frame_from_messages, heartbeat_message,
+    heartbeat_status, notice_messages, statustext_text, truth_from_message, truth_message,
 )
 from firmware_py.interface.ids import (
     AUTOPILOT_COMPONENT, EXIT_OK, EXIT_PEER_ABORTED, EXIT_PEER_TIMEOUT, HOST, ID_ACTUATOR_OUTPUT_STATUS,
@@ -73,6 +73,10 @@ class FlightSoftware:
         self.frames = 0
         self._frame: SensorFrame | None = None
         self._command: ActuatorCommand | None = None
+        #: Vehicle faults accepted by the autopilot's failure injection, sent with this step's answer
+        #: (firmware_py.interface.faults): requests of the services of step k travel with answer k + 1.
+        self.fault_requests: list = []
+        self._failures = getattr(autopilot, "failures", None)
 
     @property
     def truth_message(self) -> tuple | None:
@@ -129,6 +133,9 @@ class FlightSoftware:
         self.frames += 1
         self._frame = frame
         self._command = self.autopilot.step(frame)
+        failures = self._failures
+        if failures is not None and (failures.outbox or self.fault_requests):
+            self.fault_requests = failures.take_outbox()
         return self._command
 
     def serve(self) -> None:
@@ -322,6 +329,8 @@ class AutopilotLink:
             log.info("vehicle streaming: first frame at t = %.3f s", t * 1e-6)
         command = software.control(frame)
         out = [command_message(command, t, self.scale)]
+        for fault in software.fault_requests:
+            out.append(failure_message(fault, self.system))
         if software.finished:
             out += notice_messages(AUTOPILOT_COMPONENT, software.finish_ok, software.finish_reason)
         self._cached = self.packer.pack(out)

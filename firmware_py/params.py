@@ -28,6 +28,8 @@ PARAM_MODULES = (
     "firmware_py.commander_params",
     "firmware_py.battery",
     "firmware_py.logger.params",
+    "firmware_py.failure_injection",
+    "firmware_py.failure_detection",
 )
 
 

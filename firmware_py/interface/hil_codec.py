@@ -19,8 +19,10 @@ from typing import Iterable
 
 from pymavlink.dialects.v20 import common as mavlink2
 
+from .faults import command_params
 from .geodesy import Home, geodetic_to_ned, ned_to_geodetic
 from .ids import (
+    ID_COMMAND_LONG, VEHICLE_COMPONENT,
     AUTOPILOT_COMPONENT, CH_CHI, CH_ROTOR1, CH_ROTOR2, CH_UPSILON, FB_CHI, FB_ROTOR1, FEEDBACK_ACTIVE, FIELDS_BARO,
     FIELDS_IMU, FIELDS_MAG, ID_ACTUATOR_OUTPUT_STATUS, ID_ATT_POS_MOCAP, ID_HEARTBEAT, ID_HIL_ACTUATOR_CONTROLS,
     ID_HIL_GPS, ID_HIL_SENSOR, ID_HIL_STATE_QUATERNION, ID_STATUSTEXT,
@@ -29,7 +31,7 @@ from .messages import ActuatorCommand, GpsFix, PoseFix, SensorFrame, TruthState
 from .wire import wire_command_of, wire_frame
 
 __all__ = [
-    "ActuatorScale", "HilTruth", "command_from_message", "command_message", "frame_from_messages", "frame_messages",
+    "ActuatorScale", "HilTruth", "command_from_message", "command_message", "failure_message", "frame_from_messages", "frame_messages",
     "heartbeat_message", "heartbeat_status", "notice_messages", "quantise_command", "quantise_frame",
     "statustext_text", "truth_from_message", "truth_message",
 ]
@@ -326,6 +328,13 @@ def truth_from_message(values: tuple, home: Home) -> HilTruth:
     t, qw, qx, qy, qz, p, q, r, lat, lon, alt, vn, ve, vd = values[:14]
     return HilTruth(t, geodetic_to_ned(home, lat / 1e7, lon / 1e7, alt / 1000.0),
                     (vn / 100.0, ve / 100.0, vd / 100.0), (qw, qx, qy, qz), (p, q, r))
+
+
+def failure_message(fault, system: int) -> tuple[int, tuple]:
+    """COMMAND_LONG MAV_CMD_INJECT_FAILURE forwarding ``fault`` (:mod:`firmware_py.interface.faults`) to the
+    vehicle (system ``system``, its hardware component)."""
+    return ID_COMMAND_LONG, (*command_params(fault), 0.0, 0.0, 0.0, 0.0, mavlink2.MAV_CMD_INJECT_FAILURE, system,
+                             VEHICLE_COMPONENT, 0)
 
 
 def heartbeat_message(component: int, system_status: int) -> tuple[int, tuple]:

@@ -98,6 +98,7 @@ class CommandService:
             mavlink.MAV_CMD_GET_MESSAGE_INTERVAL: self._get_interval,
             mavlink.MAV_CMD_GET_HOME_POSITION: lambda c: self._request_message_id(c, mavlink.MAVLINK_MSG_ID_HOME_POSITION),
             mavlink.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN: self._reboot,
+            mavlink.MAV_CMD_INJECT_FAILURE: self._inject_failure,
         }
 
     @property
@@ -388,6 +389,26 @@ class CommandService:
         msg_id = int(cmd.p(1))
         interval = self.service.telemetry.get_interval(cmd.link, msg_id)
         return _ACCEPTED, lambda: cmd.link.send(mavlink.MAVLink_message_interval_message(msg_id, interval), cmd.addr)
+
+    def _inject_failure(self, cmd: Command):
+        """MAV_CMD_INJECT_FAILURE with PX4's semantics (firmware_py.failure_injection); the reason goes out as
+        STATUSTEXT whatever the result."""
+        from firmware_py.interface.faults import FaultError, fault_from_command
+
+        failures = getattr(self.service.autopilot, "failures", None)
+        if failures is None:
+            result, text = _UNSUPPORTED, "failure injection not available in this autopilot"
+        else:
+            try:
+                fault = fault_from_command(cmd.p(1), cmd.p(2), cmd.p(3))
+            except FaultError as exc:
+                result, text = _UNSUPPORTED, f"injection refused: {exc}"
+            else:
+                result, text = failures.request(fault, self.service.vehicle_time_us * 1e-6)
+        severity = mavlink.MAV_SEVERITY_WARNING if result == _ACCEPTED else mavlink.MAV_SEVERITY_ERROR
+        self.service.statustext(severity, text, link=cmd.link if result != _ACCEPTED else None,
+                                addr=cmd.addr if result != _ACCEPTED else None)
+        return result
 
     def _reboot(self, cmd: Command):
         what = cmd.p(1)

@@ -281,6 +281,11 @@ class GcsService:
         self.poll(time.monotonic(), frame)
 
     def _handle(self, link: UdpLink, addr, msg) -> None:
+        failures = getattr(self.autopilot, "failures", None)
+        if failures is not None and failures.active and failures.is_active("mavlink_signal") and not (
+                msg.get_type() == "COMMAND_LONG" and msg.command == mavlink.MAV_CMD_INJECT_FAILURE):
+            self._count("injected link failure")  # the injected signal loss: only its clearing gets through
+            return
         if msg.get_srcSystem() == self.system_id and msg.get_srcComponent() == self.component_id:
             self._count("own system id")
             link.counters.reject("own system id")
@@ -423,7 +428,13 @@ class GcsService:
             self.battery.update(t_us * 1e-6, est.rotor_speed_rad_s, running=c.armed)
             if t_us >= self._next_report_us:
                 self._next_report_us = t_us + 100_000
-                c.report_battery(self.battery.state.remaining)
+                failures = getattr(ap, "failures", None)
+                if failures is not None and failures.is_active("battery", "off"):
+                    c.report_failure("battery-monitor", 0, "battery monitor lost: no battery state (failsafes blind)")
+                elif failures is not None and failures.is_active("battery", "wrong"):
+                    c.report_battery(min(self.battery.state.remaining, 0.05))  # the monitor reads near empty
+                else:
+                    c.report_battery(self.battery.state.remaining)
         if self._gcs_heard_s is not None:
             silent = now_wall_s - self._gcs_heard_s
             if not self.link_lost and silent > float(ap.params["COM_DL_LOSS_T"]):

@@ -60,6 +60,14 @@ _UINT16_MAX = 65535
 
 _SENSORS = (M.MAV_SYS_STATUS_SENSOR_3D_GYRO | M.MAV_SYS_STATUS_SENSOR_3D_ACCEL | M.MAV_SYS_STATUS_SENSOR_3D_MAG
             | M.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE | M.MAV_SYS_STATUS_AHRS)
+#: SYS_STATUS bits a declared failure clears, by sensor or actuator (firmware_py.failure_detection).
+_FAILURE_BITS = {
+    "gyro": M.MAV_SYS_STATUS_SENSOR_3D_GYRO, "accel": M.MAV_SYS_STATUS_SENSOR_3D_ACCEL,
+    "mag": M.MAV_SYS_STATUS_SENSOR_3D_MAG, "baro": M.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE,
+    "gps": M.MAV_SYS_STATUS_SENSOR_GPS, "vio": M.MAV_SYS_STATUS_SENSOR_VISION_POSITION,
+    "motor": M.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS,
+    "servo": M.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS | M.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION,
+}
 _CONTROL = (M.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL | M.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION
             | M.MAV_SYS_STATUS_SENSOR_YAW_POSITION | M.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL
             | M.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL | M.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS)
@@ -274,6 +282,13 @@ class Telemetry:
             health |= M.MAV_SYS_STATUS_GEOFENCE
         if not any(f.startswith("battery") for f in failsafes):
             health |= M.MAV_SYS_STATUS_SENSOR_BATTERY
+        failed = getattr(getattr(self._ap, "detector", None), "failed", None)
+        if failed:  # the failure detector's verdicts (docs/faults.md)
+            for name in failed:
+                health &= ~_FAILURE_BITS.get(name.rstrip("12").split("-")[0], 0)
+        failures = getattr(self._ap, "failures", None)
+        if failures is not None and failures.is_active("battery"):
+            health &= ~M.MAV_SYS_STATUS_SENSOR_BATTERY
         bat = svc.battery.state
         rx = sum(link.counters.rx_datagrams for link in svc.links)
         bad = sum(link.counters.rx_bad + link.counters.rx_truncated + link.counters.rx_rejected_signing

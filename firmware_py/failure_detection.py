@@ -1,0 +1,321 @@
+"""Failure detection in the autopilot: servos, motors and sensors, and what the commander does about them.
+
+:class:`FailureDetector` looks at every frame before the estimator does (docs/faults.md has the
+table fault -> detection -> action):
+
+* **servos** -- the feedback against an open-loop model of the servo (first order with the
+  airframe's time constant and slew, driven by the command actually sent): an error above
+  ``FD_SRV_ERR`` for ``FD_SRV_T`` is a lost roll or pitch channel; the commander lands
+  (vertical descent on the remaining masses);
+* **motors** -- the rotor-speed feedback against a first-order model of the commanded speed:
+  below ``FD_MOT_OFF`` of it for ``FD_MOT_T`` the motor is lost (one rotor cannot fly this
+  vehicle: :func:`one_rotor_verdict`), so the vehicle is disarmed and the fall reported;
+  below ``FD_MOT_DEG`` it is degraded and the vehicle lands;
+* **sensors** -- no data for ``FD_SNS_TOUT`` (off, intermittent), ``FD_STUCK_N`` identical
+  samples in a row (stuck: real sensors are noisy), values outside the physical range
+  (garbage), the estimator's innovation gates rejecting a sensor's samples ``FD_GATE_N``
+  times in a row (wrong, garbage, delayed). A stuck sensor is withheld from the estimator
+  (which cannot tell it from a still vehicle; the estimator's own timeouts then switch the
+  height to GNSS, the position to the other source); the others the estimator already rejects
+  and recovers from. A lost GNSS or pose with no other position source lands the vehicle; a
+  failed gyroscope or accelerometer has no second to switch to: the flight is terminated
+  (disarmed, reported).
+
+A declared failure is latched for the flight (re-armed by arming) and announced through the
+commander (STATUSTEXT, the flight log); :attr:`FailureDetector.failed` feeds SYS_STATUS.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import replace
+
+from firmware_py.interface.messages import ActuatorCommand, SensorFrame
+from firmware_py.params import ParamDef
+
+__all__ = ["PARAMS", "FailureDetector", "one_rotor_verdict"]
+
+log = logging.getLogger(__name__)
+
+PARAMS = (
+    ParamDef("FD_SRV_ERR", 0.02, 0.002, 0.2, "m", "Servo failure: feedback this far from the servo model...",
+             group="Failure detection"),
+    ParamDef("FD_SRV_T", 0.12, 0.004, 5.0, "s", "...for this long", group="Failure detection"),
+    ParamDef("FD_MOT_OFF", 0.6, 0.05, 0.95, "", "Motor lost: rotor speed below this share of the model's...",
+             group="Failure detection"),
+    ParamDef("FD_MOT_DEG", 0.93, 0.5, 0.99, "", "Motor degraded: rotor speed below this share...",
+             group="Failure detection"),
+    ParamDef("FD_MOT_T", 0.1, 0.004, 5.0, "s", "...for this long (three times this for degraded)",
+             group="Failure detection"),
+    ParamDef("FD_SNS_TOUT", 0.4, 0.05, 10.0, "s", "Sensor failure: no data for this long (IMU: a tenth of it)",
+             group="Failure detection"),
+    ParamDef("FD_STUCK_N", 25, 3, 1000, "", "Sensor stuck: this many identical samples in a row (GNSS, pose: a "
+             "fifth of it)", kind="int", group="Failure detection"),
+    ParamDef("FD_GATE_N", 5, 1, 1000, "", "Sensor failure: this many samples in a row rejected by the estimator",
+             kind="int", group="Failure detection"),
+    ParamDef("FD_SRV_ACT", 3, 0, 3, "", "Servo-failure action: 0 warn, 1 hold, 2 return, 3 land", kind="int",
+             group="Failure detection"),
+    ParamDef("FD_SRV_LND_V", 1.0, 0.1, 3.0, "m/s", "Descent speed of the landing after a servo failure (the "
+             "lost axis diverges: the sooner down the better)", group="Failure detection"),
+    ParamDef("FD_GPS_ACT", 3, 0, 3, "", "GNSS-failure action without another position source: 0 warn, 1 hold, "
+             "2 return, 3 land", kind="int", group="Failure detection"),
+)
+
+_GYRO_MAX = 30.0  # rad/s: beyond any rate this vehicle flies (and the garbage range of PX4's 2000 deg/s)
+_ACCEL_MAX = 100.0  # m/s^2
+_MAG_RANGE = (0.05, 1.5)  # gauss: the Earth's field is 0.25-0.65
+_AXES = ("chi", "upsilon")
+#: The estimator's counters of a sensor's rejected samples.
+_GATE_KEYS = {"gps": ("gps_gated", "gps_invalid", "gps_stale"), "vio": ("pose_gated", "pose_invalid", "pose_stale"),
+              "baro": ("baro_gated", "baro_invalid"), "mag": ("mag_gated", "mag_invalid")}
+
+
+def one_rotor_verdict(airframe) -> tuple[bool, str]:
+    """Whether one rotor can make a controlled descent, and why (from the airframe's numbers).
+
+    A controlled descent needs the remaining rotor's thrust near the weight *and* its drag torque
+    balanced about the vertical; a coaxial bi-rotor has nothing else to balance it with (the masses
+    make no yaw torque), so the answer is no whenever the remaining rotor turns at all.
+    """
+    af = airframe
+    thrust = af.thrust_coeff_n_s2 * af.rotor_efficiency * af.rotor_speed_max_rad_s ** 2
+    weight = af.total_mass_kg * af.gravity_m_s2
+    w_hover = math.sqrt(weight / (af.thrust_coeff_n_s2 * af.rotor_efficiency))
+    torque = af.drag_torque_coeff_n_m_s2 * af.rotor_efficiency * min(w_hover, af.rotor_speed_max_rad_s) ** 2
+    why = (f"one rotor gives at most {thrust:.1f} N against a weight of {weight:.1f} N and leaves "
+           f"{torque:.2f} N m of yaw torque that nothing balances")
+    return False, why
+
+
+class _Channel:
+    """The detection state of one actuator: model value, time the error began, latched verdict."""
+
+    __slots__ = ("model", "since_us", "failed", "start")
+
+    def __init__(self) -> None:
+        self.model = None
+        self.since_us = None
+        self.failed = ""
+        self.start = None
+
+
+class FailureDetector:
+    """Failure detection of one autopilot (see the module docstring).
+
+    Parameters
+    ----------
+    airframe : Airframe
+        The nominal airframe (servo and rotor dynamics).
+    params : ParamStore
+    """
+
+    def __init__(self, airframe, params) -> None:
+        self.airframe = airframe
+        self.params = params
+        self._servo_tau = airframe.servo_time_constant_s
+        self._servo_slew = airframe.servo_slew_m_s if airframe.servo_slew_m_s > 0.0 else math.inf
+        self._rotor_tau = airframe.rotor_time_constant_s
+        self._travel = airframe.mass_travel_m
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget every verdict (at arming)."""
+        #: Declared failures: name ("servo1", "motor2", "gps", ...) -> description.
+        self.failed: dict[str, str] = {}
+        #: (vehicle time s, name, description) of each declaration, for the logs.
+        self.declared: list[tuple[float, str, str]] = []
+        self._servos = (_Channel(), _Channel())
+        self._motors = (_Channel(), _Channel())
+        self._last_us = None
+        self._seen: dict[str, int] = {}  # sensor -> time of its last sample
+        self._same: dict[str, list] = {}  # sensor -> [last value, repeats]
+        self._bad: dict[str, int] = {}  # sensor -> consecutive bad samples
+        self._window: dict[str, list] = {}  # IMU sensor -> out-of-range flags of the last 10 samples
+        self._gated: dict[str, tuple[int, int]] = {}  # sensor -> (estimator counter seen, consecutive rejections)
+        self._new: list[tuple[str, str]] = []
+        self._withheld: set[str] = set()  # sensors whose data the estimator no longer gets (stuck ones)
+        self._recoverable: dict[str, int] = {}  # declared on the estimator's rejections -> accepted samples since
+        #: Sensors whose rejection-based verdict was withdrawn (the estimator accepts them again), to announce.
+        self.recovered: list[str] = []
+
+    def pop_new(self) -> list[tuple[str, str]]:
+        """Failures declared since the last call, as (name, description)."""
+        out, self._new = self._new, []
+        return out
+
+    def _declare(self, name: str, text: str, t_us: int) -> None:
+        if name in self.failed:
+            return
+        self.failed[name] = text
+        self.declared.append((t_us * 1e-6, name, text))
+        self._new.append((name, text))
+
+    # ------------------------------------------------------------------ per frame
+    def check(self, frame: SensorFrame, command: ActuatorCommand, counters: dict) -> SensorFrame:
+        """Look at one frame (``command``: the set-points held since the previous one, ``counters``: the
+        estimator's); return it with the failed sensors' data withheld."""
+        t_us = frame.time_us
+        last = self._last_us
+        self._last_us = t_us
+        if last is not None and t_us > last:
+            dt = (t_us - last) * 1e-6
+            self._actuators(frame, command, dt, t_us)
+        self._imu(frame, t_us)
+        self._sensors(frame, t_us, counters)
+        failed = self._withheld
+        if not failed:
+            return frame
+        changes = {}
+        if "gps" in failed and frame.gps is not None:
+            changes["gps"] = None
+        if "vio" in failed and frame.pose is not None:
+            changes["pose"] = None
+        if "baro" in failed and frame.baro_updated:
+            changes["baro_updated"] = False
+        if "mag" in failed and frame.mag_updated:
+            changes["mag_updated"] = False
+        return replace(frame, **changes) if changes else frame
+
+    def _actuators(self, frame, command, dt: float, t_us: int) -> None:
+        p = self.params
+        travel = self._travel
+        err_max, hold_us = float(p["FD_SRV_ERR"]), float(p["FD_SRV_T"]) * 1e6
+        decay = math.exp(-dt / self._servo_tau)
+        for axis, (ch, fb, u) in enumerate(zip(self._servos, frame.servo_position_m, command.mass_position_m)):
+            if ch.failed or not (-1e3 < fb < 1e3):
+                continue
+            u = max(-travel, min(travel, u))
+            x = fb if ch.model is None else ch.model
+            step = (u - x) * (1.0 - decay)
+            limit = self._servo_slew * dt
+            ch.model = x = x + max(-limit, min(limit, step))
+            if abs(fb - x) > err_max:
+                if ch.since_us is None:
+                    ch.since_us, ch.start = t_us, fb
+                elif t_us - ch.since_us >= hold_us:
+                    moved = abs(fb - ch.start)
+                    kind = "stuck" if moved < 1e-3 else ("slow" if (u - fb) * (fb - ch.start) > 0 else "limp")
+                    ch.failed = kind
+                    self._declare(f"servo{axis + 1}", f"servo {axis + 1} ({_AXES[axis]} masses) not following its "
+                                  f"command ({kind}): {abs(fb - x) * 1000:.0f} mm off", t_us)
+            else:
+                ch.since_us = None
+        off, deg = float(p["FD_MOT_OFF"]), float(p["FD_MOT_DEG"])
+        hold_us = float(p["FD_MOT_T"]) * 1e6
+        rdecay = math.exp(-dt / self._rotor_tau)
+        for i, (ch, fb, u) in enumerate(zip(self._motors, frame.rotor_speed_rad_s, command.rotor_speed_rad_s)):
+            if ch.failed == "off" or not (-1e6 < fb < 1e6):
+                continue
+            u = u if command.armed else 0.0
+            w = fb if ch.model is None else ch.model
+            ch.model = w = u - (u - w) * rdecay
+            if w < 50.0:  # too slow to judge (idle, spinning up from rest)
+                ch.since_us = None
+                continue
+            ratio = fb / w
+            kind = "off" if ratio < off else ("degraded" if ratio < deg and ch.failed != "degraded" else "")
+            if kind:
+                if ch.since_us is None or ch.start != kind:
+                    ch.since_us, ch.start = t_us, kind
+                elif t_us - ch.since_us >= hold_us * (1.0 if kind == "off" else 3.0):
+                    ch.failed = kind
+                    self._declare(f"motor{i + 1}" + ("" if kind == "off" else "-degraded"),
+                                  f"motor {i + 1} {'lost' if kind == 'off' else 'degraded'}: "
+                                  f"{fb:.0f} rad/s for {w:.0f} commanded", t_us)
+            else:
+                ch.since_us = None
+
+    def _stuck(self, name: str, value, limit: int, t_us: int) -> None:
+        same = self._same.get(name)
+        if same is None or same[0] != value:
+            self._same[name] = [value, 1]
+            return
+        same[1] += 1
+        if same[1] >= limit:
+            self._declare(name, f"{name} stuck: {same[1]} identical samples", t_us)
+            self._withheld.add(name)  # the estimator cannot tell a stuck sensor from a still vehicle
+
+    def _count_bad(self, name: str, bad: bool, limit: int, why: str, t_us: int) -> None:
+        n = self._bad.get(name, 0) + 1 if bad else 0
+        self._bad[name] = n
+        if n >= limit:
+            self._declare(name, f"{name} {why}", t_us)
+
+    def _imu(self, frame, t_us: int) -> None:
+        limit = int(self.params["FD_STUCK_N"])
+        n_bad = max(2, round(float(self.params["FD_SNS_TOUT"]) * 0.1 / 0.004))
+        for name, value, top in (("gyro", frame.gyro_frd_rad_s, _GYRO_MAX), ("accel", frame.accel_frd_m_s2, _ACCEL_MAX)):
+            if name in self.failed:
+                continue
+            a, b, c = value
+            finite = -1e30 < a < 1e30 and -1e30 < b < 1e30 and -1e30 < c < 1e30
+            self._count_bad(name, not finite, n_bad, "off: no valid samples", t_us)
+            if finite:
+                window = self._window.setdefault(name, [])
+                window.append(abs(a) > top or abs(b) > top or abs(c) > top)
+                if len(window) > 10:
+                    del window[0]
+                if sum(window) >= 5:  # an impact lasts a sample or two; garbage keeps coming
+                    self._declare(name, f"{name} garbage: samples beyond the sensor's range", t_us)
+                self._stuck(name, value, limit, t_us)
+
+    def _sensors(self, frame, t_us: int, counters: dict) -> None:
+        p = self.params
+        tout_us = float(p["FD_SNS_TOUT"]) * 1e6
+        stuck_n = int(p["FD_STUCK_N"])
+        gate_n = int(p["FD_GATE_N"])
+        seen = self._seen
+        failed = self.failed
+        for name, updated in (("mag", frame.mag_updated), ("baro", frame.baro_updated), ("gps", frame.gps is not None),
+                              ("vio", frame.pose is not None)):
+            if updated:
+                seen[name] = t_us
+            elif name in seen and name not in failed and t_us - seen[name] > tout_us:
+                self._declare(name, f"{name} off: no data for {(t_us - seen[name]) * 1e-6:.2f} s", t_us)
+        if frame.mag_updated and "mag" not in failed:
+            self._stuck("mag", frame.mag_frd_gauss, stuck_n, t_us)
+            norm = math.sqrt(sum(v * v for v in frame.mag_frd_gauss))
+            self._count_bad("mag", not (_MAG_RANGE[0] < norm < _MAG_RANGE[1]), gate_n, "garbage: field out of range",
+                            t_us)
+        if frame.baro_updated and "baro" not in failed:
+            self._stuck("baro", frame.baro_pressure_pa, stuck_n, t_us)
+        if frame.gps is not None and "gps" not in failed:
+            g = frame.gps
+            self._stuck("gps", (g.lat_deg, g.lon_deg, g.alt_m), max(3, stuck_n // 5), t_us)
+        if frame.pose is not None and "vio" not in failed:
+            self._stuck("vio", frame.pose.position_ned_m, max(3, stuck_n // 5), t_us)
+        for name, keys in _GATE_KEYS.items():
+            if name in failed:
+                continue
+            total = sum(counters.get(k, 0) for k in keys)
+            last, run = self._gated.get(name, (total, 0))
+            if self._fresh(name, frame):  # a new sample: was the interval since the last one rejected?
+                run = run + 1 if total > last else 0
+                last = total
+            self._gated[name] = (last, run)
+            if run >= gate_n:
+                self._declare(name, f"{name} rejected by the estimator {run} times in a row (wrong or garbage)", t_us)
+                self._recoverable[name] = 0
+        for name in [n for n in self._recoverable if n in failed]:  # the estimator accepts it again: recovered
+            total = sum(counters.get(k, 0) for k in _GATE_KEYS[name])
+            last, run = self._gated.get(name, (total, 0))
+            if self._fresh(name, frame):
+                self._recoverable[name] = 0 if total > last else self._recoverable[name] + 1
+                self._gated[name] = (total, 0)
+                if self._recoverable[name] >= 2 * gate_n:
+                    del failed[name], self._recoverable[name]
+                    self.recovered.append(name)
+
+    def has_source(self, name: str) -> bool:
+        """Whether sensor ``name`` ("gps", "vio") delivers and is not declared failed."""
+        return name in self._seen and name not in self.failed and self._last_us - self._seen[name] <= float(
+            self.params["FD_SNS_TOUT"]) * 1e6
+
+    @staticmethod
+    def _fresh(name: str, frame) -> bool:
+        if name == "gps":
+            return frame.gps is not None
+        if name == "vio":
+            return frame.pose is not None
+        return frame.baro_updated if name == "baro" else frame.mag_updated

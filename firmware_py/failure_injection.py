@@ -1,0 +1,73 @@
+"""MAV_CMD_INJECT_FAILURE in the autopilot: PX4's semantics, gated by SYS_FAILURE_EN.
+
+:class:`FailureInjection` decides on a request (denied while ``SYS_FAILURE_EN`` is 0, as in
+PX4; unsupported combinations refused by :func:`firmware_py.interface.faults.check`), applies
+the faults the autopilot owns (the battery monitor, the ground-station link) and queues the
+vehicle's for the sim link: :class:`firmware_py.hil_link.FlightSoftware` sends them with the
+next answer, so they act from the same frame in-process and behind the link (docs/faults.md).
+"""
+
+from __future__ import annotations
+
+import logging
+
+from pymavlink.dialects.v20 import common as mavlink
+
+from firmware_py.interface.faults import AUTOPILOT_UNITS, Fault, check
+from firmware_py.params import ParamDef
+
+__all__ = ["PARAMS", "FailureInjection"]
+
+log = logging.getLogger(__name__)
+
+PARAMS = (
+    ParamDef("SYS_FAILURE_EN", 0, 0, 1, "", "Failure injection (MAV_CMD_INJECT_FAILURE): 0 disabled, 1 enabled",
+             kind="int", group="System"),
+)
+
+
+class FailureInjection:
+    """Failure-injection requests of one autopilot.
+
+    Parameters
+    ----------
+    params : ParamStore
+    """
+
+    def __init__(self, params) -> None:
+        self.params = params
+        #: Vehicle faults accepted and not yet sent to the vehicle.
+        self.outbox: list[Fault] = []
+        #: The autopilot's own faults now acting, by (unit, instance).
+        self.active: dict[tuple[str, int], Fault] = {}
+        #: Every accepted request, as (vehicle time s, fault), for the logs.
+        self.history: list[tuple[float, str]] = []
+
+    def request(self, fault: Fault, time_s: float = 0.0) -> tuple[int, str]:
+        """Decide on one injection; returns (MAV_RESULT, text for STATUSTEXT)."""
+        if int(self.params["SYS_FAILURE_EN"]) != 1:
+            return mavlink.MAV_RESULT_DENIED, "failure injection disabled (SYS_FAILURE_EN = 0)"
+        problem = check(fault.unit, fault.type, fault.instance)
+        if problem:
+            return mavlink.MAV_RESULT_UNSUPPORTED, f"injection refused: {problem}"
+        self.history.append((time_s, str(fault.at(None))))
+        if fault.unit in AUTOPILOT_UNITS:
+            key = (fault.unit, fault.instance)
+            if fault.type == "ok":
+                self.active.pop(key, None)
+            else:
+                self.active[key] = fault
+        else:
+            self.outbox.append(fault.at(None))
+        verb = "cleared" if fault.type == "ok" else "injected"
+        log.warning("failure %s: %s", verb, fault.at(None))
+        return mavlink.MAV_RESULT_ACCEPTED, f"failure {verb}: {fault.at(None)}"
+
+    def take_outbox(self) -> list[Fault]:
+        """The vehicle faults to forward now."""
+        out, self.outbox = self.outbox, []
+        return out
+
+    def is_active(self, unit: str, type_: str | None = None) -> bool:
+        """Whether an autopilot fault of ``unit`` (of ``type_``, if given) acts."""
+        return any(f.unit == unit and (type_ is None or f.type == type_) for f in self.active.values())

@@ -139,6 +139,8 @@ class Autopilot:
         """Consume one IMU frame; return the actuator command to hold until the next frame."""
         self.frames += 1
         detector = self.detector
+        if self.failures.pending:
+            self.failures.due(frame.time_us * 1e-6)
         frame = detector.check(frame, self.command, self.estimator.counters)
         est = self.estimator.update(frame)
         if detector._new:

@@ -138,6 +138,9 @@ def build_software(args: argparse.Namespace, airframe: Airframe, home) -> Flight
 
         params = ParamStore(path=args.param_file) if getattr(args, "param_file", None) else None
         autopilot = Autopilot(airframe=airframe, params=params, home=home, controller=args.controller)
+        from firmware_py.interface.faults import AUTOPILOT_UNITS, parse_faults
+
+        autopilot.failures.schedule([f for f in parse_faults(getattr(args, "fault", ())) if f.unit in AUTOPILOT_UNITS])
     software = FlightSoftware(autopilot)
     software.services.extend(build_services(args, software))
     return software
@@ -165,6 +168,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--vehicle-port", type=int, help="override the vehicle's sim port (default 4560 + instance)")
     parser.add_argument("--bind-port", type=int, default=0, help="local sim-link port (default: any free port)")
     add_scenario_options(parser)
+    parser.add_argument("--fault", action="append", default=[], metavar="UNIT[N]:TYPE@T",
+                        help="a fault of the autopilot's own units at vehicle time T s: battery:wrong@30, "
+                             "link:off@20 (repeatable; the vehicle's units go to mmc-vehicle; docs/faults.md)")
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     return parser
 

@@ -13,7 +13,7 @@ import logging
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from firmware_py.interface.faults import AUTOPILOT_UNITS, Fault, check
+from firmware_py.interface.faults import AUTOPILOT_UNITS, Fault, FaultError, check
 from firmware_py.params import ParamDef
 
 __all__ = ["PARAMS", "FailureInjection"]
@@ -42,6 +42,35 @@ class FailureInjection:
         self.active: dict[tuple[str, int], Fault] = {}
         #: Every accepted request, as (vehicle time s, fault), for the logs.
         self.history: list[tuple[float, str]] = []
+        #: Scheduled faults of the autopilot's own units (``--fault``, scenarios), earliest first.
+        self.pending: list[Fault] = []
+
+    def schedule(self, faults) -> None:
+        """Apply each of ``faults`` (autopilot units, with a time) at its vehicle time; not gated by
+        SYS_FAILURE_EN (the simulator's own faults, as ArduPilot's SIM_ parameters).
+
+        Raises
+        ------
+        FaultError
+            For a vehicle unit or a fault without a time.
+        """
+        for fault in faults:
+            if fault.unit not in AUTOPILOT_UNITS or fault.time_s is None:
+                raise FaultError(f"{fault}: the autopilot schedules only timed {', '.join(sorted(AUTOPILOT_UNITS))} "
+                                 "faults")
+        self.pending = sorted([*self.pending, *faults], key=lambda f: f.time_s)
+
+    def due(self, time_s: float) -> None:
+        """Apply the scheduled faults due at ``time_s`` (once per frame)."""
+        while self.pending and self.pending[0].time_s <= time_s + 1e-9:
+            fault = self.pending.pop(0)
+            key = (fault.unit, fault.instance)
+            if fault.type == "ok":
+                self.active.pop(key, None)
+            else:
+                self.active[key] = fault.at(None)
+            self.history.append((time_s, str(fault.at(None))))
+            log.warning("t = %.3f s: scheduled failure %s", time_s, fault.at(None))
 
     def request(self, fault: Fault, time_s: float = 0.0) -> tuple[int, str]:
         """Decide on one injection; returns (MAV_RESULT, text for STATUSTEXT)."""

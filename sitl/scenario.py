@@ -5,8 +5,8 @@ conditions, its wind, its initial position and heading), the sensors (preset and
 scales) and the :class:`~sitl.vehicle_main.VehicleSim`, plus the vehicle's half of the
 flight record (:class:`VehicleRecorder`) and the :class:`Watch` that ends a lost run: a
 flip (tilt past 90 deg), a crash (ground contact faster than :data:`CRASH_SPEED_M_S`), the
-wall-clock limit; it also applies the scenario's disturbance and scheduled faults at their
-vehicle times. ``mmc-vehicle --scenario FILE`` uses it as one program.
+wall-clock limit; it also applies the scenario's disturbance at its vehicle time. The scheduled
+faults of the vehicle's units act through its :class:`sitl.faults.FaultModel`. ``mmc-vehicle --scenario FILE`` uses it as one program.
 
 :func:`fly` runs the same vehicle against the autopilot's end
 (:func:`firmware_py.scenario_flight.build_scenario_software`) exactly as ``mmc-sitl
@@ -29,15 +29,17 @@ from firmware_py.interface.flight_record import VEHICLE_COLUMNS, ColumnLog, Flig
 from firmware_py.interface.geodesy import Home
 from firmware_py.interface.hil_codec import ActuatorScale
 from firmware_py.interface.messages import ActuatorCommand, TruthState
-from firmware_py.interface.scenario import Fault, Scenario, ScenarioError, SensorSpec, WindSpec
+from firmware_py.interface.faults import VEHICLE_UNITS, FaultError, scenario_fault
+from firmware_py.interface.scenario import Scenario, ScenarioError, SensorSpec, WindSpec
 from firmware_py.interface.transport import PeerAborted
 from .environment import Gust, WindConfig
+from .faults import FaultModel, FaultParams, install, parse_sim_params
 from .plant import Plant
 from .sensors import PRESETS, SensorConfig, SensorSuite, preset
 from .vehicle_main import InProcessPeer, VehicleSim
 
-__all__ = ["CRASH_SPEED_M_S", "FAULTS", "ScenarioVehicle", "VehicleRecorder", "Watch", "build_vehicle", "check",
-           "fly", "prepare", "sensor_config", "wind_config"]
+__all__ = ["CRASH_SPEED_M_S", "ScenarioVehicle", "VehicleRecorder", "Watch", "build_vehicle", "check",
+           "fly", "prepare", "sensor_config", "vehicle_faults", "wind_config"]
 
 log = logging.getLogger(__name__)
 
@@ -46,10 +48,6 @@ CRASH_SPEED_M_S = 1.5
 #: Frames between two looks at the wall clock.
 WALL_CHECK_FRAMES = 256
 
-#: Fault handlers by unit: ``handler(fault, plant, sensors)`` is called once, in the first frame
-#: at or after ``fault.at_s``. None yet (fault injection is issue 16): a scenario naming a
-#: fault is refused by :func:`check` and :func:`build_vehicle`.
-FAULTS: dict[str, Callable[[Fault, Plant, SensorSuite], None]] = {}
 
 #: The SensorConfig fields (and those of its ``gnss`` and ``pose``) each noise group scales.
 _NOISE_FIELDS = {
@@ -115,11 +113,37 @@ def check(scenario: Scenario | Mapping | str) -> Scenario:
     sensor_config(scenario.sensors)
     wind_config(scenario.wind)
     scenario.plant_airframe()
-    for k, fault in enumerate(scenario.faults):
-        if fault.unit not in FAULTS:
-            raise ScenarioError(f"scenario.faults[{k}].unit: no fault injection for {fault.unit!r} in this simulator"
-                                + (f" (it has: {', '.join(sorted(FAULTS))})" if FAULTS else " (it has none yet)"))
+    vehicle_faults(scenario)
     return scenario
+
+
+def vehicle_faults(scenario: Scenario) -> tuple[list, FaultParams]:
+    """The scenario's faults (:mod:`firmware_py.interface.faults`: the vehicle's units only, as a scenario flight
+    has no ground-station links or battery monitor) and the SIM_* physics parameters their ``params`` set.
+
+    Raises
+    ------
+    ScenarioError
+        Naming the fault, for an unknown or unsupported fault or parameter, or two faults setting one
+        parameter to different values.
+    """
+    faults, values = [], {}
+    for k, entry in enumerate(scenario.faults):
+        where = f"scenario.faults[{k}]"
+        try:
+            fault = scenario_fault(entry)
+            for name, value in entry.params.items():
+                if values.setdefault(name.upper(), value) != value:
+                    raise FaultError(f"params.{name}: {value!r} differs from another fault's {values[name.upper()]!r}")
+            parse_sim_params(dict(values))
+        except FaultError as exc:
+            raise ScenarioError(f"{where}: {exc}") from None
+        if fault.unit not in VEHICLE_UNITS:
+            raise ScenarioError(f"{where}.unit: {fault.unit} faults act on the ground-station links and the battery "
+                                "monitor, which a scenario flight does not run (inject them with --fault or "
+                                "MAV_CMD_INJECT_FAILURE)")
+        faults.append(fault)
+    return faults, parse_sim_params(values)
 
 
 def _as_scenario(scenario: Scenario | Mapping | str) -> Scenario:
@@ -170,9 +194,6 @@ class Watch:
         if d is not None:
             events.append((d.time_s, lambda: plant.disturb(d.velocity_ned_m_s, math.radians(d.roll_deg),
                                                            math.radians(d.pitch_deg))))
-        for fault in scenario.faults:
-            handler = FAULTS[fault.unit]
-            events.append((fault.at_s, lambda fault=fault, handler=handler: handler(fault, plant, sensors)))
         self._events = sorted(events, key=lambda e: e[0])
         self._next_event_s = self._events[0][0] if self._events else math.inf
 
@@ -233,6 +254,8 @@ def build_vehicle(scenario: Scenario | Mapping | str, home: Home | None = None, 
     sensors = SensorSuite(sensor_config(scenario.sensors, imu_rate_hz), design, home, seed=scenario.seed)
     watch = Watch(scenario, plant, sensors)
     sim = VehicleSim(plant, sensors, home, imu_rate_hz, truth_rate_hz, watch=watch)
+    faults, params = vehicle_faults(scenario)
+    install(sim, FaultModel(plant.airframe, faults, params, seed=scenario.seed))
     return ScenarioVehicle(scenario, sim, ActuatorScale.from_airframe(design), VehicleRecorder(), watch)
 
 

@@ -117,6 +117,10 @@ def vehicle_argv(args: argparse.Namespace) -> list[str]:
         argv += ["--duration", repr(args.duration)]
     if args.log:
         argv += ["--log", args.log]
+    for fault in args.fault:  # each program applies the faults of its own units
+        argv += ["--fault", fault]
+    for assignment in args.sim_param:
+        argv += ["--sim-param", assignment]
     return argv + _common(args, 0)
 
 
@@ -139,6 +143,8 @@ def autopilot_argv(args: argparse.Namespace) -> list[str]:
     if args.script:
         argv += ["--script", args.script, "--script-alt", repr(args.script_alt),
                  "--script-hover", repr(args.script_hover), "--script-give-up", repr(args.script_give_up)]
+    for fault in args.fault:
+        argv += ["--fault", fault]
     return argv + gcs_signing_argv(args) + _common(args, 1)
 
 
@@ -198,6 +204,18 @@ def _run_inprocess(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _check_faults(args: argparse.Namespace) -> None:
+    """Refuse bad ``--fault``/``--sim-param`` options before starting anything (FaultError is a ValueError)."""
+    from firmware_py.interface.faults import parse_faults
+
+    from .faults import parse_sim_params
+
+    parse_faults(args.fault)
+    parse_sim_params(args.sim_param)
+    if args.scenario and (args.fault or args.sim_param):
+        raise ValueError("--fault and --sim-param go without --scenario (a scenario lists its faults)")
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run ``mmc-sitl``; returns the exit status (the first failing child's, else 0)."""
     args = build_parser().parse_args(argv)
@@ -215,6 +233,7 @@ def main(argv: list[str] | None = None) -> int:
         problem = scenario_conflicts(args, SCENARIO_DESCRIBES)
         if problem:
             raise ValueError(problem)
+        _check_faults(args)
     except ValueError as exc:
         log.error("%s", exc)
         return EXIT_USAGE

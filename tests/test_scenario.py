@@ -86,8 +86,15 @@ def test_a_bad_scenario_is_refused_naming_the_field(change, words):
 def test_the_vehicle_refuses_what_it_cannot_simulate():
     with pytest.raises(ScenarioError, match="sensors.preset"):
         check({**SHORT, "sensors": {"preset": "lidar"}})
-    with pytest.raises(ScenarioError, match=r"faults\[0\].unit: no fault injection for 'servo'"):
-        check({**SHORT, "faults": [{"at_s": 1.0, "unit": "servo", "type": "stuck"}]})
+    with pytest.raises(ScenarioError, match=r"faults\[0\]: servo has no instance 3"):
+        check({**SHORT, "faults": [{"at_s": 1.0, "unit": "servo", "type": "stuck", "instance": 3}]})
+    with pytest.raises(ScenarioError, match=r"faults\[1\]: unknown failure unit 'lidar'"):
+        check({**SHORT, "faults": [{"at_s": 1.0, "unit": "gps", "type": "off"}, {"at_s": 2.0, "unit": "lidar",
+                                                                                "type": "off"}]})
+    with pytest.raises(ScenarioError, match=r"faults\[0\]: unknown simulator parameter 'SIM_X'"):
+        check({**SHORT, "faults": [{"at_s": 1.0, "unit": "servo", "type": "off", "params": {"SIM_X": 1.0}}]})
+    assert check({**SHORT, "faults": [{"at_s": 1.0, "unit": "servo", "type": "limp", "instance": 2,
+                                       "params": {"SIM_SRV_FRIC": 0.2}}]})
 
 
 def test_noise_scales_multiply_each_group_and_all():

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 __all__ = [
     "AUTOPILOT_UNITS", "FaultError", "Fault", "INSTANCES", "SUPPORTED", "TYPES", "UNITS", "VEHICLE_UNITS", "check",
-    "command_params", "fault_from_command", "format_fault", "parse_fault", "parse_faults",
+    "command_params", "fault_from_command", "scenario_fault", "format_fault", "parse_fault", "parse_faults",
 ]
 
 #: FAILURE_UNIT numbers of the units this project injects, by PX4's ``failure`` name.
@@ -168,6 +168,19 @@ def fault_from_command(param1: float, param2: float, param3: float, time_s: floa
     if type_ is None:
         raise FaultError(f"unknown failure type {type_code}")
     return _validated(unit, type_, instance, time_s)
+
+
+def scenario_fault(entry) -> Fault:
+    """The fault of a scenario's ``faults`` entry (:class:`firmware_py.interface.scenario.Fault`: ``at_s``,
+    ``unit``, ``type``, ``instance``; the aliases of the text form are accepted).
+
+    Raises
+    ------
+    FaultError
+    """
+    unit = _UNIT_ALIASES.get(entry.unit.lower(), entry.unit.lower())
+    type_ = _TYPE_ALIASES.get((unit, entry.type.lower()), entry.type.lower())
+    return _validated(unit, type_, int(entry.instance), float(entry.at_s))
 
 
 def command_params(fault: Fault) -> tuple[float, float, float]:

@@ -43,9 +43,12 @@ AUTOPILOT_COLUMNS = (
 #: The commander's modes (their ``Mode.value``) as numbers; 99 for any other.
 MODE_CODES = {"disarmed": 0, "armed-idle": 1, "takeoff": 2, "hold": 3, "mission": 4, "offboard": 5, "land": 6,
               "return": 7}
-#: The commander's failsafes as bits; any other name sets the last one.
+#: The commander's failsafes as bits (with the failures firmware_py.failure_detection declares); any other
+#: name sets the last one.
 FAILSAFE_BITS = {"link": 1, "battery-low": 2, "battery-critical": 4, "estimator": 8, "geofence": 16,
-                 "other": 1 << 20}
+                 "servo1": 32, "servo2": 64, "motor1": 128, "motor2": 256, "motor1-degraded": 512,
+                 "motor2-degraded": 1024, "gyro": 2048, "accel": 4096, "mag": 8192, "baro": 16384, "gps": 32768,
+                 "vio": 65536, "battery-monitor": 131072, "other": 1 << 20}
 
 _MAGIC = b"MMCREC1\n"
 

@@ -75,9 +75,11 @@ class FailureInjection:
     def request(self, fault: Fault, time_s: float = 0.0) -> tuple[int, str]:
         """Decide on one injection; returns (MAV_RESULT, text for STATUSTEXT)."""
         if int(self.params["SYS_FAILURE_EN"]) != 1:
+            log.warning("%s denied: failure injection disabled (SYS_FAILURE_EN = 0)", fault.at(None))
             return mavlink.MAV_RESULT_DENIED, "failure injection disabled (SYS_FAILURE_EN = 0)"
         problem = check(fault.unit, fault.type, fault.instance)
         if problem:
+            log.warning("failure injection refused: %s", problem)
             return mavlink.MAV_RESULT_UNSUPPORTED, f"injection refused: {problem}"
         self.history.append((time_s, str(fault.at(None))))
         if fault.unit in AUTOPILOT_UNITS:

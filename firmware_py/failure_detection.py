@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import logging
 import math
+from collections import deque
 from dataclasses import replace
 
 from firmware_py.interface.messages import ActuatorCommand, SensorFrame
@@ -52,7 +53,8 @@ PARAMS = (
              group="Failure detection"),
     ParamDef("FD_STUCK_N", 25, 3, 1000, "", "Sensor stuck: this many identical samples in a row (GNSS, pose: a "
              "fifth of it)", kind="int", group="Failure detection"),
-    ParamDef("FD_GATE_N", 5, 1, 1000, "", "Sensor failure: this many samples in a row rejected by the estimator",
+    ParamDef("FD_GATE_N", 5, 1, 1000, "", "Sensor failure: this many of the last twice as many samples rejected "
+             "by the estimator",
              kind="int", group="Failure detection"),
     ParamDef("FD_SRV_ACT", 3, 0, 3, "", "Servo-failure action: 0 warn, 1 hold, 2 return, 3 land", kind="int",
              group="Failure detection"),
@@ -132,7 +134,7 @@ class FailureDetector:
         self._same: dict[str, list] = {}  # sensor -> [last value, repeats]
         self._bad: dict[str, int] = {}  # sensor -> consecutive bad samples
         self._window: dict[str, list] = {}  # IMU sensor -> out-of-range flags of the last 10 samples
-        self._gated: dict[str, tuple[int, int]] = {}  # sensor -> (estimator counter seen, consecutive rejections)
+        self._gated: dict[str, deque] = {}  # sensor -> the estimator's rejection count at its recent samples
         self._new: list[tuple[str, str]] = []
         self._withheld: set[str] = set()  # sensors whose data the estimator no longer gets (stuck ones)
         self._recoverable: dict[str, int] = {}  # declared on the estimator's rejections -> accepted samples since
@@ -286,26 +288,30 @@ class FailureDetector:
         if frame.pose is not None and "vio" not in failed:
             self._stuck("vio", frame.pose.position_ned_m, max(3, stuck_n // 5), t_us)
         for name, keys in _GATE_KEYS.items():
-            if name in failed:
+            if name in failed or not self._fresh(name, frame):
                 continue
             total = sum(counters.get(k, 0) for k in keys)
-            last, run = self._gated.get(name, (total, 0))
-            if self._fresh(name, frame):  # a new sample: was the interval since the last one rejected?
-                run = run + 1 if total > last else 0
-                last = total
-            self._gated[name] = (last, run)
-            if run >= gate_n:
-                self._declare(name, f"{name} rejected by the estimator {run} times in a row (wrong or garbage)", t_us)
-                self._recoverable[name] = 0
+            window = self._gated.setdefault(name, deque(maxlen=2 * gate_n + 1))
+            window.append(total)
+            # over the last 2 FD_GATE_N samples, at least FD_GATE_N rejected (the estimator fuses in batches
+            # at its delayed horizon, so the count is compared over a window, not sample by sample)
+            if len(window) == window.maxlen and window[-1] - window[0] >= gate_n:
+                self._declare(name, f"{name} rejected by the estimator ({window[-1] - window[0]} of the last "
+                              f"{len(window) - 1} samples): wrong or garbage", t_us)
+                if name == "baro":
+                    self._recoverable[name] = 0  # the estimator's own baro fault handling recovers it
+                else:
+                    self._withheld.add(name)  # kept from the estimator: a wrong heading or position misleads it
         for name in [n for n in self._recoverable if n in failed]:  # the estimator accepts it again: recovered
-            total = sum(counters.get(k, 0) for k in _GATE_KEYS[name])
-            last, run = self._gated.get(name, (total, 0))
-            if self._fresh(name, frame):
-                self._recoverable[name] = 0 if total > last else self._recoverable[name] + 1
-                self._gated[name] = (total, 0)
-                if self._recoverable[name] >= 2 * gate_n:
-                    del failed[name], self._recoverable[name]
-                    self.recovered.append(name)
+            if not self._fresh(name, frame):
+                continue
+            window = self._gated[name]
+            window.append(sum(counters.get(k, 0) for k in _GATE_KEYS[name]))
+            self._recoverable[name] = 0 if window[-1] > window[-2] else self._recoverable[name] + 1
+            if self._recoverable[name] >= 2 * gate_n:
+                del failed[name], self._recoverable[name]
+                window.clear()
+                self.recovered.append(name)
 
     def has_source(self, name: str) -> bool:
         """Whether sensor ``name`` ("gps", "vio") delivers and is not declared failed."""

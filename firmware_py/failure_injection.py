@@ -99,6 +99,16 @@ class FailureInjection:
         out, self.outbox = self.outbox, []
         return out
 
+    def battery_report(self, commander, remaining: float) -> None:
+        """Report the battery monitor's ``remaining`` to ``commander`` as the battery faults change it: off, no
+        reading (a warning once); wrong, a reading near empty (the critical-battery failsafe)."""
+        if self.active and self.is_active("battery", "off"):
+            commander.report_failure("battery-monitor", 0, "battery monitor lost: no battery state (failsafes blind)")
+        elif self.active and self.is_active("battery", "wrong"):
+            commander.report_battery(min(remaining, 0.05))
+        else:
+            commander.report_battery(remaining)
+
     def is_active(self, unit: str, type_: str | None = None) -> bool:
         """Whether an autopilot fault of ``unit`` (of ``type_``, if given) acts."""
         return any(f.unit == unit and (type_ is None or f.type == type_) for f in self.active.values())

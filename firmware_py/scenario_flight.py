@@ -35,6 +35,9 @@ __all__ = ["ScenarioScript", "build_scenario_software"]
 
 log = logging.getLogger(__name__)
 
+#: After a disarm in the air, the run goes on this long (vehicle s): long enough to fall to the ground.
+FALL_S = 3.0
+
 _NAN3 = (math.nan, math.nan, math.nan)
 _UNKNOWN_MODE = 99
 _MISSION_CODE = MODE_CODES["mission"]
@@ -64,6 +67,8 @@ class ScenarioScript:
         self.phase = "wait"
         self.error: str | None = None
         self._settle_end_s = 0.0
+        self._landed_before = True  # the commander's landed flag in the previous frame
+        self._fall_end_s = 0.0
         self._modes: dict = {}
         self._software: FlightSoftware | None = None
         self._battery = None
@@ -99,8 +104,18 @@ class ScenarioScript:
 
     def _advance(self, software, ap, commander, t: float) -> None:
         phase = self.phase
+        landed_before, self._landed_before = self._landed_before, commander.landed
+        if phase not in ("wait", "falling") and not landed_before and not commander.armed:
+            # disarmed in the air (a failure terminated the flight): the vehicle falls; the run goes on until
+            # it is down (the vehicle ends it on the ground strike) or FALL_S has passed
+            log.warning("scenario: disarmed in flight at t = %.3f s; the vehicle falls", t)
+            self.phase, self._fall_end_s = "falling", t + FALL_S
+            return
         schedule = self.scenario.schedule
-        if phase == "wait":
+        if phase == "falling":
+            if t >= self._fall_end_s:
+                self._finish(software, f"disarmed in flight, down by t={t:.3f}s", ok=True)
+        elif phase == "wait":
             est = ap.estimate
             if t < schedule.arm_after_s or est is None or not (est.converged and est.healthy):
                 return
@@ -180,7 +195,7 @@ class ScenarioScript:
         self._battery.update(t_us * 1e-6, est.rotor_speed_rad_s, running=commander.armed)
         if t_us >= self._next_report_us:
             self._next_report_us = t_us + 100_000
-            commander.report_battery(self._battery.state.remaining)
+            ap.failures.battery_report(commander, self._battery.state.remaining)
 
     # ------------------------------------------------------------------ the record
     def close(self) -> None:
@@ -233,4 +248,20 @@ def build_scenario_software(scenario: Scenario, home: Home | None = None, record
                 raise ValueError(f"scenario.params.{name}: {exc}") from None
         autopilot = Autopilot(airframe=scenario.design_airframe(), params=params, home=home or Home(),
                               controller=scenario.controller)
+        autopilot.failures.schedule(_battery_faults(scenario))
     return FlightSoftware(autopilot, [ScenarioScript(scenario, record_path)])
+
+
+def _battery_faults(scenario: Scenario) -> list:
+    """The scenario's battery faults (this script's battery monitor applies them; the vehicle the others)."""
+    from firmware_py.interface.faults import FaultError, scenario_fault
+
+    out = []
+    for k, entry in enumerate(scenario.faults):
+        try:
+            fault = scenario_fault(entry)
+        except FaultError as exc:
+            raise ValueError(f"scenario.faults[{k}]: {exc}") from None
+        if fault.unit == "battery":
+            out.append(fault)
+    return out

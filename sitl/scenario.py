@@ -118,8 +118,9 @@ def check(scenario: Scenario | Mapping | str) -> Scenario:
 
 
 def vehicle_faults(scenario: Scenario) -> tuple[list, FaultParams]:
-    """The scenario's faults (:mod:`firmware_py.interface.faults`: the vehicle's units only, as a scenario flight
-    has no ground-station links or battery monitor) and the SIM_* physics parameters their ``params`` set.
+    """The scenario's faults of the vehicle's units (:mod:`firmware_py.interface.faults`) and the SIM_* physics
+    parameters their ``params`` set; the autopilot's battery monitor applies the battery faults
+    (:mod:`firmware_py.scenario_flight`); a scenario flight has no ground-station links to lose.
 
     Raises
     ------
@@ -138,11 +139,11 @@ def vehicle_faults(scenario: Scenario) -> tuple[list, FaultParams]:
             parse_sim_params(dict(values))
         except FaultError as exc:
             raise ScenarioError(f"{where}: {exc}") from None
-        if fault.unit not in VEHICLE_UNITS:
-            raise ScenarioError(f"{where}.unit: {fault.unit} faults act on the ground-station links and the battery "
-                                "monitor, which a scenario flight does not run (inject them with --fault or "
-                                "MAV_CMD_INJECT_FAILURE)")
-        faults.append(fault)
+        if fault.unit == "mavlink_signal":
+            raise ScenarioError(f"{where}.unit: a scenario flight has no ground-station links to lose (inject "
+                                "mavlink_signal faults with --fault or MAV_CMD_INJECT_FAILURE)")
+        if fault.unit in VEHICLE_UNITS:
+            faults.append(fault)
     return faults, parse_sim_params(values)
 
 

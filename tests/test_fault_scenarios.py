@@ -42,8 +42,21 @@ def test_faults_a_scenario_flight_cannot_have_are_refused():
     from firmware_py.interface.scenario import ScenarioError
     from sitl.scenario import check
 
-    with pytest.raises(ScenarioError, match=r"faults\[0\].unit: battery faults act on the ground-station links"):
-        check(_with({"at_s": 6.0, "unit": "battery", "type": "wrong"}))
+    with pytest.raises(ScenarioError, match=r"faults\[0\].unit: a scenario flight has no ground-station links"):
+        check(_with({"at_s": 6.0, "unit": "link", "type": "off"}))
+
+
+@pytest.mark.slow
+def test_battery_faults_act_in_a_scenario_through_its_battery_monitor():
+    rec = fly(_with({"at_s": 6.0, "unit": "battery", "type": "wrong"}))
+    mask = int(np.bitwise_or.reduce(rec.columns["failsafes"].astype(np.int64)))
+    assert mask & FAILSAFE_BITS["battery-critical"]
+
+
+@pytest.mark.slow
+def test_a_terminated_flight_goes_on_until_the_vehicle_is_down():
+    rec = fly(_with({"at_s": 6.5, "unit": "motor", "type": "off", "instance": 1}))
+    assert rec.ended_by == "vehicle" and rec.reason.startswith("crash: hit the ground"), rec.reason
 
 
 @pytest.mark.process

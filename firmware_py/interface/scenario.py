@@ -311,8 +311,9 @@ class Timeouts:
 class Fault:
     """A scheduled fault: ``unit`` (e.g. ``servo``, ``gps``) of ``instance`` fails as ``type`` at ``at_s``.
 
-    The vehicle and the autopilot apply the faults they know (``sitl.scenario.FAULTS``); a
-    scenario with a fault nobody handles is refused before it flies.
+    Units, types and instances as :mod:`firmware_py.interface.faults` names them (``params``: the
+    SIM_* parameters of the fault physics, :class:`sitl.faults.FaultParams`); the vehicle applies
+    them (:func:`sitl.scenario.check` refuses a fault it cannot, naming it, before the run flies).
     """
 
     at_s: float

@@ -429,10 +429,8 @@ class GcsService:
             if t_us >= self._next_report_us:
                 self._next_report_us = t_us + 100_000
                 failures = getattr(ap, "failures", None)
-                if failures is not None and failures.is_active("battery", "off"):
-                    c.report_failure("battery-monitor", 0, "battery monitor lost: no battery state (failsafes blind)")
-                elif failures is not None and failures.is_active("battery", "wrong"):
-                    c.report_battery(min(self.battery.state.remaining, 0.05))  # the monitor reads near empty
+                if failures is not None:
+                    failures.battery_report(c, self.battery.state.remaining)
                 else:
                     c.report_battery(self.battery.state.remaining)
         if self._gcs_heard_s is not None:

@@ -93,7 +93,7 @@ def one_rotor_verdict(airframe) -> tuple[bool, str]:
 class _Channel:
     """The detection state of one actuator: model value, time the error began, latched verdict."""
 
-    __slots__ = ("model", "since_us", "failed", "start")
+    __slots__ = ("failed", "model", "since_us", "start")
 
     def __init__(self) -> None:
         self.model = None
@@ -119,7 +119,24 @@ class FailureDetector:
         self._servo_slew = airframe.servo_slew_m_s if airframe.servo_slew_m_s > 0.0 else math.inf
         self._rotor_tau = airframe.rotor_time_constant_s
         self._travel = airframe.mass_travel_m
+        self._decays: dict[float, tuple[float, float]] = {}  # frame interval -> (servo, rotor) decays
+        self._load_params()
+        subscribe = getattr(params, "subscribe", None)
+        if callable(subscribe):
+            subscribe(lambda name, value: self._load_params() if name.startswith("FD_") else None)
         self.reset()
+
+    def _load_params(self) -> None:
+        """Cache the FD_* parameters (read every frame)."""
+        p = self.params
+        self._srv_err = float(p["FD_SRV_ERR"])
+        self._srv_hold_us = float(p["FD_SRV_T"]) * 1e6
+        self._mot_off, self._mot_deg = float(p["FD_MOT_OFF"]), float(p["FD_MOT_DEG"])
+        self._mot_hold_us = float(p["FD_MOT_T"]) * 1e6
+        self._tout_us = float(p["FD_SNS_TOUT"]) * 1e6
+        self._stuck_n = int(p["FD_STUCK_N"])
+        self._gate_n = int(p["FD_GATE_N"])
+        self._imu_bad_n = max(2, round(float(p["FD_SNS_TOUT"]) * 0.1 / 0.004))
 
     def reset(self) -> None:
         """Forget every verdict (at arming)."""
@@ -133,7 +150,7 @@ class FailureDetector:
         self._seen: dict[str, int] = {}  # sensor -> time of its last sample
         self._same: dict[str, list] = {}  # sensor -> [last value, repeats]
         self._bad: dict[str, int] = {}  # sensor -> consecutive bad samples
-        self._window: dict[str, list] = {}  # IMU sensor -> out-of-range flags of the last 10 samples
+        self._window: dict[str, deque] = {}  # IMU sensor -> times of its recent out-of-range samples
         self._gated: dict[str, deque] = {}  # sensor -> the estimator's rejection count at its recent samples
         self._new: list[tuple[str, str]] = []
         self._withheld: set[str] = set()  # sensors whose data the estimator no longer gets (stuck ones)
@@ -180,10 +197,14 @@ class FailureDetector:
         return replace(frame, **changes) if changes else frame
 
     def _actuators(self, frame, command, dt: float, t_us: int) -> None:
-        p = self.params
         travel = self._travel
-        err_max, hold_us = float(p["FD_SRV_ERR"]), float(p["FD_SRV_T"]) * 1e6
-        decay = math.exp(-dt / self._servo_tau)
+        err_max, hold_us = self._srv_err, self._srv_hold_us
+        decays = self._decays.get(dt)
+        if decays is None:
+            if len(self._decays) > 16:
+                self._decays.clear()
+            decays = self._decays[dt] = (math.exp(-dt / self._servo_tau), math.exp(-dt / self._rotor_tau))
+        decay, rdecay = decays
         for axis, (ch, fb, u) in enumerate(zip(self._servos, frame.servo_position_m, command.mass_position_m)):
             if ch.failed or not (-1e3 < fb < 1e3):
                 continue
@@ -203,9 +224,7 @@ class FailureDetector:
                                   f"command ({kind}): {abs(fb - x) * 1000:.0f} mm off", t_us)
             else:
                 ch.since_us = None
-        off, deg = float(p["FD_MOT_OFF"]), float(p["FD_MOT_DEG"])
-        hold_us = float(p["FD_MOT_T"]) * 1e6
-        rdecay = math.exp(-dt / self._rotor_tau)
+        off, deg, hold_us = self._mot_off, self._mot_deg, self._mot_hold_us
         for i, (ch, fb, u) in enumerate(zip(self._motors, frame.rotor_speed_rad_s, command.rotor_speed_rad_s)):
             if ch.failed == "off" or not (-1e6 < fb < 1e6):
                 continue
@@ -245,28 +264,33 @@ class FailureDetector:
             self._declare(name, f"{name} {why}", t_us)
 
     def _imu(self, frame, t_us: int) -> None:
-        limit = int(self.params["FD_STUCK_N"])
-        n_bad = max(2, round(float(self.params["FD_SNS_TOUT"]) * 0.1 / 0.004))
+        failed = self.failed
         for name, value, top in (("gyro", frame.gyro_frd_rad_s, _GYRO_MAX), ("accel", frame.accel_frd_m_s2, _ACCEL_MAX)):
-            if name in self.failed:
+            if name in failed:
                 continue
             a, b, c = value
-            finite = -1e30 < a < 1e30 and -1e30 < b < 1e30 and -1e30 < c < 1e30
-            self._count_bad(name, not finite, n_bad, "off: no valid samples", t_us)
-            if finite:
-                window = self._window.setdefault(name, [])
-                window.append(abs(a) > top or abs(b) > top or abs(c) > top)
-                if len(window) > 10:
-                    del window[0]
-                if sum(window) >= 5:  # an impact lasts a sample or two; garbage keeps coming
+            if not (-top < a < top and -top < b < top and -top < c < top):  # NaN or beyond the range: look closer
+                finite = -1e30 < a < 1e30 and -1e30 < b < 1e30 and -1e30 < c < 1e30
+                self._count_bad(name, not finite, self._imu_bad_n, "off: no valid samples", t_us)
+                window = self._window.setdefault(name, deque(maxlen=10))
+                window.append(t_us if finite else -1)
+            elif self._bad.get(name):
+                self._bad[name] = 0
+            window = self._window.get(name)
+            if window:
+                # an impact lasts a sample or two; garbage keeps coming: 5 out-of-range samples within 10 frames
+                while window and (window[0] < 0 or t_us - window[0] > 40_000):
+                    window.popleft()
+                if len(window) >= 5:
                     self._declare(name, f"{name} garbage: samples beyond the sensor's range", t_us)
-                self._stuck(name, value, limit, t_us)
+            same = self._same.get(name)
+            if same is None or same[0] != value:
+                self._same[name] = [value, 1]
+            else:
+                self._stuck(name, value, self._stuck_n, t_us)
 
     def _sensors(self, frame, t_us: int, counters: dict) -> None:
-        p = self.params
-        tout_us = float(p["FD_SNS_TOUT"]) * 1e6
-        stuck_n = int(p["FD_STUCK_N"])
-        gate_n = int(p["FD_GATE_N"])
+        tout_us, stuck_n, gate_n = self._tout_us, self._stuck_n, self._gate_n
         seen = self._seen
         failed = self.failed
         for name, updated in (("mag", frame.mag_updated), ("baro", frame.baro_updated), ("gps", frame.gps is not None),
@@ -291,7 +315,9 @@ class FailureDetector:
             if name in failed or not self._fresh(name, frame):
                 continue
             total = sum(counters.get(k, 0) for k in keys)
-            window = self._gated.setdefault(name, deque(maxlen=2 * gate_n + 1))
+            window = self._gated.get(name)
+            if window is None:
+                window = self._gated[name] = deque(maxlen=2 * gate_n + 1)
             window.append(total)
             # over the last 2 FD_GATE_N samples, at least FD_GATE_N rejected (the estimator fuses in batches
             # at its delayed horizon, so the count is compared over a window, not sample by sample)

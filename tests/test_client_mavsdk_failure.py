@@ -20,15 +20,14 @@ import pytest
 
 mavsdk = pytest.importorskip("mavsdk")
 
-from mavsdk.asyncio import ComponentType, Configuration, Mavsdk  # noqa: E402
-from mavsdk.asyncio.plugins.action import ActionAsync  # noqa: E402
-from mavsdk.asyncio.plugins.failure import (  # noqa: E402
+from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
+from mavsdk.asyncio.plugins.action import ActionAsync
+from mavsdk.asyncio.plugins.failure import (
     FailureAsync, FailureError, FailureResult, FailureType, FailureUnit,
 )
-from mavsdk.asyncio.plugins.param import ParamAsync  # noqa: E402
-from mavsdk.asyncio.plugins.telemetry import TelemetryAsync  # noqa: E402
-
-from support.processes import kill_groups  # noqa: E402
+from mavsdk.asyncio.plugins.param import ParamAsync
+from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
+from support.processes import kill_groups
 
 pytestmark = [pytest.mark.process, pytest.mark.client]
 

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import pytest
+from support.faults import fault_flight
+from support.gcs_harness import make_vehicle, param_store, send_command
 
 from firmware_py.autopilot import Autopilot
 from firmware_py.failure_detection import one_rotor_verdict
@@ -17,8 +19,6 @@ from sitl.faults import FaultModel, install
 from sitl.plant import Plant
 from sitl.sensors import SensorSuite, preset
 from sitl.vehicle_main import InProcessPeer, VehicleSim
-from support.faults import fault_flight
-from support.gcs_harness import make_vehicle, param_store, send_command
 
 INJECT = mavlink.MAV_CMD_INJECT_FAILURE
 

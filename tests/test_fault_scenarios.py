@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from test_scenario import SHORT, _items, _same_record
 
 from firmware_py.interface.flight_record import FAILSAFE_BITS, load_record
 from firmware_py.interface.ids import EXIT_USAGE
@@ -16,7 +17,6 @@ from firmware_py.interface.scenario import Scenario
 from gcs.missions import takeoff_land_items
 from sitl.scenario import fly
 from sitl.vehicle_main import read_trajectory
-from test_scenario import SHORT, _items, _same_record
 
 ROOT = Path(__file__).resolve().parent.parent
 

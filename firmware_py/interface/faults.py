@@ -20,8 +20,8 @@ import re
 from dataclasses import dataclass
 
 __all__ = [
-    "AUTOPILOT_UNITS", "FaultError", "Fault", "INSTANCES", "SUPPORTED", "TYPES", "UNITS", "VEHICLE_UNITS", "check",
-    "command_params", "fault_from_command", "scenario_fault", "format_fault", "parse_fault", "parse_faults",
+    "AUTOPILOT_UNITS", "INSTANCES", "SUPPORTED", "TYPES", "UNITS", "VEHICLE_UNITS", "Fault", "FaultError", "check",
+    "command_params", "fault_from_command", "format_fault", "parse_fault", "parse_faults", "scenario_fault",
 ]
 
 #: FAILURE_UNIT numbers of the units this project injects, by PX4's ``failure`` name.
@@ -76,7 +76,7 @@ class Fault:
         """The instances this fault acts on."""
         return INSTANCES[self.unit] if self.instance == 0 else (self.instance,)
 
-    def at(self, time_s: float | None) -> "Fault":
+    def at(self, time_s: float | None) -> Fault:
         """The same fault at another time."""
         return Fault(self.unit, self.type, self.instance, time_s)
 

@@ -18,8 +18,9 @@ from firmware_py.interface.airframe import Airframe, reference_airframe
 from firmware_py.interface.geodesy import Home
 from firmware_py.interface.messages import ActuatorCommand, SensorFrame, TruthState
 
-from firmware_py.commander import ACTION_LAND, ACTION_NONE, ACTION_TERMINATE, Commander
+from firmware_py.commander import Commander
 from firmware_py.estimation.state import EstimatorState
+from firmware_py.failure_detection import respond
 from firmware_py.params import ParamStore
 
 __all__ = ["Autopilot"]
@@ -27,7 +28,6 @@ __all__ = ["Autopilot"]
 log = logging.getLogger(__name__)
 
 _STOP = ActuatorCommand((0.0, 0.0), (0.0, 0.0), armed=False)
-_SOURCE = {"gps": "GNSS", "vio": "motion capture / vision"}
 _INF, _NINF = math.inf, -math.inf
 
 
@@ -103,38 +103,6 @@ class Autopilot:
         """The active position/attitude controller."""
         return self._controller
 
-    def _respond(self, failures) -> None:
-        """The commander's action on each newly declared failure (docs/faults.md)."""
-        from firmware_py.failure_detection import one_rotor_verdict
-
-        c, p, seen = self.commander, self.params, self.detector
-        for name, text in failures:
-            if name.startswith("servo"):
-                c.report_failure(name, int(p["FD_SRV_ACT"]), f"{text}: landing on the remaining masses",
-                                 float(p["FD_SRV_LND_V"]))
-            elif name.endswith("-degraded"):
-                c.report_failure(name, ACTION_LAND, f"{text}: landing")
-            elif name.startswith("motor"):
-                possible, why = one_rotor_verdict(self.airframe)
-                c.report_failure(name, ACTION_LAND if possible else ACTION_TERMINATE,
-                                 f"{text}: {why}: " + ("descending on one rotor" if possible else "disarmed, falling"))
-            elif name in ("gyro", "accel"):
-                c.report_failure(name, ACTION_TERMINATE, f"{text}: no second IMU: flight terminated (disarmed)")
-            elif name in ("gps", "vio"):
-                other = "vio" if name == "gps" else "gps"
-                if seen.has_source(other):
-                    c.report_failure(name, ACTION_NONE, f"{text}: position from {_SOURCE[other]} alone")
-                else:
-                    c.report_failure(name, int(p["FD_GPS_ACT"]), f"{text}: no other position source: landing")
-            elif name == "baro":
-                if seen.has_source("gps") or seen.has_source("vio"):
-                    c.report_failure(name, ACTION_NONE, f"{text}: height from "
-                                     + ("GNSS" if seen.has_source("gps") else "the pose"))
-                else:
-                    c.report_failure(name, ACTION_LAND, f"{text}: no other height source: landing")
-            else:
-                c.report_failure(name, ACTION_NONE, f"{text}: heading from the other aiding")
-
     def step(self, frame: SensorFrame) -> ActuatorCommand:
         """Consume one IMU frame; return the actuator command to hold until the next frame."""
         self.frames += 1
@@ -143,12 +111,8 @@ class Autopilot:
             self.failures.due(frame.time_us * 1e-6)
         frame = detector.check(frame, self.command, self.estimator.counters)
         est = self.estimator.update(frame)
-        if detector._new:
-            self._respond(detector.pop_new())
-        if detector.recovered:
-            for name in detector.recovered:
-                self.commander.clear_failsafe(name)
-            detector.recovered.clear()
+        if detector.news:
+            respond(detector, self.commander, self.params, self.airframe)
         if self.truth_source is not None:
             est = self._from_truth(self.truth_source())
         self.estimate = est

@@ -35,7 +35,7 @@ from dataclasses import replace
 from firmware_py.interface.messages import ActuatorCommand, SensorFrame
 from firmware_py.params import ParamDef
 
-__all__ = ["PARAMS", "FailureDetector", "one_rotor_verdict"]
+__all__ = ["PARAMS", "FailureDetector", "one_rotor_verdict", "respond"]
 
 log = logging.getLogger(__name__)
 
@@ -157,6 +157,11 @@ class FailureDetector:
         self._recoverable: dict[str, int] = {}  # declared on the estimator's rejections -> accepted samples since
         #: Sensors whose rejection-based verdict was withdrawn (the estimator accepts them again), to announce.
         self.recovered: list[str] = []
+
+    @property
+    def news(self) -> bool:
+        """Whether failures were declared or withdrawn since :func:`respond` last looked."""
+        return bool(self._new or self.recovered)
 
     def pop_new(self) -> list[tuple[str, str]]:
         """Failures declared since the last call, as (name, description)."""
@@ -351,3 +356,43 @@ class FailureDetector:
         if name == "vio":
             return frame.pose is not None
         return frame.baro_updated if name == "baro" else frame.mag_updated
+
+
+_SOURCE = {"gps": "GNSS", "vio": "motion capture / vision"}
+
+
+def respond(detector: FailureDetector, commander, params, airframe) -> None:
+    """The commander's action on each failure ``detector`` declared since the last call, and the failsafes of
+    the verdicts it withdrew re-armed (the table of docs/faults.md)."""
+    from firmware_py.commander import ACTION_LAND, ACTION_NONE, ACTION_TERMINATE
+
+    c, p = commander, params
+    for name, text in detector.pop_new():
+        if name.startswith("servo"):
+            c.report_failure(name, int(p["FD_SRV_ACT"]), f"{text}: landing on the remaining masses",
+                             float(p["FD_SRV_LND_V"]))
+        elif name.endswith("-degraded"):
+            c.report_failure(name, ACTION_LAND, f"{text}: landing")
+        elif name.startswith("motor"):
+            possible, why = one_rotor_verdict(airframe)
+            c.report_failure(name, ACTION_LAND if possible else ACTION_TERMINATE,
+                             f"{text}: {why}: " + ("descending on one rotor" if possible else "disarmed, falling"))
+        elif name in ("gyro", "accel"):
+            c.report_failure(name, ACTION_TERMINATE, f"{text}: no second IMU: flight terminated (disarmed)")
+        elif name in ("gps", "vio"):
+            other = "vio" if name == "gps" else "gps"
+            if detector.has_source(other):
+                c.report_failure(name, ACTION_NONE, f"{text}: position from {_SOURCE[other]} alone")
+            else:
+                c.report_failure(name, int(p["FD_GPS_ACT"]), f"{text}: no other position source: landing")
+        elif name == "baro":
+            if detector.has_source("gps") or detector.has_source("vio"):
+                c.report_failure(name, ACTION_NONE, "{}: height from {}".format(
+                    text, "GNSS" if detector.has_source("gps") else "the pose"))
+            else:
+                c.report_failure(name, ACTION_LAND, f"{text}: no other height source: landing")
+        else:
+            c.report_failure(name, ACTION_NONE, f"{text}: heading from the other aiding")
+    for name in detector.recovered:
+        c.clear_failsafe(name)
+    detector.recovered.clear()

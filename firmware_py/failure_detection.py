@@ -3,11 +3,13 @@
 :class:`FailureDetector` looks at every frame before the estimator does (docs/faults.md has the
 table fault -> detection -> action):
 
-* **servos** -- the feedback against an open-loop model of the servo (first order with the
-  airframe's time constant and slew, driven by the command actually sent): an error above
-  ``FD_SRV_ERR`` for ``FD_SRV_T`` is a lost roll or pitch channel; the commander lands
-  (vertical descent on the remaining masses);
-* **motors** -- the rotor-speed feedback against a first-order model of the commanded speed:
+* **servos** -- the feedback against a model of the slowest servo that still counts as healthy
+  (first order with ``FD_ACT_SLACK`` times the airframe's time constant and a ``FD_ACT_SLACK``-th
+  of its slew, driven by the command actually sent, and moved to the feedback whenever the real
+  servo is nearer the command): the feedback ``FD_SRV_ERR`` farther from the command than that
+  model for ``FD_SRV_T`` is a lost roll or pitch channel; the commander lands (vertical descent
+  on the remaining masses);
+* **motors** -- the rotor-speed feedback against the same kind of model of the commanded speed:
   below ``FD_MOT_OFF`` of it for ``FD_MOT_T`` the motor is lost (one rotor cannot fly this
   vehicle: :func:`one_rotor_verdict`), so the vehicle is disarmed and the fall reported;
   below ``FD_MOT_DEG`` it is degraded and the vehicle lands;
@@ -40,8 +42,11 @@ __all__ = ["PARAMS", "FailureDetector", "one_rotor_verdict", "respond"]
 log = logging.getLogger(__name__)
 
 PARAMS = (
-    ParamDef("FD_SRV_ERR", 0.02, 0.002, 0.2, "m", "Servo failure: feedback this far from the servo model...",
+    ParamDef("FD_ACT_SLACK", 2.5, 1.0, 10.0, "", "The slowest servo or rotor still healthy: this many times the "
+             "airframe's time constant and this many times less slew (the real one differs from the model)",
              group="Failure detection"),
+    ParamDef("FD_SRV_ERR", 0.02, 0.002, 0.2, "m", "Servo failure: feedback this much farther from the command than "
+             "the slowest healthy servo would be...", group="Failure detection"),
     ParamDef("FD_SRV_T", 0.12, 0.004, 5.0, "s", "...for this long", group="Failure detection"),
     ParamDef("FD_MOT_OFF", 0.6, 0.05, 0.95, "", "Motor lost: rotor speed below this share of the model's...",
              group="Failure detection"),
@@ -116,7 +121,7 @@ class FailureDetector:
         self.airframe = airframe
         self.params = params
         self._servo_tau = airframe.servo_time_constant_s
-        self._servo_slew = airframe.servo_slew_m_s if airframe.servo_slew_m_s > 0.0 else math.inf
+        self._servo_slew_nominal = airframe.servo_slew_m_s if airframe.servo_slew_m_s > 0.0 else math.inf
         self._rotor_tau = airframe.rotor_time_constant_s
         self._travel = airframe.mass_travel_m
         self._decays: dict[float, tuple[float, float]] = {}  # frame interval -> (servo, rotor) decays
@@ -137,6 +142,9 @@ class FailureDetector:
         self._stuck_n = int(p["FD_STUCK_N"])
         self._gate_n = int(p["FD_GATE_N"])
         self._imu_bad_n = max(2, round(float(p["FD_SNS_TOUT"]) * 0.1 / 0.004))
+        self._slack = float(p["FD_ACT_SLACK"])
+        self._servo_slew = self._servo_slew_nominal / self._slack
+        self._decays = {}
 
     def reset(self) -> None:
         """Forget every verdict (at arming)."""
@@ -208,17 +216,22 @@ class FailureDetector:
         if decays is None:
             if len(self._decays) > 16:
                 self._decays.clear()
-            decays = self._decays[dt] = (math.exp(-dt / self._servo_tau), math.exp(-dt / self._rotor_tau))
+            slack = self._slack
+            decays = self._decays[dt] = (math.exp(-dt / (self._servo_tau * slack)),
+                                         math.exp(-dt / (self._rotor_tau * slack)))
         decay, rdecay = decays
+        slew_dt = self._servo_slew * dt
         for axis, (ch, fb, u) in enumerate(zip(self._servos, frame.servo_position_m, command.mass_position_m)):
             if ch.failed or not (-1e3 < fb < 1e3):
                 continue
             u = max(-travel, min(travel, u))
+            # the slowest servo that still counts as healthy (FD_ACT_SLACK), from where it was or where the real
+            # one is, whichever is nearer the command: a healthy servo is never farther from it than that model
             x = fb if ch.model is None else ch.model
-            step = (u - x) * (1.0 - decay)
-            limit = self._servo_slew * dt
-            ch.model = x = x + max(-limit, min(limit, step))
-            if abs(fb - x) > err_max:
+            x += max(-slew_dt, min(slew_dt, (u - x) * (1.0 - decay)))
+            behind = abs(u - fb) - abs(u - x)
+            ch.model = fb if behind <= 0.0 else x
+            if behind > err_max:
                 if ch.since_us is None:
                     ch.since_us, ch.start = t_us, fb
                 elif t_us - ch.since_us >= hold_us:
@@ -226,7 +239,7 @@ class FailureDetector:
                     kind = "stuck" if moved < 1e-3 else ("slow" if (u - fb) * (fb - ch.start) > 0 else "limp")
                     ch.failed = kind
                     self._declare(f"servo{axis + 1}", f"servo {axis + 1} ({_AXES[axis]} masses) not following its "
-                                  f"command ({kind}): {abs(fb - x) * 1000:.0f} mm off", t_us)
+                                  f"command ({kind}): {behind * 1000:.0f} mm behind", t_us)
             else:
                 ch.since_us = None
         off, deg, hold_us = self._mot_off, self._mot_deg, self._mot_hold_us
@@ -235,7 +248,8 @@ class FailureDetector:
                 continue
             u = u if command.armed else 0.0
             w = fb if ch.model is None else ch.model
-            ch.model = w = u - (u - w) * rdecay
+            w = u - (u - w) * rdecay  # the slowest healthy rotor, synchronised as the servo model is
+            ch.model = fb if abs(u - fb) <= abs(u - w) else w
             if w < 50.0:  # too slow to judge (idle, spinning up from rest)
                 ch.since_us = None
                 continue

@@ -38,7 +38,7 @@ from collections import deque
 from dataclasses import dataclass, fields, replace
 
 from firmware_py.interface.airframe import Airframe
-from firmware_py.interface.faults import Fault, FaultError, VEHICLE_UNITS, check
+from firmware_py.interface.faults import VEHICLE_UNITS, Fault, FaultError, check
 from firmware_py.interface.messages import GpsFix, PoseFix, SensorFrame
 
 from .actuators import first_order_response
@@ -103,7 +103,7 @@ def parse_sim_params(assignments) -> FaultParams:
 class _SensorFault:
     """The state of one sensor fault: its type, onset and what it holds (stuck value, delay line)."""
 
-    __slots__ = ("fault", "onset_us", "held", "line")
+    __slots__ = ("fault", "held", "line", "onset_us")
 
     def __init__(self, fault: Fault, onset_us: int) -> None:
         self.fault = fault

@@ -11,7 +11,8 @@ overall, with Wilson 95 % intervals. docs/faults.md has the measured figures.
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import pandas as pd
 

@@ -20,6 +20,7 @@ from firmware_py.interface.messages import ActuatorCommand, SensorFrame, TruthSt
 
 from firmware_py.commander import Commander
 from firmware_py.estimation.state import EstimatorState
+from firmware_py.failure_detection import respond
 from firmware_py.params import ParamStore
 
 __all__ = ["Autopilot"]
@@ -79,6 +80,13 @@ class Autopilot:
         self._last_control_us: int | None = None
         self.frames = 0
         self.control_steps = 0
+        from firmware_py.failure_detection import FailureDetector
+        from firmware_py.failure_injection import FailureInjection
+
+        #: MAV_CMD_INJECT_FAILURE requests (docs/faults.md) and the failure detector.
+        self.failures = FailureInjection(self.params)
+        self.detector = FailureDetector(self.airframe, self.params)
+        self._was_armed = False
         self._on_param("SYS_CTRL_RATE", self.params["SYS_CTRL_RATE"])
         self._on_param("SYS_CTRL_MODE", self.params["SYS_CTRL_MODE"])
         self.params.subscribe(self._on_param)
@@ -98,7 +106,13 @@ class Autopilot:
     def step(self, frame: SensorFrame) -> ActuatorCommand:
         """Consume one IMU frame; return the actuator command to hold until the next frame."""
         self.frames += 1
+        detector = self.detector
+        if self.failures.pending:
+            self.failures.due(frame.time_us * 1e-6)
+        frame = detector.check(frame, self.command, self.estimator.counters)
         est = self.estimator.update(frame)
+        if detector.news:
+            respond(detector, self.commander, self.params, self.airframe)
         if self.truth_source is not None:
             est = self._from_truth(self.truth_source())
         self.estimate = est
@@ -121,6 +135,10 @@ class Autopilot:
         om1, om2 = previous.rotor_speed_rad_s
         thrust_ratio = (om1 * om1 + om2 * om2) * self._thrust_per_omega2 if previous.armed else 0.0
         commander = self.commander
+        armed = commander.armed
+        if armed and not self._was_armed:
+            detector.reset()
+        self._was_armed = armed
         point, enabled = commander.update(t_us * 1e-6, est, thrust_ratio)
         self.reference = point
         if commander.landed is not self._landed:

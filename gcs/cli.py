@@ -25,6 +25,9 @@ Subcommands:
 ``mmc-gcs campaign [SPEC.toml] [--out DIR]`` and ``mmc-gcs replay DIR RUN_ID``
     A Monte Carlo campaign of seeded runs on dask.distributed, and one of its runs flown
     again as two programs (:mod:`gcs.campaign.cli`, docs/campaigns.md).
+``mmc-gcs envelope [--out DIR]`` and ``mmc-gcs design [SPEC.toml] [--out DIR]``
+    The maneuverability envelope and the moving-mass design study on the campaign engine
+    (:mod:`gcs.study.cli`, docs/envelope.md).
 
 Exit statuses: 0 success; 1 the flight or a run failed; 2 bad options (nothing was sent);
 3 no vehicle, or the vehicle was lost; 4 the output folder cannot be written.
@@ -58,6 +61,8 @@ examples:
   mmc-gcs animate results/fly --speedup 2 --out fly.gif
   mmc-gcs campaign                       200 dispersed runs of the paper mission on a local Dask cluster
   mmc-gcs replay results/campaign 17     run 17 of it again, as two programs, with a .tlog
+  mmc-gcs envelope                       the fastest figure-8 of each shape (bisection on Dask)
+  mmc-gcs design                         the moving-mass sizing sweep
 
 exit statuses: 0 ok, 1 flight failed, 2 bad options, 3 no vehicle / vehicle lost, 4 output not writable
 """
@@ -209,8 +214,10 @@ def build_parser() -> argparse.ArgumentParser:
     anim.add_argument("--t-start", type=_number, help="first vehicle time to show, s")
     anim.add_argument("--t-end", type=_number, help="last vehicle time to show, s")
     from .campaign.cli import add_parsers
+    from .study.cli import add_parsers as add_study_parsers
 
     add_parsers(sub)
+    add_study_parsers(sub)
     return parser
 
 
@@ -412,6 +419,10 @@ def main(argv: list[str] | None = None) -> int:
         from .campaign.cli import campaign_main, replay_main
 
         return campaign_main(args) if args.command == "campaign" else replay_main(args)
+    if args.command in ("envelope", "design"):
+        from .study.cli import design_main, envelope_main
+
+        return envelope_main(args) if args.command == "envelope" else design_main(args)
     return _fly(args)
 
 

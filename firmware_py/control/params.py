@@ -90,6 +90,9 @@ PARAMS: tuple[ParamDef, ...] = (
     _feas("FEAS_TRAVEL", 0.8, 0.1, 1.0, "", "Fraction of the mass travel a reference may use"),
     _feas("FEAS_SLEW", 0.9, 0.1, 1.0, "", "Fraction of the servo slew a reference may use"),
     _feas("FEAS_YAW", 0.8, 0.1, 1.0, "", "Fraction of the rotor-speed headroom the yaw torque may use"),
+    _feas("FEAS_SHAPE_DEV", 0.03, 0.0, 0.5, "m",
+          "Reference governor: largest RMS path deviation the planner may add to a vertical paper figure-8 (31010) "
+          "the actuators cannot fly exactly (harmonic corrections within the margins above); 0: never reshape"),
 )
 
 

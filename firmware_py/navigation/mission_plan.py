@@ -27,7 +27,10 @@ Supported items (see docs/gcs.md for the encoding):
   param3 second amplitude (m), param4 heading (deg, NaN: current yaw), x plane (0
   vertical, 1 horizontal), y loops, z ramp time (s, NaN: 3 periods, 0: abrupt start). With
   MIS_F8_RISE > 0 the curve is centred that far above where the item starts (the paper's
-  origin at rest below it); MIS_F8_CTRL >= 0 names the controller that flies the item.
+  origin at rest below it); MIS_F8_CTRL >= 0 names the controller that flies the item. A
+  vertical one the actuators cannot fly exactly is reshaped by the reference governor
+  (:mod:`.governor`: harmonic corrections of at most FEAS_SHAPE_DEV m RMS); a refused one
+  names the largest omega that would pass.
 * Any other ``MAV_CMD_DO_*``: accepted and ignored (QGroundControl and MAVSDK insert
   gimbal and camera items).
 
@@ -38,6 +41,7 @@ position is optional (take-off, land, loiter); ``z`` NaN keeps the altitude.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from typing import Callable, Mapping, Sequence
@@ -51,9 +55,11 @@ from firmware_py.mavlink.mission_items import (
 )
 
 from .feasibility import FeasibilityLimits, InfeasibleTrajectoryError, check_feasibility
+from .governor import ShapedFigure8, shape_figure8
 from .trajectory import Figure8, Hover, Land, Reference, TakeOff, TrajectoryError, TrajectoryPoint, WaypointPath
 
-__all__ = ["Chain", "PlanContext", "plan_mission", "planned_duration_s", "preflight_check"]
+__all__ = ["Chain", "FeasibilityLimits", "PlanContext", "plan_mission", "planned_duration_s", "preflight_check",
+           "shape_figure8"]
 
 _R = mavlink  # MAV_MISSION_RESULT values
 
@@ -361,6 +367,8 @@ def _legs_for(item: MissionItem, ctx: PlanContext, state: _State, home, nominal_
         _check_figure_extent(item, ctx, home, (n0, e0, d0 - rise), a1, a2, plane, h_nominal)
         loops_n = float(item.y)
         ctrl = int(_param(ctx, "MIS_F8_CTRL", -1))
+        shaping = shape_figure8(a1, a2, omega, plane, ctx.airframe, FeasibilityLimits.from_params(ctx.params),
+                                float(_param(ctx, "FEAS_SHAPE_DEV", 0.0)))
 
         def build_mmc(start: TrajectoryPoint, heading=heading) -> Reference:
             psi = start.yaw if heading is None else heading
@@ -368,7 +376,9 @@ def _legs_for(item: MissionItem, ctx: PlanContext, state: _State, home, nominal_
             if abs(math.remainder(psi - start.yaw, 2.0 * math.pi)) > 1e-6:
                 parts.append(_fly_to(start, start.position, psi, 1.0, ctx))
             n, e, d = start.position
-            parts.append(Figure8((n, e, d - rise), a1, a2, omega, loops_n, plane, psi, ramp))
+            centre = (n, e, d - rise)
+            parts.append(Figure8(centre, a1, a2, omega, loops_n, plane, psi, ramp) if shaping is None else
+                         ShapedFigure8(centre, a1, a2, omega, loops_n, plane, psi, ramp, shaping))
             return Chain(parts)
 
         return [MissionLeg(seq, "figure-8 (paper)", build_mmc, None if ctrl < 0 else ctrl)]
@@ -401,10 +411,34 @@ def _for_check(reference: Reference) -> list[Reference]:
         return [r for part in reference.parts for r in _for_check(part)]
     if isinstance(reference, Hover):
         return []
+    if isinstance(reference, ShapedFigure8) and reference.loops > 1.0:
+        return [ShapedFigure8(reference.centre, reference.a1, reference.a2, reference.omega, 1.0, reference.plane,
+                              reference.heading, reference.ramp_s, reference.shaping)]
     if isinstance(reference, Figure8) and reference.loops > 1.0:
         return [Figure8(reference.centre, reference.a1, reference.a2, reference.omega, 1.0, reference.plane,
                         reference.heading, reference.ramp_s)]
     return [reference]
+
+
+def _largest_flyable_omega(item: MissionItem, ctx: PlanContext, home, point: TrajectoryPoint, limits,
+                           tolerance_rad_s: float = 0.01) -> float | None:
+    """The largest omega (to the tolerance, below the item's) at which a figure-8 item passes the check."""
+
+    def passes(omega: float) -> bool:
+        trial = dataclasses.replace(item, param1=omega)
+        try:
+            for leg in _legs_for(trial, ctx, _State(), home, point):
+                for part in _for_check(leg.build(point)):
+                    check_feasibility(part, ctx.airframe, limits, dt_s=0.02)
+        except (InfeasibleTrajectoryError, TrajectoryError, MissionError):
+            return False
+        return True
+
+    lo, hi = 0.0, float(item.param1)
+    while hi - lo > tolerance_rad_s:
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if passes(mid) else (lo, mid)
+    return lo if lo > 0.0 else None
 
 
 def plan_mission(items: Sequence[MissionItem], ctx: PlanContext, start: TrajectoryPoint,
@@ -452,7 +486,12 @@ def plan_mission(items: Sequence[MissionItem], ctx: PlanContext, start: Trajecto
                 result = (_R.MAV_MISSION_INVALID_PARAM1 if item.command in (MAV_CMD_MMC_FIGURE8,
                                                                             mavlink.MAV_CMD_DO_FIGURE_EIGHT)
                           else _R.MAV_MISSION_INVALID)
-                raise MissionError(result, item.seq, f"not flyable: {exc.violations[0]}") from exc
+                hint = ""
+                if item.command == MAV_CMD_MMC_FIGURE8:
+                    best = _largest_flyable_omega(item, ctx, home, point, limits)
+                    hint = (f"; the largest omega that passes is {best:.2f} rad/s" if best is not None
+                            else "; no omega passes")
+                raise MissionError(result, item.seq, f"not flyable: {exc.violations[0]}{hint}") from exc
             except TrajectoryError as exc:
                 raise MissionError(_R.MAV_MISSION_INVALID, item.seq, str(exc)) from exc
             end = reference.end

@@ -37,7 +37,7 @@ from typing import Any, Callable, Sequence
 import numpy as np
 
 from .envelope import _ID_SHAPE, ProbeResult, fly_rows, search
-from .flights import ProbeConfig, Shape, checker_max_omega, probe_scenarios, travel_ceiling
+from .flights import ProbeConfig, Shape, checker_max_omega, probe_scenarios, reference_deviation, travel_ceiling
 
 __all__ = ["DEFAULT_DESIGN_SPEC", "Design", "DesignSpec", "DesignSpecError", "default_design_spec",
            "load_design_spec", "parse_design_spec", "run_design"]
@@ -344,14 +344,17 @@ def run_design(spec: DesignSpec, client=None, *, out_dir: str | Path | None = No
 
         design = by_index[index]
         base = _ID_SHAPE * slots.index(index) + int(round(omega * 1000)) * 100
-        return [Run(base + k, s.seed, {"design": index, "omega_rad_s": omega, "role": "envelope"}, s)
-                for k, s in enumerate(probe_scenarios(PAPER_SHAPE, omega, spec.probe_config(design)))]
+        config = spec.probe_config(design)
+        deviation = reference_deviation(PAPER_SHAPE, omega, config)
+        return [Run(base + k, s.seed, {"design": index, "omega_rad_s": omega, "role": "envelope",
+                                       "reference_deviation_m": deviation}, s)
+                for k, s in enumerate(probe_scenarios(PAPER_SHAPE, omega, config))]
 
     identity = {"study": "design", **spec.canonical()}
     probes, flown = search(searches, runs_for, lambda runs: fly_rows(runs, client, out, identity,
                                                                     ProbeConfig(max_rms_m=spec.max_rms_m).criteria,
                                                                     progress, say),
-                           lambda i: by_index[i].name, say, extra)
+                           lambda i: by_index[i].name, say, extra, max_rms_m=spec.max_rms_m)
     predictions = {i: f.result() for i, f in predicted.items()}
     rows = [_design_row(spec, d, reasons[d.index], searches.get(d.index), probes.get(d.index, []),
                         [r for r in flown["extra"] if r.get("design") == d.index], predictions.get(d.index, {}))

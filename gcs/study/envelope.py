@@ -29,7 +29,8 @@ import numpy as np
 
 from .bisection import Bisection
 from .flights import (
-    SHAPES, ProbeConfig, Shape, checker_max_omega, probe_scenarios, probe_verdict, thrust_ceiling, travel_ceiling,
+    SHAPES, ProbeConfig, Shape, checker_max_omega, probe_scenarios, probe_verdict, reference_deviation, thrust_ceiling,
+    travel_ceiling,
 )
 
 __all__ = ["EnvelopeConfig", "ProbeResult", "run_envelope", "shape_envelope_json"]
@@ -85,6 +86,7 @@ class ProbeResult:
     shape: str
     omega_rad_s: float
     passed: bool
+    reference_deviation_m: float
     rms_m: float
     max_m: float
     mass_peak_m: float
@@ -97,7 +99,7 @@ class ProbeResult:
     rows: list = field(default_factory=list, repr=False)
 
     @classmethod
-    def of(cls, name: str, omega: float, rows: Sequence[dict]) -> "ProbeResult":
+    def of(cls, name: str, omega: float, rows: Sequence[dict], max_rms_m: float | None = None) -> "ProbeResult":
         def worst(key: str) -> float:
             values = [float(r[key]) for r in rows if r.get(key) is not None and math.isfinite(float(r[key]))]
             return max(values) if values else math.nan
@@ -105,7 +107,7 @@ class ProbeResult:
         outcomes = sorted({str(r.get("outcome")) for r in rows})
         crit = sorted({c for r in rows for c in str(r.get("criteria") or "").split("; ") if c})
         cpu = sum(float(r["cpu_s"]) for r in rows if r.get("cpu_s") is not None and math.isfinite(float(r["cpu_s"])))
-        return cls(name, omega, probe_verdict(rows), worst("rms_m"), worst("max_m"), worst("mass_peak_m"),
+        return cls(name, omega, probe_verdict(rows, max_rms_m), worst("reference_deviation_m"), worst("rms_m"), worst("max_m"), worst("mass_peak_m"),
                    worst("stop_share"), worst("rotor_saturation_share"), "+".join(outcomes), "; ".join(crit),
                    len(rows), cpu, list(rows))
 
@@ -125,8 +127,10 @@ def _runs_of(config: EnvelopeConfig, shape_index: int, omega: float):
 
     shape = config.shapes[shape_index]
     scenarios = probe_scenarios(shape, omega, config.probe)
+    deviation = reference_deviation(shape, omega, config.probe)
     return [Run(_run_id(shape_index, omega, config.tolerance_rad_s, k), s.seed,
-                {"shape": shape.name, "omega_rad_s": omega, "flight": k}, s) for k, s in enumerate(scenarios)]
+                {"shape": shape.name, "omega_rad_s": omega, "flight": k, "reference_deviation_m": deviation}, s)
+            for k, s in enumerate(scenarios)]
 
 
 def predictions(config: EnvelopeConfig) -> dict[str, dict[str, float | None]]:
@@ -168,7 +172,7 @@ def run_envelope(config: EnvelopeConfig, client=None, *, out_dir: str | Path | N
         return fly_rows(runs, client, out, identity, config.probe.criteria, progress, say)
 
     probes, flown = search(searches, lambda k, x: _runs_of(config, k, x), fly,
-                           lambda k: config.shapes[k].name, say)
+                           lambda k: config.shapes[k].name, say, max_rms_m=config.probe.max_rms_m)
     say("feasibility check and physical ceilings ...")
     pred = predictions(config)
     from firmware_py.interface.scenario import Scenario
@@ -187,7 +191,7 @@ def run_envelope(config: EnvelopeConfig, client=None, *, out_dir: str | Path | N
 
 
 def search(searches: dict, runs_for: Callable, fly: Callable, name_of: Callable, say: Callable = lambda t: None,
-           extra: Sequence = ()) -> tuple[dict, dict]:
+           extra: Sequence = (), max_rms_m: float | None = None) -> tuple[dict, dict]:
     """Advance every search together: each round flies the next probe of each unfinished one in one call.
 
     Parameters
@@ -205,6 +209,8 @@ def search(searches: dict, runs_for: Callable, fly: Callable, name_of: Callable,
     extra : sequence of Run
         Flown with the first round (the design study's other flights); their rows are
         returned under the key ``"extra"`` of the second result.
+    max_rms_m : float, optional
+        The RMS bound on the error against the nominal curve (:func:`probe_verdict`).
 
     Returns
     -------
@@ -232,7 +238,7 @@ def search(searches: dict, runs_for: Callable, fly: Callable, name_of: Callable,
         for k, x in todo.items():
             lo = _ID_SHAPE * keys.index(k)
             mine = [r for r in rows if lo <= r["run_id"] < lo + _ID_SHAPE and r.get("omega_rad_s") == x]
-            result = ProbeResult.of(name_of(k), x, mine)
+            result = ProbeResult.of(name_of(k), x, mine, max_rms_m)
             searches[k].record(x, result.passed)
             probes[k].append(result)
             flown["cpu_s"] += result.cpu_s
@@ -321,7 +327,7 @@ def plot_envelope(doc: dict, path: Path) -> Path:
                 ax.axvline(entry[key], color=style, ls="--", lw=1, label=label)
         ax.set_xlabel("omega (rad/s)")
         ax.set_ylabel("worst RMS error (cm)")
-        ax.set_title(f"{entry['shape']}: max {entry['max_omega_rad_s']} rad/s" if entry["max_omega_rad_s"]
+        ax.set_title(f"{entry['shape']}: max {entry['max_omega_rad_s']:.2f} rad/s" if entry["max_omega_rad_s"]
                      else entry["shape"])
         twin = ax.twinx()
         travel = doc.get("travel_m") or 0.2

@@ -29,7 +29,7 @@ from firmware_py.interface.airframe import Airframe
 from firmware_py.interface.scenario import Scenario, Timeouts, Window
 
 __all__ = ["OPEN_MARGINS", "ProbeConfig", "Shape", "SHAPES", "checker_max_omega", "probe_scenarios", "probe_verdict",
-           "thrust_ceiling", "travel_ceiling"]
+           "reference_deviation", "thrust_ceiling", "travel_ceiling"]
 
 #: Light turbulence (the campaign's default): sigma north, east, down (m/s) and length scale (m).
 LIGHT_TURBULENCE = {"turbulence_sigma_ned_m_s": [0.3, 0.3, 0.15], "turbulence_length_m": 20.0}
@@ -155,9 +155,36 @@ def probe_scenarios(shape: Shape, omega_rad_s: float, config: ProbeConfig) -> li
     return out
 
 
-def probe_verdict(rows: Sequence[Mapping[str, Any]]) -> bool:
-    """A probe passes when every one of its flights is a success (outcome ok, within the criteria)."""
-    return bool(rows) and all(bool(r.get("success")) for r in rows)
+def probe_verdict(rows: Sequence[Mapping[str, Any]], max_rms_m: float | None = None) -> bool:
+    """A probe passes when every one of its flights is a success (outcome ok, within the criteria).
+
+    With ``max_rms_m``, the RMS error against the flown reference plus the reference's RMS
+    deviation from the nominal curve (``reference_deviation_m``, the governor's) must stay
+    within it too: a bound on the error against the nominal figure-8.
+    """
+    def ok(r: Mapping[str, Any]) -> bool:
+        if not r.get("success"):
+            return False
+        if max_rms_m is None:
+            return True
+        rms, dev = r.get("rms_m"), r.get("reference_deviation_m") or 0.0
+        return rms is not None and math.isfinite(rms) and rms + dev <= max_rms_m
+
+    return bool(rows) and all(ok(r) for r in rows)
+
+
+def reference_deviation(shape: Shape, omega_rad_s: float, config: ProbeConfig) -> float:
+    """RMS deviation (m) of the reference the autopilot flies from the nominal figure-8 (its governor's; 0: none)."""
+    from firmware_py.interface.scenario import Scenario
+    from firmware_py.navigation.mission_plan import FeasibilityLimits, shape_figure8
+    from firmware_py.params import all_param_defs
+
+    values = {d.name: d.default for d in all_param_defs()}
+    values.update(config.params)
+    airframe = Scenario(airframe=dict(config.airframe)).design_airframe()
+    shaping = shape_figure8(shape.amplitude_m, shape.amplitude_m, omega_rad_s, shape.plane, airframe,
+                            FeasibilityLimits.from_params(values), float(values["FEAS_SHAPE_DEV"]))
+    return 0.0 if shaping is None else shaping.deviation_rms_m
 
 
 # ---------------------------------------------------------------------------------- predictions
@@ -196,9 +223,10 @@ def thrust_ceiling(shape: Shape, gravity_m_s2: float = 9.80665) -> float | None:
     return math.sqrt(gravity_m_s2 / (4.0 * shape.amplitude_m))
 
 
-#: The feasibility margins opened as far as the parameters allow: full travel, full thrust range, 1.5 rad of tilt.
+#: The feasibility margins opened as far as the parameters allow (full travel, full thrust range, 1.5 rad of
+#: tilt), and exact tracking (no reference governor).
 OPEN_MARGINS = {"FEAS_THR_MIN": 0.0, "FEAS_THR_MAX": 1.0, "FEAS_TILT_MAX": 1.5, "FEAS_TRAVEL": 1.0, "FEAS_SLEW": 1.0,
-                "FEAS_YAW": 1.0}
+                "FEAS_YAW": 1.0, "FEAS_SHAPE_DEV": 0.0}
 
 
 def travel_ceiling(shape: Shape, airframe: Airframe, config: ProbeConfig | None = None, low: float = 0.1,

@@ -156,3 +156,21 @@ def test_a_two_by_two_design_grid_end_to_end(client, tmp_path):
     for name in ("designs.parquet", "designs.csv", "report.md", "plots/pareto.png"):
         assert (tmp_path / name).stat().st_size > 0
     assert "Why:" in (tmp_path / "report.md").read_text()
+
+
+def test_the_command_lines_check_specs_and_shapes(tmp_path, capsys):
+    from gcs.cli import EXIT_OK, EXIT_USAGE, main
+
+    spec = tmp_path / "d.toml"
+    spec.write_text("[sweep]\nmu = [0.1, 0.2]\ntravel_m = [0.2]\nfamilies = [\"fixed_body\"]\n"
+                    "servos = [{ time_constant_s = 0.04, slew_m_s = 0.4 }]\n")
+    assert main(["design", str(spec), "--check"]) == EXIT_OK
+    out = capsys.readouterr().out
+    assert "2 designs" in out and "fixed_body-mu0.2-t0.2-s0.04" in out
+    spec.write_text("[sweep]\ntravel_m = \"far\"\n")
+    assert main(["design", str(spec), "--check"]) == EXIT_USAGE
+    assert f"{spec}:2: sweep.travel_m" in capsys.readouterr().err
+    assert main(["design", "--print-default"]) == EXIT_OK
+    assert parse_design_spec(capsys.readouterr().out).designs() == default_design_spec().designs()
+    assert main(["envelope", "--shapes", "diagonal-1", "--out", str(tmp_path / "e")]) == EXIT_USAGE
+    assert "diagonal-1" in capsys.readouterr().err

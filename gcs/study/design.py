@@ -283,8 +283,8 @@ def _predict(config: ProbeConfig) -> dict[str, float | None]:
     from firmware_py.interface.scenario import Scenario
 
     airframe = Scenario(airframe=config.airframe).design_airframe()
-    return {"checker_max_omega_rad_s": checker_max_omega(PAPER_SHAPE, airframe, config, tolerance=0.02),
-            "travel_ceiling_rad_s": travel_ceiling(PAPER_SHAPE, airframe, config, tolerance=0.02)}
+    return {"checker_max_omega_rad_s": checker_max_omega(PAPER_SHAPE, airframe, config, tolerance=0.05),
+            "travel_ceiling_rad_s": travel_ceiling(PAPER_SHAPE, airframe, config, tolerance=0.05)}
 
 
 def _static(design: Design) -> dict[str, float]:
@@ -336,7 +336,8 @@ def run_design(spec: DesignSpec, client=None, *, out_dir: str | Path | None = No
         if reasons[d.index]:
             say(f"{d.name}: infeasible ({reasons[d.index]}); not flown")
     feasible = [by_index[i] for i in slots]
-    predicted = {d.index: client.submit(_predict, spec.probe_config(d), pure=False) for d in feasible}
+    # after the flights in each worker's queue (priority below theirs): they fill the gaps between rounds
+    predicted = {d.index: client.submit(_predict, spec.probe_config(d), pure=False, priority=-10) for d in feasible}
     searches = {d.index: _bisection(spec) for d in feasible}
 
     def runs_for(index: int, omega: float):

@@ -188,10 +188,10 @@ def reference_deviation(shape: Shape, omega_rad_s: float, config: ProbeConfig) -
 
 
 # ---------------------------------------------------------------------------------- predictions
-def _largest(passes, low: float, high: float, tolerance: float) -> float | None:
+def _largest(passes, low: float, high: float, tolerance: float, start: float = 0.6) -> float | None:
     from .bisection import bisect_threshold
 
-    return bisect_threshold(passes, low, tolerance, low, high, growth=1.15).answer
+    return bisect_threshold(passes, min(max(start, low), high), tolerance, low, high, growth=1.25).answer
 
 
 def _accepted(shape: Shape, omega: float, config: ProbeConfig, airframe: Airframe, params: Mapping) -> bool:

@@ -437,16 +437,19 @@ def answer(table) -> str:
         if len(by_mu) > 1:
             steps = ", ".join(f"{mu:g}: {w:.2f}" for mu, w in by_mu.items())
             top = by_mu.max()
-            level = next((mu for mu, w in by_mu.items() if w >= top - 0.05), by_mu.index[-1])
-            lines.append(f"  max omega by mu (best over travel and servo): {steps}; within 0.05 rad/s of the best "
-                         f"from mu = {level:g} on.")
+            near = ", ".join(f"{mu:g}" for mu, w in by_mu.items() if w >= top - 0.05)
+            lines.append(f"  max omega by mu (best over travel and servo): {steps}; within 0.05 rad/s of the best: "
+                         f"mu = {near}.")
         by_travel = part.groupby("travel_m")["max_omega_rad_s"].max().sort_index()
         if len(by_travel) > 1:
             lines.append("  by travel: " + ", ".join(f"+-{t:g} m: {w:.2f}" for t, w in by_travel.items()) + ".")
+    inertia = flown.groupby("family")["inertia_xx_kg_m2"].agg(["min", "max"])
+    spans = "; ".join(f"{f.replace('_', ' ')} {r['min']:.3f}-{r['max']:.3f} kg m^2" for f, r in inertia.iterrows())
     lines.append("Why: the roll/pitch torque is T * mu/2 * travel, so the authority grows with mu and travel, while "
-                 "the inertia grows with mu (the masses' spread m l^2/2) and, at fixed body mass, the weight and "
-                 "the hover power grow as 1 / (1 - mu); the figure-8's top, where the thrust is lowest, needs the "
-                 "most mass shift, and the thrust ceiling sqrt(g / 4A) bounds every design.")
+                 f"the inertia moves with the masses' spread m l^2/2 and the body ({spans}) and, at fixed body "
+                 "mass, the weight and the hover power grow as 1 / (1 - mu); the figure-8's top, where the thrust "
+                 "is lowest, needs the most mass shift, so authority buys omega ever more slowly, and the thrust "
+                 "ceiling sqrt(g / 4A) bounds every design.")
     return "\n".join(lines)
 
 

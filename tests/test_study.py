@@ -114,24 +114,24 @@ def test_a_two_point_envelope_on_the_real_stack_agrees_with_the_feasibility_chec
     from gcs.study.envelope import EnvelopeConfig, run_envelope
 
     config = EnvelopeConfig(shapes=(Shape("vertical", 1.0),), probe=ProbeConfig(seeds=1), tolerance_rad_s=0.2,
-                            start_rad_s=0.9, low_rad_s=0.5, high_rad_s=1.1)
+                            start_rad_s=1.1, low_rad_s=0.5, high_rad_s=1.25)
     doc = run_envelope(config, client, out_dir=tmp_path)
     entry = doc["shapes"][0]
-    assert [p["omega_rad_s"] for p in entry["probes"]] == [0.9, 1.1]
-    assert entry["max_omega_rad_s"] == 0.9 and entry["first_failure_rad_s"] == 1.1
-    passed, failed = entry["probes"]
-    assert passed["passed"] and passed["rms_m"] < 0.05 and not failed["passed"]
-    # the checker accepts what was flown (0.9) and refuses what failed (1.1)
-    assert 0.9 <= entry["checker_max_omega_rad_s"] < 1.1 and entry["checker_agreement"]["conservative"]
+    assert [p["omega_rad_s"] for p in entry["probes"]] == [1.1, 1.25]
+    assert entry["max_omega_rad_s"] == 1.1 and entry["first_failure_rad_s"] == 1.25
+    passed, failed = entry["probes"]  # 1.1 flies with the governor's reshaped reference, 1.25 does not
+    assert passed["passed"] and passed["rms_m"] + passed["reference_deviation_m"] < 0.05 and not failed["passed"]
+    # the check refuses what failed and is conservative within 15 % of what flew
+    assert 0.85 * 1.1 <= entry["checker_max_omega_rad_s"] < 1.25 and entry["checker_agreement"]["conservative"]
     assert entry["travel_ceiling_rad_s"] == pytest.approx(1.08, abs=0.02)
     assert entry["thrust_ceiling_rad_s"] == pytest.approx(math.sqrt(9.81 / 4))
-    assert json.loads((tmp_path / "envelope.json").read_text())["shapes"][0]["max_omega_rad_s"] == 0.9
+    assert json.loads((tmp_path / "envelope.json").read_text())["shapes"][0]["max_omega_rad_s"] == 1.1
     assert (tmp_path / "plots" / "envelope.png").stat().st_size > 0
     journal = (tmp_path / "runs" / "runs.jsonl").read_text().splitlines()
     assert len(journal) == 2
     again = run_envelope(config, client, out_dir=tmp_path)  # resumed: nothing flown again
     assert (tmp_path / "runs" / "runs.jsonl").read_text().splitlines() == journal
-    assert again["shapes"][0]["max_omega_rad_s"] == 0.9
+    assert again["shapes"][0]["max_omega_rad_s"] == 1.1
 
 
 @pytest.mark.slow

@@ -174,3 +174,20 @@ def test_the_command_lines_check_specs_and_shapes(tmp_path, capsys):
     assert parse_design_spec(capsys.readouterr().out).designs() == default_design_spec().designs()
     assert main(["envelope", "--shapes", "diagonal-1", "--out", str(tmp_path / "e")]) == EXIT_USAGE
     assert "diagonal-1" in capsys.readouterr().err
+
+
+def test_a_study_that_fails_gets_the_exit_status_of_its_failure(tmp_path, capsys):
+    from gcs.campaign.engine import CampaignError
+    from gcs.campaign.store import SpecChanged, StoreError
+    from gcs.cli import EXIT_FLIGHT, EXIT_OUTPUT, EXIT_USAGE
+    from gcs.study.cli import _run_study
+
+    assert _run_study(tmp_path, lambda: {"shapes": []}) == ({"shapes": []}, None)
+    for error, status in ((SpecChanged(tmp_path, ["omega: 0.4 -> 0.5"]), EXIT_USAGE), (CampaignError("a batch failed"),
+                          EXIT_FLIGHT), (StoreError("cannot write"), EXIT_OUTPUT), (KeyboardInterrupt(), EXIT_FLIGHT)):
+        def study(error=error):
+            raise error
+        assert _run_study(tmp_path, study) == (None, status)
+    err = capsys.readouterr().err
+    assert "omega: 0.4 -> 0.5" in err and "error: cannot write" in err and "error: a batch failed" in err
+    assert f"{tmp_path / 'runs' / 'runs.jsonl'}: rerun the same command to go on" in err

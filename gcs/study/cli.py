@@ -87,9 +87,7 @@ def _parse_shapes(names):
 
 def envelope_main(args: argparse.Namespace) -> int:
     """Run ``mmc-gcs envelope``; returns the exit status."""
-    from ..campaign.engine import CampaignError
-    from ..campaign.store import SpecChanged, StoreError
-    from ..cli import EXIT_FLIGHT, EXIT_OK, EXIT_OUTPUT, EXIT_USAGE
+    from ..cli import EXIT_OK, EXIT_USAGE
     from .envelope import EnvelopeConfig, run_envelope
     from .flights import ProbeConfig
 
@@ -105,23 +103,11 @@ def envelope_main(args: argparse.Namespace) -> int:
                             tolerance_rad_s=args.tolerance)
     out = Path(args.out).resolve()
     _say(f"envelope of {len(shapes)} shapes, {args.seeds} flights per probe, to {args.tolerance:g} rad/s, into {out}")
-    started = time.monotonic()
-    try:
-        doc = run_envelope(config, out_dir=out, workers=args.workers, scheduler=args.scheduler,
-                           progress=not args.no_progress, say=_say)
-    except SpecChanged as exc:
-        _say(f"error: {exc}")
-        return EXIT_USAGE
-    except CampaignError as exc:
-        _say(f"error: {exc}")
-        return EXIT_FLIGHT
-    except StoreError as exc:
-        _say(f"error: {exc}")
-        return EXIT_OUTPUT
-    except KeyboardInterrupt:
-        _say(f"interrupted after {time.monotonic() - started:.0f} s; the finished flights are in "
-             f"{out / 'runs' / 'runs.jsonl'}: rerun the same command to go on")
-        return EXIT_FLIGHT
+    doc, status = _run_study(out, lambda: run_envelope(config, out_dir=out, workers=args.workers,
+                                                       scheduler=args.scheduler, progress=not args.no_progress,
+                                                       say=_say))
+    if doc is None:
+        return status
     print(f"{'shape':<16} {'max omega':>10} {'fails at':>9} {'checker':>8} {'travel':>7} {'thrust':>7}  (rad/s)")
     for s in doc["shapes"]:
         def f(v):
@@ -136,9 +122,7 @@ def envelope_main(args: argparse.Namespace) -> int:
 
 def design_main(args: argparse.Namespace) -> int:
     """Run ``mmc-gcs design``; returns the exit status."""
-    from ..campaign.engine import CampaignError
-    from ..campaign.store import SpecChanged, StoreError
-    from ..cli import EXIT_FLIGHT, EXIT_OK, EXIT_OUTPUT, EXIT_USAGE
+    from ..cli import EXIT_OK, EXIT_USAGE
     from .design import DEFAULT_DESIGN_SPEC, DesignSpecError, default_design_spec, load_design_spec, run_design
 
     if args.print_default:
@@ -160,23 +144,37 @@ def design_main(args: argparse.Namespace) -> int:
         return EXIT_OK
     out = Path(args.out).resolve()
     _say(f"design study {spec.name!r}: {len(designs)} designs into {out}")
-    started = time.monotonic()
-    try:
-        table = run_design(spec, out_dir=out, workers=args.workers, scheduler=args.scheduler,
-                           progress=not args.no_progress, say=_say)
-    except SpecChanged as exc:
-        _say(f"error: {exc}")
-        return EXIT_USAGE
-    except CampaignError as exc:
-        _say(f"error: {exc}")
-        return EXIT_FLIGHT
-    except StoreError as exc:
-        _say(f"error: {exc}")
-        return EXIT_OUTPUT
-    except KeyboardInterrupt:
-        _say(f"interrupted after {time.monotonic() - started:.0f} s; the finished flights are in "
-             f"{out / 'runs' / 'runs.jsonl'}: rerun the same command to go on")
-        return EXIT_FLIGHT
+    table, status = _run_study(out, lambda: run_design(spec, out_dir=out, workers=args.workers,
+                                                     scheduler=args.scheduler, progress=not args.no_progress,
+                                                     say=_say))
+    if table is None:
+        return status
     print(table.attrs.get("answer", ""))
     print(f"results: {out / 'designs.csv'}, {out / 'report.md'}")
     return EXIT_OK
+
+
+def _run_study(out: Path, study):
+    """``(result, None)`` of ``study()``, or ``(None, exit status)`` with the error said: a changed spec is
+    a usage error, a failed flight batch a flight failure, an unwritable folder an output error; an
+    interrupt keeps the finished flights for the next run of the same command."""
+    from ..campaign.engine import CampaignError
+    from ..campaign.store import SpecChanged, StoreError
+    from ..cli import EXIT_FLIGHT, EXIT_OUTPUT, EXIT_USAGE
+
+    started = time.monotonic()
+    try:
+        return study(), None
+    except SpecChanged as exc:
+        _say(f"error: {exc}")
+        return None, EXIT_USAGE
+    except CampaignError as exc:
+        _say(f"error: {exc}")
+        return None, EXIT_FLIGHT
+    except StoreError as exc:
+        _say(f"error: {exc}")
+        return None, EXIT_OUTPUT
+    except KeyboardInterrupt:
+        _say(f"interrupted after {time.monotonic() - started:.0f} s; the finished flights are in "
+             f"{out / 'runs' / 'runs.jsonl'}: rerun the same command to go on")
+        return None, EXIT_FLIGHT

@@ -167,6 +167,7 @@ def test_latency_compensation():
     assert _errors(truths, states)["h_rms"] < 1.3 * good["h_rms"]
 
 
+@pytest.mark.slow  # over 1.5 s: out of the unit tier
 def test_healthy_flips_when_fixes_stop_and_recovers():
     truths = _truths()
     frames, _ = _frames("rtk", 1)

@@ -372,6 +372,7 @@ def test_parser_fast_path_takes_payloads_of_every_length(codec):
     assert fast.general == 0 and fast.stats == general.stats == LinkStats()
 
 
+@pytest.mark.slow  # over 1.5 s: out of the unit tier
 def test_truncated_payloads_unpack_as_zero_padded_ones():
     rng = random.Random(2)
     for msg_id, cls in mavlink2.mavlink_map.items():

@@ -64,6 +64,7 @@ def test_the_shaped_reference_derivatives_are_consistent():
             assert numeric == pytest.approx(list(getattr(p, upper)), abs=2e-3 * (1 + max(map(abs, numeric))))
 
 
+@pytest.mark.slow  # over 1.5 s: out of the unit tier
 def test_the_planner_reshapes_only_what_needs_it_and_a_refusal_names_the_largest_omega():
     from gcs.missions import MissionOptionError, check_mission, figure8_items, figure8_spec
 

@@ -226,6 +226,7 @@ def test_a_baro_fault_falls_back_to_gnss_height_with_the_health_flag(fault):
         assert c["baro_gated"] > 10
 
 
+@pytest.mark.slow  # over 1.5 s: out of the unit tier
 def test_intermittent_nan_baro_samples_do_not_fault():
     tr = truths(duration_s=20.0)
     fr, _, _ = frames("gps", 1, duration_s=20.0)
@@ -236,6 +237,7 @@ def test_intermittent_nan_baro_samples_do_not_fault():
     assert np.abs(vertical_errors(tr, states)).max() < clean + 0.05
 
 
+@pytest.mark.slow  # over 1.5 s: out of the unit tier
 def test_without_gnss_height_a_baro_fault_leaves_no_height_and_is_unhealthy():
     tr = truths(duration_s=36.0)
     fr, _, _ = frames("gps", 1, duration_s=36.0)

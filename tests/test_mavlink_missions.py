@@ -145,6 +145,7 @@ def test_mission_upload_download_clear_and_types(vehicle):
     (lambda v, items: items.__setitem__(3, item(3, M.MAV_CMD_DO_FIGURE_EIGHT, params=(2.0, 3.0, 1, NAN), z=2.0)),
      M.MAV_MISSION_INVALID_PARAM2),
 ])
+@pytest.mark.slow  # over 1.5 s: out of the unit tier
 def test_mission_nack_keeps_previous_mission(vehicle, bad, result):
     g = vehicle.clients["gcs"]
     vehicle.run_until(lambda: vehicle.autopilot.commander.home_ned_m is not None, 20.0)

@@ -49,6 +49,7 @@ def test_bisection_replays_recorded_verdicts_and_asks_only_for_the_missing_probe
 
 
 # ---------------------------------------------------------------------------------- probes
+@pytest.mark.slow  # over 1.5 s: out of the unit tier
 def test_probe_scenarios_are_seeded_flights_of_the_shape_measured_over_its_loops():
     scenarios = probe_scenarios(Shape("vertical", 2.0), 0.8, ProbeConfig(seeds=3))
     assert len({s.seed for s in scenarios}) == 3

@@ -17,7 +17,6 @@ machine is shared: the load average is printed with the figures.
 from __future__ import annotations
 
 import argparse
-import logging
 import os
 import statistics
 import sys
@@ -29,6 +28,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from gcs.campaign import default_spec, run_campaign
+from gcs.campaign.engine import cluster
 from gcs.campaign.worker import resident_mb
 
 
@@ -36,41 +36,30 @@ def _load() -> str:
     return " ".join(f"{v:.1f}" for v in os.getloadavg())
 
 
-def _client(workers: int):
-    from distributed import Client, LocalCluster
-
-    cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
-                           dashboard_address=None, silence_logs=logging.ERROR)
-    return Client(cluster), cluster
-
-
 def campaign(runs: int, workers: int, folder: Path, sample_rss_s: float = 0.0) -> dict:
     """One campaign of the default spec's first ``runs`` runs, timed from the cluster's start."""
     started = time.perf_counter()
-    client, cluster = _client(workers)
     samples: list[tuple[int, list[float]]] = []
     stop = threading.Event()
+    with cluster(workers) as client:
+        def sample() -> None:
+            journal = folder / "runs.jsonl"
+            while not stop.wait(sample_rss_s):
+                try:
+                    done = journal.read_text().count("\n") if journal.exists() else 0
+                    samples.append((done, sorted(client.run(resident_mb).values())))
+                except Exception:  # a sample lost to a busy worker is no result
+                    continue
 
-    def sample() -> None:
-        journal = folder / "runs.jsonl"
-        while not stop.wait(sample_rss_s):
-            try:
-                done = journal.read_text().count("\n") if journal.exists() else 0
-                samples.append((done, sorted(client.run(resident_mb).values())))
-            except Exception:  # a sample lost to a busy worker is no result
-                continue
-
-    sampler = threading.Thread(target=sample, daemon=True) if sample_rss_s else None
-    try:
-        if sampler:
-            sampler.start()
-        frame = run_campaign(default_spec().with_runs(runs), client, out_dir=folder)
-    finally:
-        stop.set()
-        if sampler:
-            sampler.join(5.0)
-        client.close()
-        cluster.close()
+        sampler = threading.Thread(target=sample, daemon=True) if sample_rss_s else None
+        try:
+            if sampler:
+                sampler.start()
+            frame = run_campaign(default_spec().with_runs(runs), client, out_dir=folder)
+        finally:
+            stop.set()
+            if sampler:
+                sampler.join(5.0)
     wall = time.perf_counter() - started
     ex = frame.attrs["summary"]["execution"]
     vehicle = float(frame["sim_s"].sum())
@@ -100,8 +89,6 @@ def main(argv=None) -> int:
                   f"{two['runs_per_s'] / one['runs_per_s'] / 2.0:.2f} (with cluster start-up)")
         if not args.no_default:
             t0 = time.perf_counter()
-            from gcs.campaign.engine import cluster
-
             with cluster(None) as client:
                 frame = run_campaign(default_spec(), client, out_dir=tmp / "default")
             ex = frame.attrs["summary"]["execution"]

@@ -31,14 +31,13 @@ def main() -> int:
     parser.add_argument("--out", default="fault_campaign.csv")
     args = parser.parse_args()
     logging.basicConfig(level=logging.WARNING)
-    from distributed import Client, LocalCluster
+    from gcs.campaign.engine import cluster
 
     spec = default_spec().with_runs(args.runs)
     spec = dataclasses.replace(spec, seed=args.seed)
     runs = fault_runs(spec)
     start = time.perf_counter()
-    with LocalCluster(n_workers=args.workers, threads_per_worker=1, processes=True, host="127.0.0.1",
-                      dashboard_address=None) as cluster, Client(cluster) as client:
+    with cluster(args.workers) as client:
         frame = fly_runs(runs, client, label="fault runs")
     wall = time.perf_counter() - start
     frame.to_csv(args.out, index=False)

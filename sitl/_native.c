@@ -7,7 +7,7 @@
 #include <math.h>
 #include <string.h>
 
-static const char SOURCE_DIGEST[] = "c225c50c24dddcc024cdfd38a32a3c6eefc65e82af262efd1da4134d74a1428e";
+static const char SOURCE_DIGEST[] = "376d9f36f1464b46344aa8fde007c6e76b12866a961638dd52a8a5db342dd9d4";
 
 static int all_finite(const double *x, int n)
 {
@@ -3421,7 +3421,9 @@ static PyObject *py_run(PyObject *Py_UNUSED(self), PyObject *const *args, Py_ssi
     double *state = sb.buf;
     Py_ssize_t stride = nvar == 3 ? 0 : 3;
     double in[68], out[27];
-    Py_BEGIN_ALLOW_THREADS
+    /* Other threads get the GIL only for a long loop (a batch of vehicles): a vehicle's frame of
+       a few steps would pay a hand-over to a waiting thread (an event loop) on every call. */
+    PyThreadState *unlocked = vehicles * count >= 256 ? PyEval_SaveThread() : NULL;
     for (Py_ssize_t v = 0; v < vehicles; v++) {
         double *row = state + v * 27;
         memcpy(in, consts + v * 48, 48 * sizeof(double));
@@ -3438,7 +3440,8 @@ static PyObject *py_run(PyObject *Py_UNUSED(self), PyObject *const *args, Py_ssi
             memcpy(row, out, 27 * sizeof(double));
         }
     }
-    Py_END_ALLOW_THREADS
+    if (unlocked != NULL)
+        PyEval_RestoreThread(unlocked);
 release:
     PyBuffer_Release(&cb);
     PyBuffer_Release(&sb);

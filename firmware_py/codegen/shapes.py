@@ -5,7 +5,12 @@ from __future__ import annotations
 
 from . import bindings as b
 
-__all__ = ["emit_drain", "emit_history", "emit_steps"]
+__all__ = ["GIL_RELEASE_STEPS", "emit_drain", "emit_history", "emit_steps"]
+
+#: Kernel steps (vehicles x count) from which a looping binding lets other threads run: one
+#: vehicle's frame (4 steps, a few microseconds) keeps the GIL, since handing it to a waiting
+#: thread (a Dask worker's event loop) and taking it back cost more than the frame itself.
+GIL_RELEASE_STEPS = 256
 
 
 def _params(f: b.Function) -> dict:
@@ -57,7 +62,9 @@ def emit_steps(ctx, f: b.Function) -> str:
     double *state = sb.buf;
     Py_ssize_t stride = nvar == {nv} ? 0 : {nv};
     double in[{n_in}], out[{n_out}];
-    Py_BEGIN_ALLOW_THREADS
+    /* Other threads get the GIL only for a long loop (a batch of vehicles): a vehicle's frame of
+       a few steps would pay a hand-over to a waiting thread (an event loop) on every call. */
+    PyThreadState *unlocked = vehicles * count >= {GIL_RELEASE_STEPS} ? PyEval_SaveThread() : NULL;
     for (Py_ssize_t v = 0; v < vehicles; v++) {{
         double *row = state + v * {nrow};
         memcpy(in, consts + v * {nc}, {nc} * sizeof(double));
@@ -74,7 +81,8 @@ def emit_steps(ctx, f: b.Function) -> str:
             memcpy(row, out, {n_out} * sizeof(double));
         }}
     }}
-    Py_END_ALLOW_THREADS
+    if (unlocked != NULL)
+        PyEval_RestoreThread(unlocked);
 release:
     PyBuffer_Release(&cb);
     PyBuffer_Release(&sb);

@@ -33,7 +33,7 @@ from .analysis import failed_row
 from .sampling import Run
 from .table import results_frame, table_columns
 
-__all__ = ["CampaignError", "Execution", "batch_size", "cluster", "fly_runs", "run_campaign"]
+__all__ = ["WORKER_CONFIG", "CampaignError", "Execution", "batch_size", "cluster", "fly_runs", "run_campaign"]
 
 log = logging.getLogger(__name__)
 
@@ -43,6 +43,17 @@ TASK_TARGET_S = 3.0
 EXPECTED_SPEED = 100.0
 #: Shortest time between two rebuilds of the Parquet and CSV tables, s.
 TABLE_INTERVAL_S = 5.0
+#: Dask settings of the local cluster's workers. A flight holds the GIL for a run; every wake-up
+#: of the worker's event loop takes it from the flight and hands it back (two cross-core
+#: wake-ups). The statistical profiler samples every 10 ms and keeps a call tree per second
+#: for 1000 s (the worker's memory grew by about 90 MB over 1000 runs with it), the tick
+#: watchdog wakes every 20 ms and the memory monitor every 100 ms: a flight in a default
+#: worker cost 1.2 s of CPU against 0.7 s in a plain process (docs/performance.md).
+WORKER_CONFIG = {
+    "distributed.worker.profile.enabled": False,
+    "distributed.admin.tick.interval": "1s",
+    "distributed.worker.memory.monitor-interval": "500ms",
+}
 
 
 class CampaignError(RuntimeError):
@@ -97,6 +108,7 @@ def cluster(workers: int | None = None, scheduler: str | None = None,
     """
     import os
 
+    import dask
     from distributed import Client, LocalCluster
 
     if scheduler is not None:
@@ -120,8 +132,9 @@ def cluster(workers: int | None = None, scheduler: str | None = None,
     n = workers or os.cpu_count() or 1
     dashboard = "127.0.0.1:0" if _bokeh() else None
     logging.getLogger("distributed").setLevel(max(logging.WARNING, logging.getLogger().getEffectiveLevel()))
-    local = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
-                         dashboard_address=dashboard, silence_logs=logging.ERROR)
+    with dask.config.set(WORKER_CONFIG):  # the nannies hand their config to the worker processes
+        local = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
+                             dashboard_address=dashboard, silence_logs=logging.ERROR)
     client = Client(local)
     if dashboard:
         say(f"Dask dashboard: {client.dashboard_link}")

@@ -73,6 +73,8 @@ _GYRO_MAX = 30.0  # rad/s: beyond any rate this vehicle flies (and the garbage r
 _ACCEL_MAX = 100.0  # m/s^2
 _MAG_RANGE = (0.05, 1.5)  # gauss: the Earth's field is 0.25-0.65
 _AXES = ("chi", "upsilon")
+#: The sensors watched for silence, in the order their verdicts are declared.
+_SENSORS = ("mag", "baro", "gps", "vio")
 #: The estimator's counters of a sensor's rejected samples.
 _GATE_KEYS = {"gps": ("gps_gated", "gps_invalid", "gps_stale"), "vio": ("pose_gated", "pose_invalid", "pose_stale"),
               "baro": ("baro_gated", "baro_invalid"), "mag": ("mag_gated", "mag_invalid")}
@@ -161,6 +163,7 @@ class FailureDetector:
         self._window: dict[str, deque] = {}  # IMU sensor -> times of its recent out-of-range samples
         self._gated: dict[str, deque] = {}  # sensor -> the estimator's rejection count at its recent samples
         self._new: list[tuple[str, str]] = []
+        self._fresh_now: list[str] = []  # the sensors with a sample in the frame being checked
         self._withheld: set[str] = set()  # sensors whose data the estimator no longer gets (stuck ones)
         self._recoverable: dict[str, int] = {}  # declared on the estimator's rejections -> accepted samples since
         #: Sensors whose rejection-based verdict was withdrawn (the estimator accepts them again), to announce.
@@ -210,31 +213,39 @@ class FailureDetector:
         return replace(frame, **changes) if changes else frame
 
     def _actuators(self, frame, command, dt: float, t_us: int) -> None:
-        travel = self._travel
-        err_max, hold_us = self._srv_err, self._srv_hold_us
+        # every frame: written out (no zip, min or max) because it is the detector's largest cost per frame
         decays = self._decays.get(dt)
         if decays is None:
             if len(self._decays) > 16:
                 self._decays.clear()
             slack = self._slack
-            decays = self._decays[dt] = (math.exp(-dt / (self._servo_tau * slack)),
+            decays = self._decays[dt] = (1.0 - math.exp(-dt / (self._servo_tau * slack)),
                                          math.exp(-dt / (self._rotor_tau * slack)))
-        decay, rdecay = decays
+        gain, rdecay = decays
+        travel, err_max = self._travel, self._srv_err
         slew_dt = self._servo_slew * dt
-        for axis, (ch, fb, u) in enumerate(zip(self._servos, frame.servo_position_m, command.mass_position_m)):
+        feedback, commanded = frame.servo_position_m, command.mass_position_m
+        for axis in (0, 1):
+            ch = self._servos[axis]
+            fb = feedback[axis]
             if ch.failed or not (-1e3 < fb < 1e3):
                 continue
-            u = max(-travel, min(travel, u))
+            u = commanded[axis]
+            if u > travel:
+                u = travel
+            elif u < -travel:
+                u = -travel
             # the slowest servo that still counts as healthy (FD_ACT_SLACK), from where it was or where the real
             # one is, whichever is nearer the command: a healthy servo is never farther from it than that model
             x = fb if ch.model is None else ch.model
-            x += max(-slew_dt, min(slew_dt, (u - x) * (1.0 - decay)))
+            step = (u - x) * gain
+            x += slew_dt if step > slew_dt else (-slew_dt if step < -slew_dt else step)
             behind = abs(u - fb) - abs(u - x)
             ch.model = fb if behind <= 0.0 else x
             if behind > err_max:
                 if ch.since_us is None:
                     ch.since_us, ch.start = t_us, fb
-                elif t_us - ch.since_us >= hold_us:
+                elif t_us - ch.since_us >= self._srv_hold_us:
                     moved = abs(fb - ch.start)
                     kind = "stuck" if moved < 1e-3 else ("slow" if (u - fb) * (fb - ch.start) > 0 else "limp")
                     ch.failed = kind
@@ -242,11 +253,14 @@ class FailureDetector:
                                   f"command ({kind}): {behind * 1000:.0f} mm behind", t_us)
             else:
                 ch.since_us = None
-        off, deg, hold_us = self._mot_off, self._mot_deg, self._mot_hold_us
-        for i, (ch, fb, u) in enumerate(zip(self._motors, frame.rotor_speed_rad_s, command.rotor_speed_rad_s)):
+        off, deg = self._mot_off, self._mot_deg
+        feedback, commanded, armed = frame.rotor_speed_rad_s, command.rotor_speed_rad_s, command.armed
+        for i in (0, 1):
+            ch = self._motors[i]
+            fb = feedback[i]
             if ch.failed == "off" or not (-1e6 < fb < 1e6):
                 continue
-            u = u if command.armed else 0.0
+            u = commanded[i] if armed else 0.0
             w = fb if ch.model is None else ch.model
             w = u - (u - w) * rdecay  # the slowest healthy rotor, synchronised as the servo model is
             ch.model = fb if abs(u - fb) <= abs(u - w) else w
@@ -258,7 +272,7 @@ class FailureDetector:
             if kind:
                 if ch.since_us is None or ch.start != kind:
                     ch.since_us, ch.start = t_us, kind
-                elif t_us - ch.since_us >= hold_us * (1.0 if kind == "off" else 3.0):
+                elif t_us - ch.since_us >= self._mot_hold_us * (1.0 if kind == "off" else 3.0):
                     ch.failed = kind
                     self._declare(f"motor{i + 1}" + ("" if kind == "off" else "-degraded"),
                                   f"motor {i + 1} {'lost' if kind == 'off' else 'degraded'}: "
@@ -284,56 +298,75 @@ class FailureDetector:
 
     def _imu(self, frame, t_us: int) -> None:
         failed = self.failed
-        for name, value, top in (("gyro", frame.gyro_frd_rad_s, _GYRO_MAX), ("accel", frame.accel_frd_m_s2, _ACCEL_MAX)):
-            if name in failed:
-                continue
-            a, b, c = value
-            if not (-top < a < top and -top < b < top and -top < c < top):  # NaN or beyond the range: look closer
-                finite = -1e30 < a < 1e30 and -1e30 < b < 1e30 and -1e30 < c < 1e30
-                self._count_bad(name, not finite, self._imu_bad_n, "off: no valid samples", t_us)
-                window = self._window.setdefault(name, deque(maxlen=10))
-                window.append(t_us if finite else -1)
-            elif self._bad.get(name):
-                self._bad[name] = 0
-            window = self._window.get(name)
-            if window:
-                # an impact lasts a sample or two; garbage keeps coming: 5 out-of-range samples within 10 frames
-                while window and (window[0] < 0 or t_us - window[0] > 40_000):
-                    window.popleft()
-                if len(window) >= 5:
-                    self._declare(name, f"{name} garbage: samples beyond the sensor's range", t_us)
-            same = self._same.get(name)
-            if same is None or same[0] != value:
-                self._same[name] = [value, 1]
-            else:
-                self._stuck(name, value, self._stuck_n, t_us)
+        if "gyro" not in failed:
+            self._imu_axis("gyro", frame.gyro_frd_rad_s, _GYRO_MAX, t_us)
+        if "accel" not in failed:
+            self._imu_axis("accel", frame.accel_frd_m_s2, _ACCEL_MAX, t_us)
+
+    def _imu_axis(self, name: str, value, top: float, t_us: int) -> None:
+        a, b, c = value
+        if not (-top < a < top and -top < b < top and -top < c < top):  # NaN or beyond the range: look closer
+            finite = -1e30 < a < 1e30 and -1e30 < b < 1e30 and -1e30 < c < 1e30
+            self._count_bad(name, not finite, self._imu_bad_n, "off: no valid samples", t_us)
+            window = self._window.setdefault(name, deque(maxlen=10))
+            window.append(t_us if finite else -1)
+        elif self._bad.get(name):
+            self._bad[name] = 0
+        window = self._window.get(name)
+        if window:
+            # an impact lasts a sample or two; garbage keeps coming: 5 out-of-range samples within 10 frames
+            while window and (window[0] < 0 or t_us - window[0] > 40_000):
+                window.popleft()
+            if len(window) >= 5:
+                self._declare(name, f"{name} garbage: samples beyond the sensor's range", t_us)
+        same = self._same.get(name)
+        if same is None or same[0] != value:
+            self._same[name] = [value, 1]
+        else:
+            self._stuck(name, value, self._stuck_n, t_us)
 
     def _sensors(self, frame, t_us: int, counters: dict) -> None:
-        tout_us, stuck_n, gate_n = self._tout_us, self._stuck_n, self._gate_n
-        seen = self._seen
+        stuck_n = self._stuck_n
         failed = self.failed
-        for name, updated in (("mag", frame.mag_updated), ("baro", frame.baro_updated), ("gps", frame.gps is not None),
-                              ("vio", frame.pose is not None)):
-            if updated:
-                seen[name] = t_us
-            elif name in seen and name not in failed and t_us - seen[name] > tout_us:
-                self._declare(name, f"{name} off: no data for {(t_us - seen[name]) * 1e-6:.2f} s", t_us)
-        if frame.mag_updated and "mag" not in failed:
+        gps, pose, mag, baro = frame.gps, frame.pose, frame.mag_updated, frame.baro_updated
+        fresh = self._fresh_now
+        fresh.clear()
+        if mag:
+            fresh.append("mag")
+        if baro:
+            fresh.append("baro")
+        if gps is not None:
+            fresh.append("gps")
+        if pose is not None:
+            fresh.append("vio")
+        seen = self._seen
+        for name in fresh:
+            seen[name] = t_us
+        if len(fresh) < len(seen):  # a sensor seen before is silent this frame: since when?
+            tout_us = self._tout_us
+            for name in _SENSORS:
+                if name in seen and name not in fresh and name not in failed and t_us - seen[name] > tout_us:
+                    self._declare(name, f"{name} off: no data for {(t_us - seen[name]) * 1e-6:.2f} s", t_us)
+        if not fresh:
+            return
+        if mag and "mag" not in failed:
             self._stuck("mag", frame.mag_frd_gauss, stuck_n, t_us)
             norm = math.sqrt(sum(v * v for v in frame.mag_frd_gauss))
-            self._count_bad("mag", not (_MAG_RANGE[0] < norm < _MAG_RANGE[1]), gate_n, "garbage: field out of range",
-                            t_us)
-        if frame.baro_updated and "baro" not in failed:
+            self._count_bad("mag", not (_MAG_RANGE[0] < norm < _MAG_RANGE[1]), self._gate_n,
+                            "garbage: field out of range", t_us)
+        if baro and "baro" not in failed:
             self._stuck("baro", frame.baro_pressure_pa, stuck_n, t_us)
-        if frame.gps is not None and "gps" not in failed:
-            g = frame.gps
-            self._stuck("gps", (g.lat_deg, g.lon_deg, g.alt_m), max(3, stuck_n // 5), t_us)
-        if frame.pose is not None and "vio" not in failed:
-            self._stuck("vio", frame.pose.position_ned_m, max(3, stuck_n // 5), t_us)
+        if gps is not None and "gps" not in failed:
+            self._stuck("gps", (gps.lat_deg, gps.lon_deg, gps.alt_m), max(3, stuck_n // 5), t_us)
+        if pose is not None and "vio" not in failed:
+            self._stuck("vio", pose.position_ned_m, max(3, stuck_n // 5), t_us)
+        gate_n = self._gate_n
         for name, keys in _GATE_KEYS.items():
-            if name in failed or not self._fresh(name, frame):
+            if name in failed or name not in fresh:
                 continue
-            total = sum(counters.get(k, 0) for k in keys)
+            total = 0
+            for k in keys:
+                total += counters.get(k, 0)
             window = self._gated.get(name)
             if window is None:
                 window = self._gated[name] = deque(maxlen=2 * gate_n + 1)
@@ -347,8 +380,10 @@ class FailureDetector:
                     self._recoverable[name] = 0  # the estimator's own baro fault handling recovers it
                 else:
                     self._withheld.add(name)  # kept from the estimator: a wrong heading or position misleads it
+        if not self._recoverable:
+            return
         for name in [n for n in self._recoverable if n in failed]:  # the estimator accepts it again: recovered
-            if not self._fresh(name, frame):
+            if name not in fresh:
                 continue
             window = self._gated[name]
             window.append(sum(counters.get(k, 0) for k in _GATE_KEYS[name]))
@@ -362,14 +397,6 @@ class FailureDetector:
         """Whether sensor ``name`` ("gps", "vio") delivers and is not declared failed."""
         return name in self._seen and name not in self.failed and self._last_us - self._seen[name] <= float(
             self.params["FD_SNS_TOUT"]) * 1e6
-
-    @staticmethod
-    def _fresh(name: str, frame) -> bool:
-        if name == "gps":
-            return frame.gps is not None
-        if name == "vio":
-            return frame.pose is not None
-        return frame.baro_updated if name == "baro" else frame.mag_updated
 
 
 _SOURCE = {"gps": "GNSS", "vio": "motion capture / vision"}

@@ -186,7 +186,8 @@ def build_parser() -> argparse.ArgumentParser:
     fly.add_argument("--centre", type=_centre, default=(0.0, 0.0, 1.5), metavar="N,E,ALT",
                      help="centre north, east and altitude above the ground, m (default 0,0,1.5)")
     fly.add_argument("--ramp", type=_number, default=None,
-                     help="amplitude ramp-in/out in s (default one period; 0: abrupt; ignored by --item standard, "
+                     help="amplitude ramp-in/out in s (default one period, or the fewest whole periods the pre-flight "
+                          "check accepts; 0: abrupt; ignored by --item standard, "
                           "which ramps over 3 periods)")
     fly.add_argument("--end", default="land", choices=("land", "rtl"), help="after the figure-8 (default land)")
     fly.add_argument("--controller", choices=("lqr", "paper"),
@@ -307,7 +308,8 @@ def _summary_table(runs) -> str:
 def _fly(args: argparse.Namespace) -> int:
     from .connection import Connection, GcsError, VehicleLost, parse_endpoint
     from .console import Progress
-    from .missions import MissionOptionError, check_mission, describe_items, figure8_items, figure8_spec
+    from .missions import (MissionOptionError, check_mission, describe_items, figure8_items, figure8_spec,
+                           flyable_ramp)
     from .flight import analyse_run, controller_of, expected_flight_s, fly_mission
     from .recorder import Recorder, RecorderError
     from .report import write_summary
@@ -321,15 +323,26 @@ def _fly(args: argparse.Namespace) -> int:
         if args.connect is None:
             args.connect = f"udpin:127.0.0.1:{api_port(args.instance or 0)}"
         endpoint = parse_endpoint(args.connect)
-        ramp = args.ramp
-        if ramp is None and args.item == "mmc":
-            ramp = 2.0 * math.pi / args.omega if args.omega > 0 else None
-        spec = figure8_spec(plane=args.plane, item=args.item, amplitude_lateral_m=args.a1,
-                            amplitude_second_m=args.a2, omega_rad_s=args.omega, loops=args.loops,
-                            heading_deg=args.heading, centre_north_m=args.centre[0], centre_east_m=args.centre[1],
-                            centre_altitude_m=args.centre[2], ramp_s=ramp, end=args.end)
-        items = figure8_items(spec)
-        check_mission(items, params=params)
+        specs = {}
+
+        def build(ramp_s: float | None):
+            specs[ramp_s] = figure8_spec(
+                plane=args.plane, item=args.item, amplitude_lateral_m=args.a1, amplitude_second_m=args.a2,
+                omega_rad_s=args.omega, loops=args.loops, heading_deg=args.heading, centre_north_m=args.centre[0],
+                centre_east_m=args.centre[1], centre_altitude_m=args.centre[2], ramp_s=ramp_s, end=args.end)
+            return figure8_items(specs[ramp_s])
+
+        if args.ramp is None and args.item == "mmc" and args.omega > 0:  # one period, longer if the check needs it
+            ramp, items = flyable_ramp(build, args.omega, params)
+            periods = ramp * args.omega / (2.0 * math.pi)
+            if periods > 1.5:
+                print(f"mmc-gcs: amplitude ramp {ramp:.1f} s ({periods:.0f} periods): a shorter one needs more than "
+                      "the masses can give")
+        else:
+            ramp = args.ramp
+            items = build(ramp)
+            check_mission(items, params=params)
+        spec = specs[ramp]
     except (MissionOptionError, ValueError) as exc:
         return _error(f"{exc} (nothing was sent)", EXIT_USAGE)
     if args.dry_run:

@@ -17,7 +17,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
-from typing import Any, Mapping, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 from firmware_py.mavlink.dialect import mavlink
 from firmware_py.mavlink.mission_items import MAV_CMD_MMC_FIGURE8, MissionItem
@@ -28,6 +28,7 @@ __all__ = [
     "MAV_CMD_MMC_FIGURE8",
     "MissionItem",
     "check_mission",
+    "flyable_ramp",
     "describe_items",
     "figure8_items",
     "figure8_spec",
@@ -420,7 +421,7 @@ def describe_items(items: Sequence[MissionItem]) -> str:
 
 
 def check_mission(items: Sequence[MissionItem], params: Mapping[str, float] | None = None, airframe=None,
-                  home_height_m: float | None = None) -> None:
+                  home_height_m: float | None = None, hint: bool = True) -> None:
     """Plan ``items`` as the autopilot will and run its pre-flight feasibility check.
 
     Parameters
@@ -432,6 +433,8 @@ def check_mission(items: Sequence[MissionItem], params: Mapping[str, float] | No
         Nominal airframe (default: the reference airframe).
     home_height_m : float, optional
         Height of home above the origin (default: the airframe's gear height).
+    hint : bool
+        Name the largest omega that passes in a refused figure-8's reason (costs a bisection).
 
     Raises
     ------
@@ -448,13 +451,54 @@ def check_mission(items: Sequence[MissionItem], params: Mapping[str, float] | No
     values.update(params or {})
     height = getattr(airframe, "gear_height_m", DEFAULT_HOME_HEIGHT_M) if home_height_m is None else home_height_m
     try:
-        preflight_check(items, values, airframe, (0.0, 0.0, -float(height)))
+        preflight_check(items, values, airframe, (0.0, 0.0, -float(height)), hint=hint)
     except MissionError as exc:
         item = items[exc.seq] if 0 <= exc.seq < len(items) else None
         what = command_name(item.command) if item is not None else "mission"
         result = mavlink.enums["MAV_MISSION_RESULT"].get(exc.result)
         raise MissionOptionError(f"the autopilot would refuse {what} (item {exc.seq}, "
                                  f"{result.name if result else exc.result}): {str(exc).split(': ', 1)[-1]}") from exc
+
+
+#: Ramps tried by :func:`flyable_ramp`, in periods of the figure-8.
+RAMP_PERIODS = (1, 2, 3, 4, 5, 6)
+
+
+def flyable_ramp(build: Callable[[float], Sequence[MissionItem]], omega_rad_s: float,
+                 params: Mapping[str, float] | None = None,
+                 periods: Sequence[int] = RAMP_PERIODS) -> tuple[float, Sequence[MissionItem]]:
+    """The shortest ramp, in whole periods, with which the autopilot accepts a paper figure-8.
+
+    A short amplitude ramp adds envelope-derivative terms to the reference's snap, so at high
+    omega the ramp, not the loop, is what the masses cannot follow (a one-period ramp at
+    1 rad/s needs twice the servo slew of the loop). ``build(ramp_s)`` returns the mission
+    items with that ramp; each is checked as :func:`check_mission` checks it.
+
+    Returns
+    -------
+    ramp_s, items
+        The first ramp of ``periods`` that passes, and its items.
+
+    Raises
+    ------
+    MissionOptionError
+        The refusal of the shortest ramp (with the largest omega that passes) if none does.
+    """
+    period_s = 2.0 * math.pi / omega_rad_s
+    for k in periods:
+        items = build(k * period_s)
+        try:
+            check_mission(items, params=params, hint=False)
+        except MissionOptionError:
+            continue
+        return k * period_s, items
+    items = build(periods[0] * period_s)
+    try:
+        check_mission(items, params=params)  # refused again, now naming the largest omega that passes
+    except MissionOptionError as exc:
+        raise MissionOptionError(f"{exc} with a {periods[0]}-period ramp; no ramp of {periods[0]} to {periods[-1]} "
+                                 "periods passes") from exc
+    return periods[0] * period_s, items
 
 
 def planned_duration_s(items: Sequence[MissionItem], params: Mapping[str, float] | None = None, airframe=None,

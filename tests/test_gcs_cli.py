@@ -14,6 +14,7 @@ from __future__ import annotations
 import contextlib
 import fcntl
 import json
+import math
 import os
 import pty
 import re
@@ -245,6 +246,23 @@ def test_dry_run_prints_the_mission(capsys):
     assert cli.main(["fly", "--dry-run"]) == cli.EXIT_OK
     out = capsys.readouterr().out
     assert "MAV_CMD_NAV_TAKEOFF" in out and "MMC_FIGURE8" in out and "MAV_CMD_NAV_LAND" in out
+
+
+def test_fly_lengthens_the_default_ramp_to_what_the_check_accepts(capsys):
+    # At 1 rad/s a one-period ramp needs twice the servo slew of the loop (issue 15's example):
+    # without --ramp the command takes the fewest whole periods that pass (three here), and says so.
+    assert cli.main(["fly", "--omega", "1.0", "--dry-run"]) == cli.EXIT_OK
+    out = capsys.readouterr().out
+    assert "3 periods" in out
+    ramp = float(re.search(r"MMC_FIGURE8 .* z (\S+)", out).group(1))
+    assert ramp == pytest.approx(3 * 2 * math.pi, abs=1e-3)
+    assert cli.main(["fly", "--dry-run"]) == cli.EXIT_OK  # the paper's omega keeps its one-period ramp
+    assert "periods" not in capsys.readouterr().out
+    # an explicit ramp is the user's: refused as it is, with the limit and the largest omega
+    assert cli.main(["fly", "--omega", "1.0", "--ramp", str(2 * math.pi), "--dry-run"]) == cli.EXIT_USAGE
+    assert re.search(r"mass slew.*largest omega that passes is 0\.\d+ rad/s", capsys.readouterr().err)
+    assert cli.main(["fly", "--omega", "1.3", "--dry-run"]) == cli.EXIT_USAGE
+    assert "no ramp of 1 to 6 periods passes" in capsys.readouterr().err
 
 
 def test_help_explains_both_commands(capsys):

@@ -442,7 +442,7 @@ def _largest_flyable_omega(item: MissionItem, ctx: PlanContext, home, point: Tra
 
 
 def plan_mission(items: Sequence[MissionItem], ctx: PlanContext, start: TrajectoryPoint,
-                 check: bool = True, feasibility: bool = True) -> list[MissionLeg]:
+                 check: bool = True, feasibility: bool = True, hint: bool = True) -> list[MissionLeg]:
     """Validate ``items`` and turn them into mission legs.
 
     Parameters
@@ -458,6 +458,9 @@ def plan_mission(items: Sequence[MissionItem], ctx: PlanContext, start: Trajecto
         With ``check``: False builds the chain (every item checked from where the one before
         ends) but skips the feasibility check, for a mission already checked on the ground
         (a scenario's ``mission_checked``); the legs are the same either way.
+    hint : bool
+        Name the largest omega that passes in a refused figure-8's error (a bisection of
+        feasibility checks: False when only the verdict matters).
 
     Raises
     ------
@@ -486,12 +489,12 @@ def plan_mission(items: Sequence[MissionItem], ctx: PlanContext, start: Trajecto
                 result = (_R.MAV_MISSION_INVALID_PARAM1 if item.command in (MAV_CMD_MMC_FIGURE8,
                                                                             mavlink.MAV_CMD_DO_FIGURE_EIGHT)
                           else _R.MAV_MISSION_INVALID)
-                hint = ""
-                if item.command == MAV_CMD_MMC_FIGURE8:
+                best_text = ""
+                if item.command == MAV_CMD_MMC_FIGURE8 and hint:
                     best = _largest_flyable_omega(item, ctx, home, point, limits)
-                    hint = (f"; the largest omega that passes is {best:.2f} rad/s" if best is not None
-                            else "; no omega passes")
-                raise MissionError(result, item.seq, f"not flyable: {exc.violations[0]}{hint}") from exc
+                    best_text = (f"; the largest omega that passes is {best:.2f} rad/s" if best is not None
+                                 else "; no omega passes")
+                raise MissionError(result, item.seq, f"not flyable: {exc.violations[0]}{best_text}") from exc
             except TrajectoryError as exc:
                 raise MissionError(_R.MAV_MISSION_INVALID, item.seq, str(exc)) from exc
             end = reference.end
@@ -501,7 +504,7 @@ def plan_mission(items: Sequence[MissionItem], ctx: PlanContext, start: Trajecto
 
 
 def preflight_check(items: Sequence[MissionItem], params: Mapping, airframe, home_ned_m: tuple[float, float, float],
-                    origin: Home | None = None) -> None:
+                    origin: Home | None = None, hint: bool = True) -> None:
     """Plan ``items`` from home as the autopilot will, feasibility check included (for a ground station).
 
     Parameters
@@ -515,6 +518,8 @@ def preflight_check(items: Sequence[MissionItem], params: Mapping, airframe, hom
         Home (NED); the mission starts there, at rest.
     origin : Home, optional
         Geodetic origin of NED (default: the SITL's).
+    hint : bool
+        As :func:`plan_mission`'s.
 
     Raises
     ------
@@ -524,7 +529,7 @@ def preflight_check(items: Sequence[MissionItem], params: Mapping, airframe, hom
     home = tuple(float(v) for v in home_ned_m)
     ctx = PlanContext(origin=origin if origin is not None else Home(), params=params, airframe=airframe,
                       home=lambda: home)
-    plan_mission(list(items), ctx, TrajectoryPoint(home))
+    plan_mission(list(items), ctx, TrajectoryPoint(home), hint=hint)
 
 
 def planned_duration_s(items: Sequence[MissionItem], params: Mapping, airframe,

@@ -94,16 +94,22 @@ def _bits_equal(a: pd.DataFrame, b: pd.DataFrame, columns) -> list[str]:
 
 @pytest.fixture(scope="module")
 def client():
-    from distributed import Client, LocalCluster
+    from gcs.campaign.engine import cluster
 
-    cluster = LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
-                           dashboard_address=None)
-    c = Client(cluster)
-    try:
+    with cluster(2) as c:  # the engine's own local cluster: its workers' settings too
         yield c
-    finally:
-        c.close()
-        cluster.close()
+
+
+def _worker_profiles() -> bool:
+    import dask
+
+    return bool(dask.config.get("distributed.worker.profile.enabled"))
+
+
+def test_the_local_clusters_workers_do_not_profile(client):
+    # the profiler samples the flight's stack every 10 ms and keeps a call tree per second: it
+    # slowed the runs by about a third and grew each worker by about 90 MB over 1000 runs
+    assert set(client.run(_worker_profiles).values()) == {False}
 
 
 @pytest.fixture(scope="module")
@@ -246,10 +252,11 @@ def test_a_scheduler_and_workers_started_as_separate_processes(tmp_path):
     scheduler_file = tmp_path / "scheduler.json"
     started = []
 
-    def start(name: str, argv: list[str]) -> subprocess.Popen:
+    def start(name: str, argv: list[str], env: dict | None = None) -> subprocess.Popen:
         log = open(tmp_path / f"{name}.log", "wb")
         try:
-            p = subprocess.Popen(argv, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+            p = subprocess.Popen(argv, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
+                                 env=env)
         finally:
             log.close()
         started.append(p)
@@ -264,9 +271,10 @@ def test_a_scheduler_and_workers_started_as_separate_processes(tmp_path):
             time.sleep(0.1)
         address = json.loads(scheduler_file.read_text())["address"]
         assert address.startswith("tcp://127.0.0.1:")
-        for k in range(2):
+        for k in range(2):  # one as docs/campaigns.md says, one with Dask's defaults
+            env = dict(os.environ, DASK_DISTRIBUTED__WORKER__PROFILE__ENABLED="False") if k == 0 else None
             start(f"worker{k}", [str(BIN / "dask"), "worker", address, "--nthreads", "1", "--host", "127.0.0.1",
-                                 "--no-dashboard"])
+                                 "--no-dashboard"], env)
         spec = tmp_path / "c.toml"
         spec.write_text(SPEC)
         run = _cli(["campaign", str(spec), "--runs", "6", "--scheduler", address, "--out", str(tmp_path / "out"),
@@ -276,6 +284,7 @@ def test_a_scheduler_and_workers_started_as_separate_processes(tmp_path):
         assert list(frame["run_id"]) == list(range(6))
         assert frame["outcome"].isin(OUTCOMES).all() and frame["rms_m"].notna().sum() >= 4
         assert f"Dask scheduler {address}, 2 worker(s)" in run.stderr
+        assert "1 of 2 Dask workers run the statistical profiler" in run.stderr
     finally:
         kill_groups(started)
     assert all(p.poll() is not None for p in started)

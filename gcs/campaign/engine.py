@@ -286,6 +286,13 @@ def fly_runs(runs: Sequence[Run | Scenario], client=None, *, out_dir: str | Path
     except Exception as exc:  # any worker that cannot import the simulator stops the campaign here
         raise CampaignError(f"the workers cannot load the simulator {simulator}: {type(exc).__name__}: {exc}") from exc
     local = type(client.cluster).__name__ == "LocalCluster" if getattr(client, "cluster", None) else False
+    profiling = sorted(address for address, w in info.items() if w.get("profiling"))
+    if profiling:
+        message = (f"{len(profiling)} of {len(info)} Dask workers run the statistical profiler, which slows the runs "
+                   "and grows the workers' memory: start them with DASK_DISTRIBUTED__WORKER__PROFILE__ENABLED=False "
+                   "(docs/campaigns.md)")
+        log.warning(message)
+        say(message)
     execution = Execution(workers=len(info), scheduler=client.scheduler.address,
                           dashboard=client.dashboard_link if _bokeh() or not local else "", runs_resumed=len(done),
                           worker_info=info)

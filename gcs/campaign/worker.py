@@ -72,8 +72,10 @@ def warm_up(name: str) -> dict[str, Any]:
     prepare = getattr(simulator(name), "prepare", None)
     if callable(prepare):
         prepare()
+    import dask
+
     return {"host": socket.gethostname(), "pid": os.getpid(), "import_s": time.perf_counter() - started,
-            "rss_mb": resident_mb()}
+            "rss_mb": resident_mb(), "profiling": bool(dask.config.get("distributed.worker.profile.enabled", False))}
 
 
 def check_batch(name: str, scenarios: Sequence[str]) -> list[str | None]:

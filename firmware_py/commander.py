@@ -380,6 +380,11 @@ class Commander:
         """Names of the failsafes that have fired and not been cleared."""
         return frozenset(self._failsafes)
 
+    @property
+    def in_failsafe(self) -> bool:
+        """Whether any failsafe has fired and not been cleared (cheaper than :attr:`active_failsafes`)."""
+        return bool(self._failsafes)
+
     def reposition(self, position_ned_m: Sequence[float], yaw_rad: float | None = None,
                    speed_m_s: float | None = None) -> Result:
         """Fly a smooth path to a point and hold there (DO_REPOSITION)."""

@@ -31,9 +31,12 @@ from __future__ import annotations
 
 import logging
 import math
+from array import array
 from collections import deque
 from dataclasses import replace
 
+from firmware_py import detection_kernel as dk
+from firmware_py.detection_kernel import actuator_check
 from firmware_py.interface.messages import ActuatorCommand, SensorFrame
 from firmware_py.params import ParamDef
 
@@ -98,12 +101,11 @@ def one_rotor_verdict(airframe) -> tuple[bool, str]:
 
 
 class _Channel:
-    """The detection state of one actuator: model value, time the error began, latched verdict."""
+    """The detection state of one actuator: time the error began, latched verdict (its model: :mod:`.detection_kernel`)."""
 
-    __slots__ = ("failed", "model", "since_us", "start")
+    __slots__ = ("failed", "since_us", "start")
 
     def __init__(self) -> None:
-        self.model = None
         self.since_us = None
         self.failed = ""
         self.start = None
@@ -126,7 +128,8 @@ class FailureDetector:
         self._servo_slew_nominal = airframe.servo_slew_m_s if airframe.servo_slew_m_s > 0.0 else math.inf
         self._rotor_tau = airframe.rotor_time_constant_s
         self._travel = airframe.mass_travel_m
-        self._decays: dict[float, tuple[float, float]] = {}  # frame interval -> (servo, rotor) decays
+        self._act = array("d", bytes(8 * dk.N_STATE))  # the actuator models' state (detection_kernel)
+        self._act_dt = None
         self._load_params()
         subscribe = getattr(params, "subscribe", None)
         if callable(subscribe):
@@ -146,7 +149,9 @@ class FailureDetector:
         self._imu_bad_n = max(2, round(float(p["FD_SNS_TOUT"]) * 0.1 / 0.004))
         self._slack = float(p["FD_ACT_SLACK"])
         self._servo_slew = self._servo_slew_nominal / self._slack
-        self._decays = {}
+        st = self._act
+        st[3], st[4], st[5] = self._travel, self._srv_err, max(self._mot_off, self._mot_deg)
+        self._act_dt = None  # the per-frame constants again at the next frame
 
     def reset(self) -> None:
         """Forget every verdict (at arming)."""
@@ -156,11 +161,19 @@ class FailureDetector:
         self.declared: list[tuple[float, str, str]] = []
         self._servos = (_Channel(), _Channel())
         self._motors = (_Channel(), _Channel())
+        st = self._act
+        for k in range(4):
+            st[dk.WATCHED + k] = 1.0
+        for k in range(dk.OUTPUTS, dk.N_STATE):
+            st[k] = 0.0  # no model yet: each starts from its feedback
+        self._act_timing = False  # a channel is being timed (its error began)
         self._last_us = None
         self._seen: dict[str, int] = {}  # sensor -> time of its last sample
+        self._oldest_seen_us = -(1 << 62)  # at most the oldest last sample of a watched sensor
         self._same: dict[str, list] = {}  # sensor -> [last value, repeats]
         self._bad: dict[str, int] = {}  # sensor -> consecutive bad samples
         self._window: dict[str, deque] = {}  # IMU sensor -> times of its recent out-of-range samples
+        self._imu_alert: set[str] = set()  # IMU sensors with out-of-range samples counted or in their window
         self._gated: dict[str, deque] = {}  # sensor -> the estimator's rejection count at its recent samples
         self._new: list[tuple[str, str]] = []
         self._fresh_now: list[str] = []  # the sensors with a sample in the frame being checked
@@ -213,77 +226,75 @@ class FailureDetector:
         return replace(frame, **changes) if changes else frame
 
     def _actuators(self, frame, command, dt: float, t_us: int) -> None:
-        # every frame: written out (no zip, min or max) because it is the detector's largest cost per frame
-        decays = self._decays.get(dt)
-        if decays is None:
-            if len(self._decays) > 16:
-                self._decays.clear()
+        st = self._act
+        if dt != self._act_dt:  # the frame interval sets the models' per-frame decay and slew
+            self._act_dt = dt
             slack = self._slack
-            decays = self._decays[dt] = (1.0 - math.exp(-dt / (self._servo_tau * slack)),
-                                         math.exp(-dt / (self._rotor_tau * slack)))
-        gain, rdecay = decays
-        travel, err_max = self._travel, self._srv_err
-        slew_dt = self._servo_slew * dt
-        feedback, commanded = frame.servo_position_m, command.mass_position_m
+            st[0] = 1.0 - math.exp(-dt / (self._servo_tau * slack))
+            st[1] = math.exp(-dt / (self._rotor_tau * slack))
+            st[2] = self._servo_slew * dt
+        # the slowest servo and rotor that still count as healthy (FD_ACT_SLACK), each started from where it was
+        # or where the real one is, whichever is nearer the command (detection_kernel): most frames end here
+        if actuator_check(st, frame, command) or self._act_timing:
+            self._judge_actuators(frame, st, t_us)
+
+    def _judge_actuators(self, frame, st, t_us: int) -> None:
+        """Time and declare the actuator failures from the channel values :func:`actuator_check` stored."""
+        timing = False
         for axis in (0, 1):
             ch = self._servos[axis]
-            fb = feedback[axis]
+            fb = frame.servo_position_m[axis]
             if ch.failed or not (-1e3 < fb < 1e3):
                 continue
-            u = commanded[axis]
-            if u > travel:
-                u = travel
-            elif u < -travel:
-                u = -travel
-            # the slowest servo that still counts as healthy (FD_ACT_SLACK), from where it was or where the real
-            # one is, whichever is nearer the command: a healthy servo is never farther from it than that model
-            x = fb if ch.model is None else ch.model
-            step = (u - x) * gain
-            x += slew_dt if step > slew_dt else (-slew_dt if step < -slew_dt else step)
-            behind = abs(u - fb) - abs(u - x)
-            ch.model = fb if behind <= 0.0 else x
-            if behind > err_max:
+            behind = st[dk.BEHIND + axis]
+            if behind > self._srv_err:
                 if ch.since_us is None:
                     ch.since_us, ch.start = t_us, fb
                 elif t_us - ch.since_us >= self._srv_hold_us:
+                    u = st[dk.COMMAND + axis]
                     moved = abs(fb - ch.start)
                     kind = "stuck" if moved < 1e-3 else ("slow" if (u - fb) * (fb - ch.start) > 0 else "limp")
                     ch.failed = kind
+                    st[dk.WATCHED + axis] = 0.0
                     self._declare(f"servo{axis + 1}", f"servo {axis + 1} ({_AXES[axis]} masses) not following its "
                                   f"command ({kind}): {behind * 1000:.0f} mm behind", t_us)
             else:
                 ch.since_us = None
+            timing = timing or ch.since_us is not None
         off, deg = self._mot_off, self._mot_deg
-        feedback, commanded, armed = frame.rotor_speed_rad_s, command.rotor_speed_rad_s, command.armed
         for i in (0, 1):
             ch = self._motors[i]
-            fb = feedback[i]
+            fb = frame.rotor_speed_rad_s[i]
             if ch.failed == "off" or not (-1e6 < fb < 1e6):
                 continue
-            u = commanded[i] if armed else 0.0
-            w = fb if ch.model is None else ch.model
-            w = u - (u - w) * rdecay  # the slowest healthy rotor, synchronised as the servo model is
-            ch.model = fb if abs(u - fb) <= abs(u - w) else w
-            if w < 50.0:  # too slow to judge (idle, spinning up from rest)
+            w = st[dk.ROTOR_NOW + i]
+            if not w >= dk.ROTOR_JUDGED_RAD_S:  # too slow to judge (idle, spinning up from rest)
                 ch.since_us = None
                 continue
-            ratio = fb / w
+            ratio = st[dk.RATIO + i]
             kind = "off" if ratio < off else ("degraded" if ratio < deg and ch.failed != "degraded" else "")
             if kind:
                 if ch.since_us is None or ch.start != kind:
                     ch.since_us, ch.start = t_us, kind
                 elif t_us - ch.since_us >= self._mot_hold_us * (1.0 if kind == "off" else 3.0):
                     ch.failed = kind
+                    if kind == "off":
+                        st[dk.WATCHED + 2 + i] = 0.0
                     self._declare(f"motor{i + 1}" + ("" if kind == "off" else "-degraded"),
                                   f"motor {i + 1} {'lost' if kind == 'off' else 'degraded'}: "
                                   f"{fb:.0f} rad/s for {w:.0f} commanded", t_us)
             else:
                 ch.since_us = None
+            timing = timing or ch.since_us is not None
+        self._act_timing = timing
 
     def _stuck(self, name: str, value, limit: int, t_us: int) -> None:
         same = self._same.get(name)
-        if same is None or same[0] != value:
+        if same is None:
             self._same[name] = [value, 1]
+            return
+        if same[0] != value:
+            same[0], same[1] = value, 1
             return
         same[1] += 1
         if same[1] >= limit:
@@ -305,6 +316,9 @@ class FailureDetector:
 
     def _imu_axis(self, name: str, value, top: float, t_us: int) -> None:
         a, b, c = value
+        if -top < a < top and -top < b < top and -top < c < top and name not in self._imu_alert:
+            self._stuck(name, value, self._stuck_n, t_us)  # in range, and nothing out of range lately
+            return
         if not (-top < a < top and -top < b < top and -top < c < top):  # NaN or beyond the range: look closer
             finite = -1e30 < a < 1e30 and -1e30 < b < 1e30 and -1e30 < c < 1e30
             self._count_bad(name, not finite, self._imu_bad_n, "off: no valid samples", t_us)
@@ -319,11 +333,11 @@ class FailureDetector:
                 window.popleft()
             if len(window) >= 5:
                 self._declare(name, f"{name} garbage: samples beyond the sensor's range", t_us)
-        same = self._same.get(name)
-        if same is None or same[0] != value:
-            self._same[name] = [value, 1]
+        if self._bad.get(name) or window:
+            self._imu_alert.add(name)
         else:
-            self._stuck(name, value, self._stuck_n, t_us)
+            self._imu_alert.discard(name)
+        self._stuck(name, value, self._stuck_n, t_us)
 
     def _sensors(self, frame, t_us: int, counters: dict) -> None:
         stuck_n = self._stuck_n
@@ -342,16 +356,23 @@ class FailureDetector:
         seen = self._seen
         for name in fresh:
             seen[name] = t_us
-        if len(fresh) < len(seen):  # a sensor seen before is silent this frame: since when?
-            tout_us = self._tout_us
+        tout_us = self._tout_us
+        if t_us - self._oldest_seen_us > tout_us:  # a sensor may have been silent too long: which?
+            oldest = t_us
             for name in _SENSORS:
-                if name in seen and name not in fresh and name not in failed and t_us - seen[name] > tout_us:
-                    self._declare(name, f"{name} off: no data for {(t_us - seen[name]) * 1e-6:.2f} s", t_us)
+                if name in seen and name not in failed:
+                    last = seen[name]
+                    if t_us - last > tout_us:
+                        self._declare(name, f"{name} off: no data for {(t_us - last) * 1e-6:.2f} s", t_us)
+                    elif last < oldest:
+                        oldest = last
+            self._oldest_seen_us = oldest  # a lower bound from now on: the sensors' last samples only get newer
         if not fresh:
             return
         if mag and "mag" not in failed:
             self._stuck("mag", frame.mag_frd_gauss, stuck_n, t_us)
-            norm = math.sqrt(sum(v * v for v in frame.mag_frd_gauss))
+            x, y, z = frame.mag_frd_gauss
+            norm = math.sqrt(x * x + y * y + z * z)
             self._count_bad("mag", not (_MAG_RANGE[0] < norm < _MAG_RANGE[1]), self._gate_n,
                             "garbage: field out of range", t_us)
         if baro and "baro" not in failed:

@@ -27,6 +27,7 @@ from firmware_py.interface.flight_record import AUTOPILOT_COLUMNS, MODE_CODES, C
 from firmware_py.interface.geodesy import Home
 from firmware_py.interface.messages import ActuatorCommand, SensorFrame
 from firmware_py.interface.scenario import Scenario
+from firmware_py.commander import Mode
 
 if TYPE_CHECKING:
     from firmware_py.hil_link import FlightSoftware
@@ -41,6 +42,7 @@ FALL_S = 3.0
 _NAN3 = (math.nan, math.nan, math.nan)
 _UNKNOWN_MODE = 99
 _MISSION_CODE = MODE_CODES["mission"]
+_MISSION_MODE = Mode.MISSION
 
 
 class ScenarioScript:
@@ -81,7 +83,10 @@ class ScenarioScript:
         ap = software.autopilot
         commander = ap.commander
         t_us = frame.time_us
-        if self.phase != "done":
+        phase = self.phase
+        if phase == "mission" and commander.mode is _MISSION_MODE:  # flying the mission: nothing to decide
+            self._landed_before = commander.landed
+        elif phase != "done":
             self._advance(software, ap, commander, t_us * 1e-6)
         est = ap.estimate
         if est is not None and est.time_us >= self._next_battery_us:
@@ -91,8 +96,7 @@ class ScenarioScript:
         if mode is None:
             mode = self._modes[commander.mode] = MODE_CODES.get(commander.mode.value, _UNKNOWN_MODE)
         seq = commander.mission[commander.mission_leg].index if mode == _MISSION_CODE and commander.mission else -1
-        failsafes = commander.active_failsafes
-        mask = failsafe_mask(failsafes) if failsafes else 0
+        mask = failsafe_mask(commander.active_failsafes) if commander.in_failsafe else 0
         if est is not None and ref is not None:
             self._extend((t_us * 1e-6, *ref.position, *est.position_ned_m, *est.velocity_ned_m_s, *est.euler_rad, mode,
                           seq, mask))

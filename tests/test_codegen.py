@@ -35,7 +35,7 @@ def _compiler() -> str | None:
 def test_every_generated_extension_is_declared_with_a_generator():
     assert {e["name"] for e in EXTENSIONS} == {
         "firmware_py.interface._wire_native", "firmware_py.control._native", "firmware_py.estimation._native",
-        "firmware_py.navigation._native", "sitl._native", "sitl._sensors_native"}
+        "firmware_py.navigation._native", "firmware_py._detection_native", "sitl._native", "sitl._sensors_native"}
     for e in EXTENSIONS:
         extension = importlib.import_module(e["generator"]).EXTENSION
         assert extension.module == e["name"] and extension.source == ROOT / e["source"]

@@ -8,10 +8,10 @@
 #include <math.h>
 #include <string.h>
 
-static const char SOURCE_DIGEST[] = "da73249d5af35067cc478c1abf23fb0f31a7478984c5b8eeca1e81720cc2011b";
+static const char SOURCE_DIGEST[] = "e72a83457ea2cb28cf3fe81c5566e372f8499cfe3161eef29d522e4ae0acff12";
 
-static PyObject *names[6];  /* attribute names, interned at import */
-static const char *const name_text[6] = {"angular_velocity_frd_rad_s", "specific_force_imu_frd_m_s2", "mass_position_m", "rotor_speed_rad_s", "quaternion_wxyz", "position_ned_m"};
+static PyObject *names[8];  /* attribute names, interned at import */
+static const char *const name_text[8] = {"angular_velocity_frd_rad_s", "specific_force_imu_frd_m_s2", "mass_position_m", "rotor_speed_rad_s", "quaternion_wxyz", "velocity_ned_m_s", "time_s", "position_ned_m"};
 
 /* A tuple of the n doubles x (a new reference), or NULL with an exception set. */
 static inline PyObject *double_tuple(const double *x, int n)
@@ -199,55 +199,197 @@ static PyObject *build_record(Record *r, PyObject **values)
     return result;
 }
 
-#define IMU_IN 51
+#define INTERVAL_IN 51
+#define INTERVAL_OUT 12
+static void interval(const double *restrict in, double *restrict out)
+{
+    const double t0 = in[38] * in[26];
+    const double t1 = in[39] * in[25];
+    const double t2 = t0 - t1;
+    const double t3 = in[39] * in[24];
+    const double t4 = in[37] * in[26];
+    const double t5 = t3 - t4;
+    const double t6 = in[37] * in[25];
+    const double t7 = in[38] * in[24];
+    const double t8 = t6 - t7;
+    const double t9 = in[42] * t8;
+    const double t10 = in[43] * t5;
+    const double t11 = t9 - t10;
+    const double t12 = 2.0 * t11;
+    const double t13 = in[43] * t2;
+    const double t14 = in[41] * t8;
+    const double t15 = t13 - t14;
+    const double t16 = 2.0 * t15;
+    const double t17 = in[41] * t5;
+    const double t18 = in[42] * t2;
+    const double t19 = t17 - t18;
+    const double t20 = 2.0 * t19;
+    const double t21 = in[44] + t2;
+    const double t22 = in[40] * t12;
+    const double t23 = t21 + t22;
+    const double t24 = in[42] * t20;
+    const double t25 = in[43] * t16;
+    const double t26 = t24 - t25;
+    const double t27 = t23 + t26;
+    const double t28 = in[45] + t5;
+    const double t29 = in[40] * t16;
+    const double t30 = t28 + t29;
+    const double t31 = in[43] * t12;
+    const double t32 = in[41] * t20;
+    const double t33 = t31 - t32;
+    const double t34 = t30 + t33;
+    const double t35 = in[46] + t8;
+    const double t36 = in[40] * t20;
+    const double t37 = t35 + t36;
+    const double t38 = in[41] * t16;
+    const double t39 = in[42] * t12;
+    const double t40 = t38 - t39;
+    const double t41 = t37 + t40;
+    const int t42 = in[36] > 0.5;
+    const int t43 = in[47] > in[35];
+    const int t44 = t42 && t43;
+    const double t45 = in[47] - in[35];
+    const double t46 = t44 ? t45 : 1.0;
+    const double t47 = 1.0 / t46;
+    const double t48 = t27 - in[28];
+    const double t49 = t48 * t47;
+    const double t50 = t34 - in[29];
+    const double t51 = t50 * t47;
+    const double t52 = t41 - in[30];
+    const double t53 = t52 * t47;
+    const double t54 = t53 - in[27];
+    const double t55 = in[31] * in[40];
+    const double t56 = in[32] * in[41];
+    const double t57 = t55 + t56;
+    const double t58 = in[33] * in[42];
+    const double t59 = t57 + t58;
+    const double t60 = in[34] * in[43];
+    const double t61 = t59 + t60;
+    const int t62 = t61 < 0.0;
+    const double t63 = -in[31];
+    const double t64 = t62 ? t63 : in[31];
+    const double t65 = -in[32];
+    const double t66 = t62 ? t65 : in[32];
+    const double t67 = -in[33];
+    const double t68 = t62 ? t67 : in[33];
+    const double t69 = -in[34];
+    const double t70 = t62 ? t69 : in[34];
+    const double t71 = t64 + in[40];
+    const double t72 = t66 + in[41];
+    const double t73 = t68 + in[42];
+    const double t74 = t70 + in[43];
+    const double t75 = t71 * t71;
+    const double t76 = t72 * t72;
+    const double t77 = t75 + t76;
+    const double t78 = t73 * t73;
+    const double t79 = t77 + t78;
+    const double t80 = t74 * t74;
+    const double t81 = t79 + t80;
+    const double t82 = sqrt(t81);
+    const double t83 = 1.0 / t82;
+    const double t84 = t71 * t83;
+    const double t85 = -t72;
+    const double t86 = t85 * t83;
+    const double t87 = -t73;
+    const double t88 = t87 * t83;
+    const double t89 = -t74;
+    const double t90 = t89 * t83;
+    const double t91 = t88 * t54;
+    const double t92 = t90 * t51;
+    const double t93 = t91 - t92;
+    const double t94 = 2.0 * t93;
+    const double t95 = t90 * t49;
+    const double t96 = t86 * t54;
+    const double t97 = t95 - t96;
+    const double t98 = 2.0 * t97;
+    const double t99 = t86 * t51;
+    const double t100 = t88 * t49;
+    const double t101 = t99 - t100;
+    const double t102 = 2.0 * t101;
+    const double t103 = t84 * t94;
+    const double t104 = t49 + t103;
+    const double t105 = t88 * t102;
+    const double t106 = t90 * t98;
+    const double t107 = t105 - t106;
+    const double t108 = t104 + t107;
+    const double t109 = t84 * t98;
+    const double t110 = t51 + t109;
+    const double t111 = t90 * t94;
+    const double t112 = t86 * t102;
+    const double t113 = t111 - t112;
+    const double t114 = t110 + t113;
+    const double t115 = t84 * t102;
+    const double t116 = t54 + t115;
+    const double t117 = t86 * t98;
+    const double t118 = t88 * t94;
+    const double t119 = t117 - t118;
+    const double t120 = t116 + t119;
+    const double t121 = t44 ? t108 : in[48];
+    const double t122 = t44 ? t114 : in[49];
+    const double t123 = t44 ? t120 : in[50];
+    out[0] = t121;
+    out[1] = t122;
+    out[2] = t123;
+    out[3] = t27;
+    out[4] = t34;
+    out[5] = t41;
+    out[6] = in[40];
+    out[7] = in[41];
+    out[8] = in[42];
+    out[9] = in[43];
+    out[10] = in[47];
+    out[11] = 1.0;
+}
+
+#define IMU_IN 64
 #define IMU_OUT 16
 static void imu(const double *restrict in, double *restrict out)
 {
-    const double t0 = sqrt(in[24]);
+    const double t0 = sqrt(in[37]);
     const double t1 = in[6] / t0;
     const double t2 = in[7] * t0;
     const double t3 = in[8] / t0;
     const double t4 = in[9] * t0;
-    const double t5 = t2 * in[38];
+    const double t5 = t2 * in[51];
     const double t6 = in[0] + t5;
-    const double t7 = t2 * in[39];
+    const double t7 = t2 * in[52];
     const double t8 = in[1] + t7;
-    const double t9 = t2 * in[40];
+    const double t9 = t2 * in[53];
     const double t10 = in[2] + t9;
-    const double t11 = t4 * in[44];
+    const double t11 = t4 * in[57];
     const double t12 = in[3] + t11;
-    const double t13 = t4 * in[45];
+    const double t13 = t4 * in[58];
     const double t14 = in[4] + t13;
-    const double t15 = t4 * in[46];
+    const double t15 = t4 * in[59];
     const double t16 = in[5] + t15;
-    const double t17 = in[28] + t12;
-    const double t18 = t3 * in[41];
+    const double t17 = in[41] + t12;
+    const double t18 = t3 * in[54];
     const double t19 = t17 + t18;
-    const double t20 = in[29] + t14;
-    const double t21 = t3 * in[42];
+    const double t20 = in[42] + t14;
+    const double t21 = t3 * in[55];
     const double t22 = t20 + t21;
-    const double t23 = in[30] + t16;
-    const double t24 = t3 * in[43];
+    const double t23 = in[43] + t16;
+    const double t24 = t3 * in[56];
     const double t25 = t23 + t24;
-    const double t26 = in[25] + t6;
-    const double t27 = t1 * in[35];
+    const double t26 = in[38] + t6;
+    const double t27 = t1 * in[48];
     const double t28 = t26 + t27;
-    const double t29 = in[26] + t8;
-    const double t30 = t1 * in[36];
+    const double t29 = in[39] + t8;
+    const double t30 = t1 * in[49];
     const double t31 = t29 + t30;
-    const double t32 = in[27] + t10;
-    const double t33 = t1 * in[37];
+    const double t32 = in[40] + t10;
+    const double t33 = t1 * in[50];
     const double t34 = t32 + t33;
-    const double t35 = in[10] * in[47];
-    const double t36 = in[31] + t35;
-    const double t37 = in[10] * in[48];
-    const double t38 = in[32] + t37;
-    const double t39 = in[11] * in[49];
-    const double t40 = in[33] + t39;
+    const double t35 = in[10] * in[60];
+    const double t36 = in[44] + t35;
+    const double t37 = in[10] * in[61];
+    const double t38 = in[45] + t37;
+    const double t39 = in[11] * in[62];
+    const double t40 = in[46] + t39;
     const int t41 = t40 > 0.0;
     const double t42 = t41 ? t40 : 0.0;
-    const double t43 = in[11] * in[50];
-    const double t44 = in[34] + t43;
+    const double t43 = in[11] * in[63];
+    const double t44 = in[47] + t43;
     const int t45 = t44 > 0.0;
     const double t46 = t45 ? t44 : 0.0;
     out[0] = t6;
@@ -268,19 +410,19 @@ static void imu(const double *restrict in, double *restrict out)
     out[15] = t46;
 }
 
-#define MAG_IN 31
+#define MAG_IN 44
 #define MAG_OUT 3
 static void mag(const double *restrict in, double *restrict out)
 {
-    const double t0 = in[25] * in[25];
-    const double t1 = in[26] * in[26];
-    const double t2 = in[27] * in[27];
-    const double t3 = in[25] * in[26];
-    const double t4 = in[25] * in[27];
-    const double t5 = in[26] * in[27];
-    const double t6 = in[24] * in[25];
-    const double t7 = in[24] * in[26];
-    const double t8 = in[24] * in[27];
+    const double t0 = in[38] * in[38];
+    const double t1 = in[39] * in[39];
+    const double t2 = in[40] * in[40];
+    const double t3 = in[38] * in[39];
+    const double t4 = in[38] * in[40];
+    const double t5 = in[39] * in[40];
+    const double t6 = in[37] * in[38];
+    const double t7 = in[37] * in[39];
+    const double t8 = in[37] * in[40];
     const double t9 = t1 + t2;
     const double t10 = 2.0 * t9;
     const double t11 = 1.0 - t10;
@@ -318,27 +460,27 @@ static void mag(const double *restrict in, double *restrict out)
     const double t43 = t29 * in[14];
     const double t44 = t42 + t43;
     const double t45 = t34 + in[15];
-    const double t46 = in[18] * in[28];
+    const double t46 = in[18] * in[41];
     const double t47 = t45 + t46;
     const double t48 = t39 + in[16];
-    const double t49 = in[18] * in[29];
+    const double t49 = in[18] * in[42];
     const double t50 = t48 + t49;
     const double t51 = t44 + in[17];
-    const double t52 = in[18] * in[30];
+    const double t52 = in[18] * in[43];
     const double t53 = t51 + t52;
     out[0] = t47;
     out[1] = t50;
     out[2] = t53;
 }
 
-#define POSE_IN 37
+#define POSE_IN 50
 #define POSE_OUT 7
 static void pose(const double *restrict in, double *restrict out)
 {
     const double t0 = 0.5 * in[20];
-    const double t1 = t0 * in[34];
-    const double t2 = t0 * in[35];
-    const double t3 = t0 * in[36];
+    const double t1 = t0 * in[47];
+    const double t2 = t0 * in[48];
+    const double t3 = t0 * in[49];
     const double t4 = t1 * t1;
     const double t5 = 1.0 + t4;
     const double t6 = t2 * t2;
@@ -347,42 +489,42 @@ static void pose(const double *restrict in, double *restrict out)
     const double t9 = t7 + t8;
     const double t10 = sqrt(t9);
     const double t11 = 1.0 / t10;
-    const double t12 = in[19] * in[31];
-    const double t13 = in[24] + t12;
-    const double t14 = in[19] * in[32];
-    const double t15 = in[25] + t14;
-    const double t16 = in[19] * in[33];
-    const double t17 = in[26] + t16;
+    const double t12 = in[19] * in[44];
+    const double t13 = in[37] + t12;
+    const double t14 = in[19] * in[45];
+    const double t15 = in[38] + t14;
+    const double t16 = in[19] * in[46];
+    const double t17 = in[39] + t16;
     const double t18 = t1 * t11;
     const double t19 = t2 * t11;
     const double t20 = t3 * t11;
-    const double t21 = in[27] * t11;
-    const double t22 = in[28] * t18;
+    const double t21 = in[40] * t11;
+    const double t22 = in[41] * t18;
     const double t23 = t21 - t22;
-    const double t24 = in[29] * t19;
+    const double t24 = in[42] * t19;
     const double t25 = t23 - t24;
-    const double t26 = in[30] * t20;
+    const double t26 = in[43] * t20;
     const double t27 = t25 - t26;
-    const double t28 = in[27] * t18;
-    const double t29 = in[28] * t11;
+    const double t28 = in[40] * t18;
+    const double t29 = in[41] * t11;
     const double t30 = t28 + t29;
-    const double t31 = in[29] * t20;
+    const double t31 = in[42] * t20;
     const double t32 = t30 + t31;
-    const double t33 = in[30] * t19;
+    const double t33 = in[43] * t19;
     const double t34 = t32 - t33;
-    const double t35 = in[27] * t19;
-    const double t36 = in[28] * t20;
+    const double t35 = in[40] * t19;
+    const double t36 = in[41] * t20;
     const double t37 = t35 - t36;
-    const double t38 = in[29] * t11;
+    const double t38 = in[42] * t11;
     const double t39 = t37 + t38;
-    const double t40 = in[30] * t18;
+    const double t40 = in[43] * t18;
     const double t41 = t39 + t40;
-    const double t42 = in[27] * t20;
-    const double t43 = in[28] * t19;
+    const double t42 = in[40] * t20;
+    const double t43 = in[41] * t19;
     const double t44 = t42 + t43;
-    const double t45 = in[29] * t18;
+    const double t45 = in[42] * t18;
     const double t46 = t44 - t45;
-    const double t47 = in[30] * t11;
+    const double t47 = in[43] * t11;
     const double t48 = t46 + t47;
     out[0] = t13;
     out[1] = t15;
@@ -437,6 +579,8 @@ static PyObject *py_frame(PyObject *Py_UNUSED(self), PyObject *const *args, Py_s
     double a_truth__mass_position_m[2];
     double a_truth__rotor_speed_rad_s[2];
     double a_truth__quaternion_wxyz[4];
+    double a_truth__velocity_ned_m_s[3];
+    double a_truth__time_s[1];
     if (get_attribute(args[3], names[0], a_truth__angular_velocity_frd_rad_s, 3, "frame") < 0)
         return NULL;
     if (get_attribute(args[3], names[1], a_truth__specific_force_imu_frd_m_s2, 3, "frame") < 0)
@@ -445,9 +589,13 @@ static PyObject *py_frame(PyObject *Py_UNUSED(self), PyObject *const *args, Py_s
         return NULL;
     if (get_attribute(args[3], names[3], a_truth__rotor_speed_rad_s, 2, "frame") < 0)
         return NULL;
-    if (a_mag_due && get_attribute(args[3], names[4], a_truth__quaternion_wxyz, 4, "frame") < 0)
+    if (get_attribute(args[3], names[4], a_truth__quaternion_wxyz, 4, "frame") < 0)
         return NULL;
-    if (get_doubles(args[0], &a_state_view, 1, 24, "frame", "state") < 0)
+    if (get_attribute(args[3], names[5], a_truth__velocity_ned_m_s, 3, "frame") < 0)
+        return NULL;
+    if (get_attribute(args[3], names[6], a_truth__time_s, 1, "frame") < 0)
+        return NULL;
+    if (get_doubles(args[0], &a_state_view, 1, 37, "frame", "state") < 0)
         goto done;
     if (get_doubles(args[1], &a_block_view, 0, -1, "frame", "block") < 0)
         goto done;
@@ -455,21 +603,30 @@ static PyObject *py_frame(PyObject *Py_UNUSED(self), PyObject *const *args, Py_s
         PyErr_SetString(PyExc_ValueError, "frame: buffer sizes do not match (state, block, row)");
         goto done;
     }
-    double k_imu_in[51], k_imu_out[16];
-    memcpy(k_imu_in + 0, ((double *)a_state_view.buf), 24 * sizeof(double));
-    k_imu_in[24] = a_dt;
-    memcpy(k_imu_in + 25, a_truth__angular_velocity_frd_rad_s, 3 * sizeof(double));
-    memcpy(k_imu_in + 28, a_truth__specific_force_imu_frd_m_s2, 3 * sizeof(double));
-    memcpy(k_imu_in + 31, a_truth__mass_position_m, 2 * sizeof(double));
-    memcpy(k_imu_in + 33, a_truth__rotor_speed_rad_s, 2 * sizeof(double));
-    memcpy(k_imu_in + 35, ((double *)a_block_view.buf) + a_row * 21 + 0, 16 * sizeof(double));
+    double k_interval_in[51], k_interval_out[12];
+    memcpy(k_interval_in + 0, ((double *)a_state_view.buf), 37 * sizeof(double));
+    memcpy(k_interval_in + 37, a_truth__angular_velocity_frd_rad_s, 3 * sizeof(double));
+    memcpy(k_interval_in + 40, a_truth__quaternion_wxyz, 4 * sizeof(double));
+    memcpy(k_interval_in + 44, a_truth__velocity_ned_m_s, 3 * sizeof(double));
+    k_interval_in[47] = (a_truth__time_s)[0];
+    memcpy(k_interval_in + 48, a_truth__specific_force_imu_frd_m_s2, 3 * sizeof(double));
+    interval(k_interval_in, k_interval_out);
+    memcpy(((double *)a_state_view.buf) + 28, k_interval_out + 3, 9 * sizeof(double));
+    double k_imu_in[64], k_imu_out[16];
+    memcpy(k_imu_in + 0, ((double *)a_state_view.buf), 37 * sizeof(double));
+    k_imu_in[37] = a_dt;
+    memcpy(k_imu_in + 38, a_truth__angular_velocity_frd_rad_s, 3 * sizeof(double));
+    memcpy(k_imu_in + 41, k_interval_out, 3 * sizeof(double));
+    memcpy(k_imu_in + 44, a_truth__mass_position_m, 2 * sizeof(double));
+    memcpy(k_imu_in + 46, a_truth__rotor_speed_rad_s, 2 * sizeof(double));
+    memcpy(k_imu_in + 48, ((double *)a_block_view.buf) + a_row * 21 + 0, 16 * sizeof(double));
     imu(k_imu_in, k_imu_out);
     memcpy(((double *)a_state_view.buf) + 0, k_imu_out, 6 * sizeof(double));
-    double k_mag_in[31], k_mag_out[3];
+    double k_mag_in[44], k_mag_out[3];
     if (a_mag_due) {
-        memcpy(k_mag_in + 0, ((double *)a_state_view.buf), 24 * sizeof(double));
-        memcpy(k_mag_in + 24, a_truth__quaternion_wxyz, 4 * sizeof(double));
-        memcpy(k_mag_in + 28, ((double *)a_block_view.buf) + a_row * 21 + 16, 3 * sizeof(double));
+        memcpy(k_mag_in + 0, ((double *)a_state_view.buf), 37 * sizeof(double));
+        memcpy(k_mag_in + 37, a_truth__quaternion_wxyz, 4 * sizeof(double));
+        memcpy(k_mag_in + 41, ((double *)a_block_view.buf) + a_row * 21 + 16, 3 * sizeof(double));
         mag(k_mag_in, k_mag_out);
         memcpy(((double *)a_state_view.buf) + 21, k_mag_out, 3 * sizeof(double));
     }
@@ -516,11 +673,11 @@ static PyObject *py_pose_sample(PyObject *Py_UNUSED(self), PyObject *const *args
         return NULL;
     double a_truth__position_ned_m[3];
     double a_truth__quaternion_wxyz[4];
-    if (get_attribute(args[1], names[5], a_truth__position_ned_m, 3, "pose_sample") < 0)
+    if (get_attribute(args[1], names[7], a_truth__position_ned_m, 3, "pose_sample") < 0)
         return NULL;
     if (get_attribute(args[1], names[4], a_truth__quaternion_wxyz, 4, "pose_sample") < 0)
         return NULL;
-    if (get_doubles(args[0], &a_state_view, 0, 24, "pose_sample", "state") < 0)
+    if (get_doubles(args[0], &a_state_view, 0, 37, "pose_sample", "state") < 0)
         goto done;
     if (get_doubles(args[2], &a_events_view, 0, -1, "pose_sample", "events") < 0)
         goto done;
@@ -528,11 +685,11 @@ static PyObject *py_pose_sample(PyObject *Py_UNUSED(self), PyObject *const *args
         PyErr_SetString(PyExc_ValueError, "pose_sample: buffer sizes do not match (state, events, k)");
         goto done;
     }
-    double k_pose_in[37], k_pose_out[7];
-    memcpy(k_pose_in + 0, ((double *)a_state_view.buf), 24 * sizeof(double));
-    memcpy(k_pose_in + 24, a_truth__position_ned_m, 3 * sizeof(double));
-    memcpy(k_pose_in + 27, a_truth__quaternion_wxyz, 4 * sizeof(double));
-    memcpy(k_pose_in + 31, ((double *)a_events_view.buf) + a_k * 1 + 0, 6 * sizeof(double));
+    double k_pose_in[50], k_pose_out[7];
+    memcpy(k_pose_in + 0, ((double *)a_state_view.buf), 37 * sizeof(double));
+    memcpy(k_pose_in + 37, a_truth__position_ned_m, 3 * sizeof(double));
+    memcpy(k_pose_in + 40, a_truth__quaternion_wxyz, 4 * sizeof(double));
+    memcpy(k_pose_in + 44, ((double *)a_events_view.buf) + a_k * 1 + 0, 6 * sizeof(double));
     pose(k_pose_in, k_pose_out);
     result = build_record(&record_1, (PyObject *[]){
         Py_NewRef(args[4]),
@@ -587,7 +744,7 @@ static struct PyModuleDef module = {
 
 PyMODINIT_FUNC PyInit__sensors_native(void)
 {
-    for (int i = 0; i < 6; i++) {
+    for (int i = 0; i < 8; i++) {
         if (names[i] == NULL && (names[i] = PyUnicode_InternFromString(name_text[i])) == NULL)
             return NULL;
     }

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 import random
+from array import array
 from dataclasses import dataclass, field
 
 __all__ = ["Gust", "Wind", "WindConfig"]
@@ -98,6 +99,29 @@ class Wind:
         if self._active:
             self._turb = [s * self._rng.gauss(0.0, 1.0) for s in sig]
         self._held: tuple[float, float, float] | None = None  # turbulence without gusts: the value until the update
+        self._series: tuple | None = None  # (held value, steps, its samples) of the last series()
+
+    def series(self, t_s: float, h_s: float, steps: int) -> tuple[array, float]:
+        """:meth:`at` at ``t_s``, ``t_s + h_s``, ... (``steps`` times, the times summed as written).
+
+        Returns the samples as one flat array of doubles (NED triples) and the time after the
+        last; while the turbulence holds its value the same array is returned again.
+        """
+        held = self._held
+        if held is not None:
+            t = t_s
+            for _ in range(steps - 1):
+                t += h_s
+            if t < self._next_update_s:  # every sample is the held one
+                cached = self._series
+                if cached is None or cached[0] is not held or cached[1] != steps:
+                    cached = self._series = (held, steps, array("d", held * steps))
+                return cached[2], t + h_s
+        out, at, t = [], self.at, t_s
+        for _ in range(steps):
+            out.extend(at(t))
+            t += h_s
+        return array("d", out), t
 
     def at(self, t_s: float) -> tuple[float, float, float]:
         """Air velocity (NED, m/s) at time ``t_s``."""

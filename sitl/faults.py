@@ -471,8 +471,12 @@ class FaultySensors:
     def sample(self, truth) -> SensorFrame:
         """Activate the faults due, sample, apply the sensor faults."""
         model = self.model
-        model.update(truth.time_s)
-        return model.apply_frame(self.sensors.sample(truth))
+        if model._pending:
+            model.update(truth.time_s)
+        else:
+            model._time_s = truth.time_s  # what update() does with nothing due (the onset of an injection)
+        frame = self.sensors.sample(truth)
+        return model.apply_frame(frame) if model._sensors else frame
 
     def __getattr__(self, name):
         return getattr(self.sensors, name)

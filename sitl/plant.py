@@ -184,11 +184,7 @@ class Plant:
         t, h = self.time_s, self.dt_s
         constant = self._wind.constant_ned_m_s
         if constant is None:
-            winds, at = [], self._wind.at
-            for _ in range(steps):
-                winds.extend(at(t))
-                t += h
-            self._winds = array("d", winds)
+            self._winds, t = self._wind.series(t, h, steps)
         else:
             for _ in range(steps):
                 t += h

@@ -31,7 +31,7 @@ from firmware_py.interface.messages import PoseFix, SensorFrame
 
 __all__ = [
     "EXTENSION", "FRAME_DRAWS", "N_STATE", "NATIVE", "STATE_FIELDS", "frame", "frame_python", "generate_c", "imu",
-    "mag", "pose", "pose_python", "pose_sample",
+    "imu_motion", "interval", "interval_specific_force", "mag", "pose", "pose_python", "pose_sample",
 ]
 
 log = logging.getLogger(__name__)
@@ -44,11 +44,80 @@ STATE_FIELDS = (
     "gyro_density", "gyro_walk", "accel_density", "accel_walk", "servo_sigma", "rotor_sigma",
     "mag_field_n", "mag_field_e", "mag_field_d", "mag_bias_x", "mag_bias_y", "mag_bias_z", "mag_sigma",
     "pose_position_sigma", "pose_attitude_sigma", "mag_x", "mag_y", "mag_z",
+    # the accelerometer's interval: the IMU position (FRD), gravity, and the IMU point's motion at the
+    # previous frame (velocity NED, attitude), its time and whether there is one
+    "imu_x", "imu_y", "imu_z", "gravity", "before_vn", "before_ve", "before_vd", "before_qw", "before_qx",
+    "before_qy", "before_qz", "before_s", "before_valid",
 )
 N_STATE = len(STATE_FIELDS)
 _HELD_MAG = STATE_FIELDS.index("mag_x")  # the latest magnetometer sample
 _POSE_SIGMA = STATE_FIELDS.index("pose_position_sigma")
+_IMU_AT = STATE_FIELDS.index("imu_x")
+_BEFORE = STATE_FIELDS.index("before_vn")  # 7 values, then before_s and before_valid
 _MAG_DRAW = 16
+
+
+def imu_motion(w, q, v, r) -> tuple:
+    """Velocity of the IMU point (NED) and the attitude: ``(vn, ve, vd, qw, qx, qy, qz)``.
+
+    ``v_imu = v_frame + R (omega x r_imu)`` from the angular velocity ``w`` (FRD), the
+    quaternion ``q`` (body to NED), the frame's velocity ``v`` (NED) and the IMU position ``r``
+    from the frame centre (FRD).
+    """
+    rx, ry, rz = r[0], r[1], r[2]
+    wx, wy, wz = w[0], w[1], w[2]
+    cx, cy, cz = wy * rz - wz * ry, wz * rx - wx * rz, wx * ry - wy * rx
+    qw, qx, qy, qz = q[0], q[1], q[2], q[3]
+    # R c = c + 2 qw (u x c) + 2 u x (u x c), u = (qx, qy, qz)
+    tx, ty, tz = 2.0 * (qy * cz - qz * cy), 2.0 * (qz * cx - qx * cz), 2.0 * (qx * cy - qy * cx)
+    vn, ve, vd = v[0], v[1], v[2]
+    return (vn + cx + qw * tx + (qy * tz - qz * ty), ve + cy + qw * ty + (qz * tx - qx * tz),
+            vd + cz + qw * tz + (qx * ty - qy * tx), qw, qx, qy, qz)
+
+
+def interval_specific_force(before, after, dt_s, gravity_m_s2, ops=FLOAT_OPS) -> tuple:
+    """Mean specific force at the IMU over an interval (FRD), from :func:`imu_motion` at its ends.
+
+    ``R_mid^T (delta v_imu / dt - g)``, ``R_mid`` the attitude half-way (the normalised sum of
+    the two quaternions): what a delta-velocity accelerometer reports, including the velocity
+    steps of the frame (a mass servo changing speed abruptly) that a point sample misses. The
+    rotation over one IMU period is small, so the mid-interval attitude is exact to its square.
+    """
+    vn0, ve0, vd0, aw, ax, ay, az = before[0], before[1], before[2], before[3], before[4], before[5], before[6]
+    vn1, ve1, vd1, bw, bx, by, bz = after[0], after[1], after[2], after[3], after[4], after[5], after[6]
+    k = 1.0 / dt_s
+    fn, fe, fd = (vn1 - vn0) * k, (ve1 - ve0) * k, (vd1 - vd0) * k - gravity_m_s2
+    flip = aw * bw + ax * bx + ay * by + az * bz < 0.0  # the same rotation, the other sign: take the near one
+    where = ops.where
+    aw, ax, ay, az = where(flip, -aw, aw), where(flip, -ax, ax), where(flip, -ay, ay), where(flip, -az, az)
+    qw, qx, qy, qz = aw + bw, ax + bx, ay + by, az + bz
+    n = 1.0 / ops.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+    qw, qx, qy, qz = qw * n, -qx * n, -qy * n, -qz * n  # the conjugate: NED to body
+    tx, ty, tz = 2.0 * (qy * fd - qz * fe), 2.0 * (qz * fn - qx * fd), 2.0 * (qx * fe - qy * fn)
+    return (fn + qw * tx + (qy * tz - qz * ty), fe + qw * ty + (qz * tx - qx * tz),
+            fd + qw * tz + (qx * ty - qy * tx))
+
+
+def interval(s, w, q, v, t, f, ops=FLOAT_OPS) -> tuple:
+    """The accelerometer's input of a frame, and the state of the next interval.
+
+    The interval-mean specific force (:func:`interval_specific_force`) since the motion held in
+    ``s`` (``before_*``), or the instantaneous specific force ``f`` of the truth when there is no
+    earlier frame or time did not advance (a restart).
+
+    Returns
+    -------
+    tuple
+        12 values: the specific force (3), then what goes into ``s`` from ``before_vn``: the IMU
+        point's motion now (7), the time ``t`` and 1 (there is a frame before the next).
+    """
+    motion = imu_motion(w, q, v, s[_IMU_AT:_IMU_AT + 3])
+    before_s = s[_BEFORE + 7]
+    valid = (s[_BEFORE + 8] > 0.5) & (t > before_s)
+    where = ops.where
+    dt = where(valid, t - before_s, 1.0)
+    fi = interval_specific_force(s[_BEFORE:_BEFORE + 7], motion, dt, s[_IMU_AT + 3], ops)
+    return (where(valid, fi[0], f[0]), where(valid, fi[1], f[1]), where(valid, fi[2], f[2]), *motion, t, 1.0)
 
 
 def imu(s, dt, w, f, m, o, n, k=0, ops=FLOAT_OPS) -> tuple:
@@ -154,9 +223,13 @@ def frame_python(state, block, row: int, truth, dt: float, t_us: int, mag_due: b
     if len(state) != N_STATE or row < 0 or len(block) < (row + 1) * FRAME_DRAWS:
         raise ValueError("frame: buffer sizes do not match (state, block, row)")
     k = row * FRAME_DRAWS
+    w = truth.angular_velocity_frd_rad_s
+    out = interval(state, w, truth.quaternion_wxyz, truth.velocity_ned_m_s, float(truth.time_s),
+                   truth.specific_force_imu_frd_m_s2)
+    for j in range(9):
+        state[_BEFORE + j] = out[3 + j]
     (state[0], state[1], state[2], state[3], state[4], state[5], a0, a1, a2, g0, g1, g2, s0, s1, r0,
-     r1) = imu(state, dt, truth.angular_velocity_frd_rad_s, truth.specific_force_imu_frd_m_s2, truth.mass_position_m,
-               truth.rotor_speed_rad_s, block, k)
+     r1) = imu(state, dt, w, out[:3], truth.mass_position_m, truth.rotor_speed_rad_s, block, k)
     h = _HELD_MAG
     if mag_due:
         state[h], state[h + 1], state[h + 2] = mag(state, truth.quaternion_wxyz, block, k)
@@ -191,6 +264,16 @@ def _imu_flat(v, ops):
     return imu(v, v[_S], w, f, m, o, v, _IMU_TRUTH[-1], ops)
 
 
+_INTERVAL_TRUTH = (("angular_velocity_frd_rad_s", 3), ("quaternion_wxyz", 4), ("velocity_ned_m_s", 3),
+                   ("time_s", 1), ("specific_force_imu_frd_m_s2", 3))
+"""The truth the accelerometer's interval reads, in the order :func:`interval` takes it."""
+
+
+def _interval_flat(v, ops):
+    w, q, vel, t, f = (v[_S:_S + 3], v[_S + 3:_S + 7], v[_S + 7:_S + 10], v[_S + 10], v[_S + 11:_S + 14])
+    return interval(v, w, q, vel, t, f, ops)
+
+
 def _mag_flat(v, ops):
     return mag(v, v[_S:_S + 4], v, _S + 4 - _MAG_DRAW)
 
@@ -215,7 +298,8 @@ EXTENSION = b.Extension(
     header="""Generated by `python -m firmware_py.codegen` from sitl/sensor_kernel.py: do not edit.
 Compile without floating-point contraction (-ffp-contract=off) so that the results are
 bit-identical to the interpreted sensor arithmetic.""",
-    kernels=(b.Kernel("imu", _imu_flat, _IMU_TRUTH[-1] + _MAG_DRAW), b.Kernel("mag", _mag_flat, _S + 4 + 3),
+    kernels=(b.Kernel("interval", _interval_flat, _S + 14), b.Kernel("imu", _imu_flat, _IMU_TRUTH[-1] + _MAG_DRAW),
+             b.Kernel("mag", _mag_flat, _S + 4 + 3),
              b.Kernel("pose", _pose_flat, _S + 3 + 4 + _POSE_DRAWS)),
     functions=(
         b.Function(
@@ -224,12 +308,15 @@ bit-identical to the interpreted sensor arithmetic.""",
             "of block row `row`, a new magnetometer sample in state if mag_due; the frame holds t_us, the\n"
             "flags, the barometer tuple (pressure, altitude, temperature) and the gps and pose fixes.",
             params=(b.Buffer("state", N_STATE, writable=True), b.Buffer("block"), b.Integer("row"),
-                    b.Attributes("truth", (*_TRUTH_READ, ("quaternion_wxyz", 4)), only_when=("quaternion_wxyz",),
-                                 when="mag_due"),
+                    b.Attributes("truth", (*_TRUTH_READ, ("quaternion_wxyz", 4), ("velocity_ned_m_s", 3),
+                                           ("time_s", 1))),
                     b.Number("dt"), b.Object("t_us"), b.Flag("mag_due"), b.Object("baro_due"), b.Tuple("baro", 3),
                     b.Object("gps"), b.Object("pose")),
-            calls=(b.Call("imu", (b.Part("state"), b.Part("dt"), *(b.Attr("truth", name) for name, _ in _TRUTH_READ),
-                                  b.Row("block", "row", FRAME_DRAWS, _MAG_DRAW)),
+            calls=(b.Call("interval", (b.Part("state"), *(b.Attr("truth", name) for name, _ in _INTERVAL_TRUTH)),
+                          stores=(("state", _BEFORE, b.Out("interval", 3, 9)),)),
+                   b.Call("imu", (b.Part("state"), b.Part("dt"), b.Attr("truth", "angular_velocity_frd_rad_s"),
+                                  b.Out("interval", 0, 3), b.Attr("truth", "mass_position_m"),
+                                  b.Attr("truth", "rotor_speed_rad_s"), b.Row("block", "row", FRAME_DRAWS, _MAG_DRAW)),
                           stores=(("state", 0, b.Out("imu", 0, 6)),)),
                    b.Call("mag", (b.Part("state"), b.Attr("truth", "quaternion_wxyz"),
                                   b.Row("block", "row", FRAME_DRAWS, 3, _MAG_DRAW)),

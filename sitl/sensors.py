@@ -279,54 +279,22 @@ def preset(name: str, *, perfect: bool = False, **changes: object) -> SensorConf
 def imu_motion(truth: TruthState, imu_frd_m: tuple[float, float, float]) -> tuple[float, ...]:
     """Velocity of the IMU point (NED) and the attitude: ``(vn, ve, vd, qw, qx, qy, qz)``.
 
-    ``v_imu = v_frame + R (omega x r_imu)``, ``r_imu`` the IMU position from the frame centre (FRD).
+    ``v_imu = v_frame + R (omega x r_imu)``, ``r_imu`` the IMU position from the frame centre (FRD)
+    (:func:`sitl.sensor_kernel.imu_motion`, which the sensor kernel runs every frame).
     """
-    rx, ry, rz = imu_frd_m
-    wx, wy, wz = truth.angular_velocity_frd_rad_s
-    cx, cy, cz = wy * rz - wz * ry, wz * rx - wx * rz, wx * ry - wy * rx
-    qw, qx, qy, qz = truth.quaternion_wxyz
-    # R c = c + 2 qw (u x c) + 2 u x (u x c), u = (qx, qy, qz)
-    tx, ty, tz = 2.0 * (qy * cz - qz * cy), 2.0 * (qz * cx - qx * cz), 2.0 * (qx * cy - qy * cx)
-    vn, ve, vd = truth.velocity_ned_m_s
-    return (vn + cx + qw * tx + (qy * tz - qz * ty), ve + cy + qw * ty + (qz * tx - qx * tz),
-            vd + cz + qw * tz + (qx * ty - qy * tx), qw, qx, qy, qz)
+    return sensor_kernel.imu_motion(truth.angular_velocity_frd_rad_s, truth.quaternion_wxyz, truth.velocity_ned_m_s,
+                                    imu_frd_m)
 
 
 def interval_specific_force(before: tuple[float, ...], after: tuple[float, ...], dt_s: float,
                             gravity_m_s2: float) -> tuple[float, float, float]:
     """Mean specific force at the IMU over an interval (FRD), from :func:`imu_motion` at its ends.
 
-    ``R_mid^T (delta v_imu / dt - g)``, ``R_mid`` the attitude half-way (the normalised sum of
-    the two quaternions): what a delta-velocity accelerometer reports, including the velocity
-    steps of the frame (a mass servo changing speed abruptly) that a point sample misses. The
-    rotation over one IMU period is small, so the mid-interval attitude is exact to its square.
+    ``R_mid^T (delta v_imu / dt - g)`` (:func:`sitl.sensor_kernel.interval_specific_force`): what a
+    delta-velocity accelerometer reports, including the velocity steps of the frame (a mass servo
+    changing speed abruptly) that a point sample misses.
     """
-    vn0, ve0, vd0, aw, ax, ay, az = before
-    vn1, ve1, vd1, bw, bx, by, bz = after
-    k = 1.0 / dt_s
-    fn, fe, fd = (vn1 - vn0) * k, (ve1 - ve0) * k, (vd1 - vd0) * k - gravity_m_s2
-    if aw * bw + ax * bx + ay * by + az * bz < 0.0:
-        aw, ax, ay, az = -aw, -ax, -ay, -az
-    qw, qx, qy, qz = aw + bw, ax + bx, ay + by, az + bz
-    n = 1.0 / math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
-    qw, qx, qy, qz = qw * n, -qx * n, -qy * n, -qz * n  # the conjugate: NED to body
-    tx, ty, tz = 2.0 * (qy * fd - qz * fe), 2.0 * (qz * fn - qx * fd), 2.0 * (qx * fe - qy * fn)
-    return (fn + qw * tx + (qy * tz - qz * ty), fe + qw * ty + (qz * tx - qx * tz),
-            fd + qw * tz + (qx * ty - qy * tx))
-
-
-class _ImuInput:
-    """What the frame arithmetic reads of the truth, with the accelerometer's interval-mean specific force."""
-
-    __slots__ = ("angular_velocity_frd_rad_s", "mass_position_m", "quaternion_wxyz", "rotor_speed_rad_s",
-                 "specific_force_imu_frd_m_s2")
-
-    def __init__(self, truth: TruthState, specific_force: tuple[float, float, float]) -> None:
-        self.angular_velocity_frd_rad_s = truth.angular_velocity_frd_rad_s
-        self.specific_force_imu_frd_m_s2 = specific_force
-        self.mass_position_m = truth.mass_position_m
-        self.rotor_speed_rad_s = truth.rotor_speed_rad_s
-        self.quaternion_wxyz = truth.quaternion_wxyz
+    return sensor_kernel.interval_specific_force(before, after, dt_s, gravity_m_s2)
 
 
 class SensorSuite:
@@ -399,6 +367,7 @@ class SensorSuite:
             *c.mag_field_ned_gauss, *mag_bias, k * c.mag_noise_gauss,
             k * p.position_noise_m if p is not None else 0.0, k * p.attitude_noise_rad if p is not None else 0.0,
             0.0, 0.0, 0.0,
+            *self.airframe.imu_position_m, self.airframe.gravity_m_s2, *(0.0,) * 9,  # no frame before the first
         ])
         self._frame = sensor_kernel.frame
         self._pose_sample = sensor_kernel.pose_sample
@@ -407,10 +376,6 @@ class SensorSuite:
         self._baro_walk = k * c.baro_drift_pa_rts
         self._last_us: int | None = None
         self._nominal_dt = 1.0 / c.imu_rate_hz
-        self._imu_m = self.airframe.imu_position_m
-        self._gravity = self.airframe.gravity_m_s2
-        self._imu_before: tuple[float, ...] | None = None  # imu_motion at the previous frame
-        self._imu_before_s = 0.0
 
         self._mag_period_us = max(1, round(1e6 / c.mag_rate_hz))
         self._baro_period_us = max(1, round(1e6 / c.baro_rate_hz))
@@ -489,13 +454,7 @@ class SensorSuite:
         baro_updated = t_us >= self._baro_due_us
         if baro_updated:
             self._sample_baro(truth, t_us, i)
-        motion = imu_motion(truth, self._imu_m)
-        before, t_before = self._imu_before, self._imu_before_s
-        self._imu_before, self._imu_before_s = motion, truth.time_s
-        imu_in = truth
-        if before is not None and truth.time_s > t_before:
-            imu_in = _ImuInput(truth, interval_specific_force(before, motion, truth.time_s - t_before, self._gravity))
-        return self._frame(self._state, self._block, i, imu_in, dt, t_us, mag_updated, baro_updated, self._baro, gps,
+        return self._frame(self._state, self._block, i, truth, dt, t_us, mag_updated, baro_updated, self._baro, gps,
                            pose)
 
     @property

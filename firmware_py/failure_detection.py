@@ -170,7 +170,8 @@ class FailureDetector:
         self._last_us = None
         self._seen: dict[str, int] = {}  # sensor -> time of its last sample
         self._oldest_seen_us = -(1 << 62)  # at most the oldest last sample of a watched sensor
-        self._same: dict[str, list] = {}  # sensor -> [last value, repeats]
+        self._same_imu = ([None, 0], [None, 0])  # gyro, accel: [last value, repeats]
+        self._same: dict[str, list] = {"gyro": self._same_imu[0], "accel": self._same_imu[1]}  # sensor -> the same
         self._bad: dict[str, int] = {}  # sensor -> consecutive bad samples
         self._window: dict[str, deque] = {}  # IMU sensor -> times of its recent out-of-range samples
         self._imu_alert: set[str] = set()  # IMU sensors with out-of-range samples counted or in their window
@@ -309,6 +310,16 @@ class FailureDetector:
 
     def _imu(self, frame, t_us: int) -> None:
         failed = self.failed
+        gyro, accel = frame.gyro_frd_rad_s, frame.accel_frd_m_s2
+        if not (self._imu_alert or "gyro" in failed or "accel" in failed):  # the usual frame: both in range, moving
+            same_g, same_a = self._same_imu
+            (gx, gy, gz), (ax, ay, az) = gyro, accel
+            if (-_GYRO_MAX < gx < _GYRO_MAX and -_GYRO_MAX < gy < _GYRO_MAX and -_GYRO_MAX < gz < _GYRO_MAX
+                    and -_ACCEL_MAX < ax < _ACCEL_MAX and -_ACCEL_MAX < ay < _ACCEL_MAX and -_ACCEL_MAX < az < _ACCEL_MAX
+                    and same_g[0] != gyro and same_a[0] != accel):
+                same_g[0], same_g[1] = gyro, 1
+                same_a[0], same_a[1] = accel, 1
+                return
         if "gyro" not in failed:
             self._imu_axis("gyro", frame.gyro_frd_rad_s, _GYRO_MAX, t_us)
         if "accel" not in failed:

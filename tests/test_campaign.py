@@ -7,6 +7,7 @@ Every process a test starts is started in its own session and killed by its grou
 from __future__ import annotations
 
 import json
+import logging
 import math
 import os
 import signal
@@ -106,10 +107,21 @@ def _worker_profiles() -> bool:
     return bool(dask.config.get("distributed.worker.profile.enabled"))
 
 
-def test_the_local_clusters_workers_do_not_profile(client):
+def _flight_log_levels() -> tuple:
+    import logging
+
+    return tuple(logging.getLogger(name).getEffectiveLevel() for name in ("firmware_py.commander", "sitl.plant"))
+
+
+def test_the_local_clusters_workers_do_not_profile_and_keep_flight_warnings_in_the_rows(client):
     # the profiler samples the flight's stack every 10 ms and keeps a call tree per second: it
     # slowed the runs by about a third and grew each worker by about 90 MB over 1000 runs
     assert set(client.run(_worker_profiles).values()) == {False}
+    # a worker has no log handler: each failsafe of each run would be printed bare on the terminal
+    from gcs.campaign.worker import warm_up
+
+    client.run(warm_up, "sitl.scenario")
+    assert set(client.run(_flight_log_levels).values()) == {(logging.ERROR, logging.ERROR)}
 
 
 @pytest.fixture(scope="module")

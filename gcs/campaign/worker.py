@@ -35,6 +35,9 @@ __all__ = ["check_batch", "fly_batch", "resident_mb", "simulator", "warm_up"]
 log = logging.getLogger(__name__)
 
 _LOADED: dict[str, ModuleType] = {}
+#: Loggers of the flight code, kept to errors in a worker: without a handler there, Python prints
+#: each warning bare on the worker's stderr (every failsafe of every run on the user's terminal).
+_QUIET = ("firmware_py", "sitl")
 
 
 def simulator(name: str) -> ModuleType:
@@ -47,6 +50,8 @@ def simulator(name: str) -> ModuleType:
     """
     module = _LOADED.get(name)
     if module is None:
+        for package in _QUIET:  # a flight's warnings (a failsafe, a disarm in the air) are its result, in its row
+            logging.getLogger(package).setLevel(logging.ERROR)
         module = importlib.import_module(name)
         missing = [f for f in ("fly", "check") if not callable(getattr(module, f, None))]
         if missing:

@@ -354,16 +354,16 @@ class FailureDetector:
         stuck_n = self._stuck_n
         failed = self.failed
         gps, pose, mag, baro = frame.gps, frame.pose, frame.mag_updated, frame.baro_updated
-        fresh = self._fresh_now
+        fresh = self._fresh_now  # in the order of _GATE_KEYS: the rejection checks below declare in it
         fresh.clear()
-        if mag:
-            fresh.append("mag")
-        if baro:
-            fresh.append("baro")
         if gps is not None:
             fresh.append("gps")
         if pose is not None:
             fresh.append("vio")
+        if baro:
+            fresh.append("baro")
+        if mag:
+            fresh.append("mag")
         seen = self._seen
         for name in fresh:
             seen[name] = t_us
@@ -393,11 +393,11 @@ class FailureDetector:
         if pose is not None and "vio" not in failed:
             self._stuck("vio", pose.position_ned_m, max(3, stuck_n // 5), t_us)
         gate_n = self._gate_n
-        for name, keys in _GATE_KEYS.items():
-            if name in failed or name not in fresh:
+        for name in fresh:
+            if name in failed:
                 continue
             total = 0
-            for k in keys:
+            for k in _GATE_KEYS[name]:
                 total += counters.get(k, 0)
             window = self._gated.get(name)
             if window is None:

@@ -149,7 +149,7 @@ class Autopilot:
                 c.reset()
             self.command = _STOP
             return _STOP
-        leg_mode = self.commander.leg_controller
+        leg_mode = commander.leg_controller
         controller = self._controller if leg_mode is None else self._controllers[leg_mode]
         command = controller.update(est, point, dt_s)
         o1, o2 = command.rotor_speed_rad_s

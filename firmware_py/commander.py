@@ -168,7 +168,7 @@ class Commander:
     @property
     def leg_controller(self) -> int | None:
         """The controller the current mission leg asks for (None: SYS_CTRL_MODE's)."""
-        if self.mode is not Mode.MISSION or not 0 <= self.mission_leg < len(self.mission):
+        if self.mode is not _MISSION or not 0 <= self.mission_leg < len(self.mission):
             return None
         return self.mission[self.mission_leg].controller
 

@@ -20,7 +20,8 @@ from firmware_py.interface.messages import ActuatorCommand, SensorFrame, TruthSt
 
 from firmware_py.commander import Commander
 from firmware_py.estimation.state import EstimatorState
-from firmware_py.failure_detection import respond
+from firmware_py.failure_detection import FailureDetector, respond
+from firmware_py.failure_injection import FailureInjection
 from firmware_py.params import ParamStore
 
 __all__ = ["Autopilot"]
@@ -80,9 +81,6 @@ class Autopilot:
         self._last_control_us: int | None = None
         self.frames = 0
         self.control_steps = 0
-        from firmware_py.failure_detection import FailureDetector
-        from firmware_py.failure_injection import FailureInjection
-
         #: MAV_CMD_INJECT_FAILURE requests (docs/faults.md) and the failure detector.
         self.failures = FailureInjection(self.params)
         self.detector = FailureDetector(self.airframe, self.params)

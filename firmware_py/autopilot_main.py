@@ -176,7 +176,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 #: The options a scenario describes itself (with their defaults): refused next to ``--scenario``.
-SCENARIO_DESCRIBES = {"--airframe": None, "--controller": None, "--script": None, "--autopilot": "real"}
+SCENARIO_DESCRIBES = {"--airframe": None, "--controller": None, "--script": None, "--autopilot": "real", "--fault": []}
 
 
 def build_scenario(args: argparse.Namespace, home) -> tuple[FlightSoftware, Airframe]:

@@ -44,6 +44,7 @@ STATE_FIELDS = (
 N_STATE = len(STATE_FIELDS)
 #: Where the step's outputs start in the state (it writes all of them).
 OUTPUTS = STATE_FIELDS.index("servo1_model_m")
+SERVO_GAIN, ROTOR_DECAY, SLEW_STEP, TRAVEL, SERVO_ERROR, ROTOR_RATIO = range(6)
 WATCHED, SERVO_MODEL, SERVO_MODELLED = 6, 10, 12
 ROTOR_MODEL, ROTOR_MODELLED, BEHIND, COMMAND, ROTOR_NOW, RATIO = 14, 16, 18, 20, 22, 24
 #: Rotor models below this speed are not judged (idle, spinning up from rest), rad/s.

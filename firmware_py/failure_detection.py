@@ -150,7 +150,8 @@ class FailureDetector:
         self._slack = float(p["FD_ACT_SLACK"])
         self._servo_slew = self._servo_slew_nominal / self._slack
         st = self._act
-        st[3], st[4], st[5] = self._travel, self._srv_err, max(self._mot_off, self._mot_deg)
+        st[dk.TRAVEL], st[dk.SERVO_ERROR] = self._travel, self._srv_err
+        st[dk.ROTOR_RATIO] = max(self._mot_off, self._mot_deg)
         self._act_dt = None  # the per-frame constants again at the next frame
 
     def reset(self) -> None:
@@ -231,9 +232,9 @@ class FailureDetector:
         if dt != self._act_dt:  # the frame interval sets the models' per-frame decay and slew
             self._act_dt = dt
             slack = self._slack
-            st[0] = 1.0 - math.exp(-dt / (self._servo_tau * slack))
-            st[1] = math.exp(-dt / (self._rotor_tau * slack))
-            st[2] = self._servo_slew * dt
+            st[dk.SERVO_GAIN] = 1.0 - math.exp(-dt / (self._servo_tau * slack))
+            st[dk.ROTOR_DECAY] = math.exp(-dt / (self._rotor_tau * slack))
+            st[dk.SLEW_STEP] = self._servo_slew * dt
         # the slowest servo and rotor that still count as healthy (FD_ACT_SLACK), each started from where it was
         # or where the real one is, whichever is nearer the command (detection_kernel): most frames end here
         if actuator_check(st, frame, command) or self._act_timing:

@@ -40,8 +40,6 @@ class FailureInjection:
         self.outbox: list[Fault] = []
         #: The autopilot's own faults now acting, by (unit, instance).
         self.active: dict[tuple[str, int], Fault] = {}
-        #: Every accepted request, as (vehicle time s, fault), for the logs.
-        self.history: list[tuple[float, str]] = []
         #: Scheduled faults of the autopilot's own units (``--fault``, scenarios), earliest first.
         self.pending: list[Fault] = []
 
@@ -63,14 +61,9 @@ class FailureInjection:
     def due(self, time_s: float) -> None:
         """Apply the scheduled faults due at ``time_s`` (once per frame)."""
         while self.pending and self.pending[0].time_s <= time_s + 1e-9:
-            fault = self.pending.pop(0)
-            key = (fault.unit, fault.instance)
-            if fault.type == "ok":
-                self.active.pop(key, None)
-            else:
-                self.active[key] = fault.at(None)
-            self.history.append((time_s, str(fault.at(None))))
-            log.warning("t = %.3f s: scheduled failure %s", time_s, fault.at(None))
+            fault = self.pending.pop(0).at(None)
+            self._apply(fault)
+            log.warning("t = %.3f s: scheduled failure %s", time_s, fault)
 
     def request(self, fault: Fault, time_s: float = 0.0) -> tuple[int, str]:
         """Decide on one injection; returns (MAV_RESULT, text for STATUSTEXT)."""
@@ -81,18 +74,22 @@ class FailureInjection:
         if problem:
             log.warning("failure injection refused: %s", problem)
             return mavlink.MAV_RESULT_UNSUPPORTED, f"injection refused: {problem}"
-        self.history.append((time_s, str(fault.at(None))))
+        fault = fault.at(None)
         if fault.unit in AUTOPILOT_UNITS:
-            key = (fault.unit, fault.instance)
-            if fault.type == "ok":
-                self.active.pop(key, None)
-            else:
-                self.active[key] = fault
+            self._apply(fault)
         else:
-            self.outbox.append(fault.at(None))
+            self.outbox.append(fault)
         verb = "cleared" if fault.type == "ok" else "injected"
-        log.warning("failure %s: %s", verb, fault.at(None))
-        return mavlink.MAV_RESULT_ACCEPTED, f"failure {verb}: {fault.at(None)}"
+        log.warning("t = %.3f s: failure %s: %s", time_s, verb, fault)
+        return mavlink.MAV_RESULT_ACCEPTED, f"failure {verb}: {fault}"
+
+    def _apply(self, fault: Fault) -> None:
+        """An autopilot fault acts from now (``ok`` clears its unit and instance)."""
+        key = (fault.unit, fault.instance)
+        if fault.type == "ok":
+            self.active.pop(key, None)
+        else:
+            self.active[key] = fault
 
     def take_outbox(self) -> list[Fault]:
         """The vehicle faults to forward now."""

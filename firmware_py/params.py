@@ -17,7 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Iterable
 
-__all__ = ["ParamDef", "ParamError", "ParamStore", "all_param_defs"]
+__all__ = ["ParamDef", "ParamError", "ParamStore", "all_param_defs", "param_defaults"]
 
 log = logging.getLogger(__name__)
 
@@ -109,6 +109,11 @@ def all_param_defs(modules: Iterable[str] = PARAM_MODULES) -> tuple[ParamDef, ..
             seen.add(definition.name)
             defs.append(definition)
     return tuple(defs)
+
+
+def param_defaults(modules: Iterable[str] = PARAM_MODULES) -> dict[str, float | int]:
+    """Every declared parameter's default value, by name (what a fresh autopilot holds)."""
+    return {d.name: d.default for d in all_param_defs(modules)}
 
 
 class ParamStore:

@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import Any, Callable, Mapping
 
 from firmware_py.mavlink.dialect import mavlink
-from firmware_py.params import all_param_defs
+from firmware_py.params import param_defaults
 
 from .connection import Connection, FlightAborted, GcsError, VehicleLost, WaitTimeout
 from .events import failure_reason, flight_events
@@ -51,7 +51,7 @@ log = logging.getLogger(__name__)
 CONTROLLER_MODES = {"lqr": 0, "paper": 1}
 
 #: The autopilot's parameter defaults (name -> value), for timing a flight with the parameters it will have.
-PARAM_DEFAULTS: Mapping[str, float] = {d.name: d.default for d in all_param_defs()}
+PARAM_DEFAULTS: Mapping[str, float] = param_defaults()
 
 #: Telemetry rates (Hz of vehicle time) requested for the flight: the reference and the estimate
 #: at the ground-truth rate, so that the table's sample-and-hold compares samples of the same

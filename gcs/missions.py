@@ -444,11 +444,10 @@ def check_mission(items: Sequence[MissionItem], params: Mapping[str, float] | No
     from firmware_py.interface.airframe import reference_airframe
     from firmware_py.mavlink.mission_items import MissionError
     from firmware_py.navigation.mission_plan import preflight_check
-    from firmware_py.params import all_param_defs
+    from firmware_py.params import param_defaults
 
     airframe = airframe if airframe is not None else reference_airframe()
-    values = {d.name: d.default for d in all_param_defs()}
-    values.update(params or {})
+    values = {**param_defaults(), **(params or {})}
     height = getattr(airframe, "gear_height_m", DEFAULT_HOME_HEIGHT_M) if home_height_m is None else home_height_m
     try:
         preflight_check(items, values, airframe, (0.0, 0.0, -float(height)), hint=hint)
@@ -516,11 +515,10 @@ def planned_duration_s(items: Sequence[MissionItem], params: Mapping[str, float]
     from firmware_py.interface.airframe import reference_airframe
     from firmware_py.mavlink.mission_items import MissionError
     from firmware_py.navigation.mission_plan import planned_duration_s as plan_duration
-    from firmware_py.params import all_param_defs
+    from firmware_py.params import param_defaults
 
     airframe = airframe if airframe is not None else reference_airframe()
-    values = {d.name: d.default for d in all_param_defs()}
-    values.update(params or {})
+    values = {**param_defaults(), **(params or {})}
     height = getattr(airframe, "gear_height_m", DEFAULT_HOME_HEIGHT_M) if home_height_m is None else home_height_m
     try:
         return plan_duration(items, values, airframe, (0.0, 0.0, -float(height)))

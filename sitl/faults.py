@@ -221,7 +221,13 @@ class FaultModel:
         return True
 
     # ------------------------------------------------------------------ actuators
-    def physics_command(self, command, state, consts, params, step, truth, h: float) -> tuple:
+    @property
+    def needs_truth(self) -> bool:
+        """True while a limp servo acts: :meth:`physics_command` then reads the truth (the masses' inertial force)."""
+        return any(unit == "servo" and entry[0].type not in ("stuck", "slow")
+                   for (unit, _), entry in self._actuators.items())
+
+    def physics_command(self, command, state, params, step, truth, h: float) -> tuple:
         """The set-points ``(omega1, omega2, chi, ups)`` to hold over the next physics step.
 
         Parameters
@@ -230,13 +236,11 @@ class FaultModel:
             The sanitised command of the autopilot.
         state : sequence
             The plant's state row (actuator state at 13..16).
-        consts : sequence
-            Unused here, for symmetry with the kernel's buffers.
         params : sitl.dynamics.DynamicsParams
         step : sitl.actuators.StepConstants
             Of the physics step ``h``.
-        truth : TruthState
-            Now (the limp masses' inertial force).
+        truth : TruthState or None
+            Now (the limp masses' inertial force): needed only while :attr:`needs_truth`.
         h : float
         """
         om1, om2, chi, ups = command

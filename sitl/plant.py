@@ -211,10 +211,11 @@ class Plant:
         consts, state, winds = self._consts, self._state, self._winds
         p, sc, h, t = self.params, self._step_consts, self.dt_s, self.time_s
         at = _CMD_AT
+        needs_truth = faults.needs_truth
         for i in range(steps):
             row = winds[3 * i:3 * i + 3]
-            truth = kernel.truth(consts, state, row, 0, t, TruthState)
-            cmd = faults.physics_command(self._cmd, state, consts, p, sc, truth, h)
+            truth = kernel.truth(consts, state, row, 0, t, TruthState) if needs_truth else None
+            cmd = faults.physics_command(self._cmd, state, p, sc, truth, h)
             consts[at], consts[at + 1], consts[at + 2], consts[at + 3] = cmd
             if kernel.run(consts, state, row, 1) < 1:
                 return i

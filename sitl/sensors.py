@@ -6,7 +6,7 @@ A :class:`SensorSuite` turns the plant's :class:`~firmware_py.interface.messages
 ``truth.time_s`` when the slower sensors are due:
 
 * IMU, every frame: accelerometer = the mean specific force at the IMU over the interval
-  since the previous frame (:func:`interval_specific_force`: the change of the IMU point's
+  since the previous frame (:func:`sitl.sensor_kernel.interval_specific_force`: the change of the IMU point's
   velocity, as a delta-velocity IMU integrates it; the first frame takes the plant's
   instantaneous ``truth.specific_force_imu_frd_m_s2``) and gyroscope =
   ``truth.angular_velocity_frd_rad_s``, each plus white noise (a noise density, so the
@@ -55,8 +55,7 @@ from firmware_py.interface.geodesy import Home, ned_to_geodetic
 from firmware_py.interface.messages import GpsFix, PoseFix, SensorFrame, TruthState
 from sitl import atmosphere, sensor_kernel
 
-__all__ = ["GnssConfig", "PoseConfig", "PRESETS", "SensorConfig", "SensorSuite", "imu_motion", "interval_specific_force",
-           "preset"]
+__all__ = ["GnssConfig", "PoseConfig", "PRESETS", "SensorConfig", "SensorSuite", "preset"]
 
 log = logging.getLogger(__name__)
 
@@ -274,27 +273,6 @@ def preset(name: str, *, perfect: bool = False, **changes: object) -> SensorConf
     if name not in table:
         raise ValueError(f"unknown sensor preset {name!r}; choose one of {', '.join(PRESETS)}")
     return dataclasses.replace(table[name], perfect=perfect, **changes)
-
-
-def imu_motion(truth: TruthState, imu_frd_m: tuple[float, float, float]) -> tuple[float, ...]:
-    """Velocity of the IMU point (NED) and the attitude: ``(vn, ve, vd, qw, qx, qy, qz)``.
-
-    ``v_imu = v_frame + R (omega x r_imu)``, ``r_imu`` the IMU position from the frame centre (FRD)
-    (:func:`sitl.sensor_kernel.imu_motion`, which the sensor kernel runs every frame).
-    """
-    return sensor_kernel.imu_motion(truth.angular_velocity_frd_rad_s, truth.quaternion_wxyz, truth.velocity_ned_m_s,
-                                    imu_frd_m)
-
-
-def interval_specific_force(before: tuple[float, ...], after: tuple[float, ...], dt_s: float,
-                            gravity_m_s2: float) -> tuple[float, float, float]:
-    """Mean specific force at the IMU over an interval (FRD), from :func:`imu_motion` at its ends.
-
-    ``R_mid^T (delta v_imu / dt - g)`` (:func:`sitl.sensor_kernel.interval_specific_force`): what a
-    delta-velocity accelerometer reports, including the velocity steps of the frame (a mass servo
-    changing speed abruptly) that a point sample misses.
-    """
-    return sensor_kernel.interval_specific_force(before, after, dt_s, gravity_m_s2)
 
 
 class SensorSuite:

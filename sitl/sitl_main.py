@@ -114,7 +114,8 @@ def _common(args: argparse.Namespace, program: int) -> list[str]:
 
 #: The options a scenario describes itself (with their defaults): refused next to ``--scenario``.
 SCENARIO_DESCRIBES = {"--airframe": None, "--condition": "nominal", "--wind": "calm", "--seed": 0, "--sensors": "gps",
-                      "--controller": None, "--script": None, "--autopilot": "real", "--log": None}
+                      "--controller": None, "--script": None, "--autopilot": "real", "--log": None, "--fault": [],
+                      "--sim-param": []}
 
 
 def _scenario_argv(args: argparse.Namespace, program: int) -> list[str]:
@@ -236,8 +237,6 @@ def _check_faults(args: argparse.Namespace) -> None:
 
     parse_faults(args.fault)
     parse_sim_params(args.sim_param)
-    if args.scenario and (args.fault or args.sim_param):
-        raise ValueError("--fault and --sim-param go without --scenario (a scenario lists its faults)")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -386,7 +386,7 @@ def _scenario_vehicle(args: argparse.Namespace):
     ValueError
         For options the scenario describes itself, or a bad scenario.
     """
-    problem = scenario_conflicts(args, {"--airframe": None, "--log": None})
+    problem = scenario_conflicts(args, {"--airframe": None, "--log": None, "--fault": [], "--sim-param": []})
     if problem:
         raise ValueError(problem)
     if not args.scenario:

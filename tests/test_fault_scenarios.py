@@ -98,6 +98,10 @@ def test_command_line_faults_give_the_same_flight_in_one_process_and_in_two(tmp_
     ("sitl.vehicle_main", ["--fault", "warp:off@1"], "unknown failure unit"),
     ("sitl.vehicle_main", ["--sim-param", "SIM_MOT_DEG=3"], "share"),
     ("firmware_py.autopilot_main", ["--fault", "link:slow@1"], "does not support"),
+    # a scenario lists its own faults: each program refuses the options beside it
+    ("sitl.sitl_main", ["--scenario", "run.json", "--sim-param", "SIM_SRV_FRIC=0.2"], "drop --sim-param"),
+    ("sitl.vehicle_main", ["--scenario", "run.json", "--fault", "gps:off@1"], "drop --fault"),
+    ("firmware_py.autopilot_main", ["--scenario", "run.json", "--fault", "battery:off@1"], "drop --fault"),
 ])
 def test_bad_command_line_faults_are_refused_before_flying(program, argv, words):
     run = subprocess.run([sys.executable, "-m", program, *argv], cwd=ROOT, capture_output=True, text=True, timeout=60)

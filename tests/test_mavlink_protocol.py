@@ -567,3 +567,15 @@ def test_parameters_persist_across_restarts(tmp_path):
         assert v2.wait_message(g, "PARAM_VALUE").param_value == pytest.approx(4.5)
     finally:
         v2.close()
+
+
+def test_each_declared_failure_clears_its_units_health_bit(flying):
+    telemetry, failed = flying.service.telemetry, flying.autopilot.detector.failed
+    motor, servo = M.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS, M.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION
+    assert telemetry.sys_status().onboard_control_sensors_health & motor
+    for name, bit in (("motor1-degraded", motor), ("motor2", motor), ("servo2", servo),
+                      ("gps", M.MAV_SYS_STATUS_SENSOR_GPS)):
+        failed[name] = "declared by the test"
+        assert not telemetry.sys_status().onboard_control_sensors_health & bit, name
+        failed.clear()
+        assert telemetry.sys_status().onboard_control_sensors_health & bit, name

@@ -6,7 +6,7 @@ commanded displacement steps (every control update), so the frame recoils with a
 -2 mu (the step of the mass speed). An accelerometer that reports a point sample of the acceleration
 never sees those steps; the estimated velocity then missed up to 0.3-0.4 m/s during the paper
 controller's saturated start transient, and the transient grew into a flip. The accelerometer reports
-the mean specific force over its interval (sitl.sensors.interval_specific_force), as a delta-velocity
+the mean specific force over its interval (sitl.sensor_kernel.interval_specific_force), as a delta-velocity
 IMU does.
 """
 

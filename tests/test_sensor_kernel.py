@@ -21,7 +21,7 @@ from firmware_py.interface.geodesy import Home, ned_to_geodetic
 from firmware_py.interface.messages import ActuatorCommand, GpsFix, PoseFix, SensorFrame, TruthState
 from sitl import atmosphere, sensor_kernel
 from sitl.plant import Plant
-from sitl.sensors import PRESETS, SensorSuite, imu_motion, interval_specific_force, preset
+from sitl.sensors import PRESETS, SensorSuite, preset
 
 native = pytest.mark.skipif(sensor_kernel.NATIVE is None, reason="sitl._sensors_native is not built here")
 
@@ -33,9 +33,37 @@ _BARO_ALT_MAX_M = 10900.0
 REFERENCE_IMU_M, REFERENCE_GRAVITY = reference_airframe().imu_position_m, reference_airframe().gravity_m_s2
 
 
+def imu_motion(truth: TruthState, imu_frd_m) -> tuple:
+    """The IMU point's velocity (NED) and the attitude, as sitl.sensors computed it before the kernel (verbatim)."""
+    rx, ry, rz = imu_frd_m
+    wx, wy, wz = truth.angular_velocity_frd_rad_s
+    cx, cy, cz = wy * rz - wz * ry, wz * rx - wx * rz, wx * ry - wy * rx
+    qw, qx, qy, qz = truth.quaternion_wxyz
+    tx, ty, tz = 2.0 * (qy * cz - qz * cy), 2.0 * (qz * cx - qx * cz), 2.0 * (qx * cy - qy * cx)
+    vn, ve, vd = truth.velocity_ned_m_s
+    return (vn + cx + qw * tx + (qy * tz - qz * ty), ve + cy + qw * ty + (qz * tx - qx * tz),
+            vd + cz + qw * tz + (qx * ty - qy * tx), qw, qx, qy, qz)
+
+
+def interval_specific_force(before, after, dt_s: float, gravity_m_s2: float) -> tuple:
+    """The interval-mean specific force at the IMU, as sitl.sensors computed it before the kernel (verbatim)."""
+    vn0, ve0, vd0, aw, ax, ay, az = before
+    vn1, ve1, vd1, bw, bx, by, bz = after
+    k = 1.0 / dt_s
+    fn, fe, fd = (vn1 - vn0) * k, (ve1 - ve0) * k, (vd1 - vd0) * k - gravity_m_s2
+    if aw * bw + ax * bx + ay * by + az * bz < 0.0:
+        aw, ax, ay, az = -aw, -ax, -ay, -az
+    qw, qx, qy, qz = aw + bw, ax + bx, ay + by, az + bz
+    n = 1.0 / math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+    qw, qx, qy, qz = qw * n, -qx * n, -qy * n, -qz * n
+    tx, ty, tz = 2.0 * (qy * fd - qz * fe), 2.0 * (qz * fn - qx * fd), 2.0 * (qx * fe - qy * fn)
+    return (fn + qw * tx + (qy * tz - qz * ty), fe + qw * ty + (qz * tx - qx * tz),
+            fd + qw * tz + (qx * ty - qy * tx))
+
+
 class _ReferenceSuite:
     """SensorSuite's sampling as it was before sitl.sensor_kernel (pure Python, verbatim), with the
-    accelerometer's input since made the interval mean (sitl.sensors.interval_specific_force)."""
+    accelerometer's input since made the interval mean (interval_specific_force above)."""
 
     def __init__(self, config, home: Home, seed: int) -> None:
         self.config, self.home, self.seed = config, home, seed

@@ -285,7 +285,7 @@ class Telemetry:
         failed = getattr(getattr(self._ap, "detector", None), "failed", None)
         if failed:  # the failure detector's verdicts (docs/faults.md)
             for name in failed:
-                health &= ~_FAILURE_BITS.get(name.rstrip("12").split("-")[0], 0)
+                health &= ~_FAILURE_BITS.get(name.split("-")[0].rstrip("12"), 0)  # motor1-degraded: motor
         failures = getattr(self._ap, "failures", None)
         if failures is not None and failures.is_active("battery"):
             health &= ~M.MAV_SYS_STATUS_SENSOR_BATTERY

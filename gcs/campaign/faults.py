@@ -3,8 +3,9 @@
 :func:`fault_runs` takes the runs of a spec (its dispersions and seeds, :func:`gcs.campaign.sample_runs`) and
 schedules in each one fault drawn uniformly from ``faults`` at a time drawn uniformly in the window, both
 from the run's own random stream (the same spec and run id give the same fault); :func:`gcs.campaign.fly_runs`
-flies them. :func:`safe_outcomes` summarises the rows: a run is *safe* when it ended neither in a flip nor in
-a ground strike (:mod:`gcs.campaign.analysis`; a failsafe is the expected outcome of a fault), per fault and
+flies them. :func:`safe_outcomes` summarises the rows: a run is *safe* when its outcome is ``ok`` or
+``failsafe`` (:mod:`gcs.campaign.analysis`; a failsafe is the expected outcome of a fault; a flip, a ground
+strike, a timeout, an abort or an exception is not), per fault and
 overall, with Wilson 95 % intervals. docs/faults.md has the measured figures.
 """
 
@@ -31,7 +32,7 @@ DEFAULT_FAULTS = (
     Fault("gyro", "garbage"), Fault("accel", "off"), Fault("mag", "stuck"), Fault("baro", "stuck"),
     Fault("gps", "off"), Fault("vio", "off"),
 )
-#: Outcomes that count as safe: the run ended without a flip or a ground strike.
+#: Outcomes that count as safe (any other: a flip, a ground strike, a timeout, an abort, an exception).
 SAFE_OUTCOMES = ("failsafe", "ok")
 
 

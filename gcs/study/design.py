@@ -30,14 +30,14 @@ import json
 import math
 import time
 import tomllib
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from .envelope import _ID_SHAPE, ProbeResult, fly_rows, search
-from .flights import ProbeConfig, Shape, checker_max_omega, probe_scenarios, reference_deviation, travel_ceiling
+from .envelope import _ID_SHAPE, EnvelopeConfig, ProbeResult, fly_rows, probe_runs, search
+from .flights import ProbeConfig, Shape, checker_max_omega, travel_ceiling
 
 __all__ = ["DEFAULT_DESIGN_SPEC", "Design", "DesignSpec", "DesignSpecError", "default_design_spec",
            "load_design_spec", "parse_design_spec", "run_design"]
@@ -117,13 +117,13 @@ class Design:
     def infeasible(self) -> str | None:
         """Why this design cannot fly (None: it can be built and can hover with the check's thrust margin)."""
         from firmware_py.interface.scenario import Scenario, ScenarioError
-        from firmware_py.params import all_param_defs
+        from firmware_py.params import param_defaults
 
         try:
             airframe = Scenario(airframe=self.overrides()).design_airframe()
         except ScenarioError as exc:
             return f"cannot be built: {str(exc).split(': ', 1)[-1]}"
-        thr_max = next(d.default for d in all_param_defs() if d.name == "FEAS_THR_MAX")
+        thr_max = param_defaults()["FEAS_THR_MAX"]
         weight = airframe.total_mass_kg * airframe.gravity_m_s2
         if weight >= thr_max * airframe.max_thrust_n:
             return (f"cannot hover: weight {weight:.1f} N above {thr_max:g} x the rotors' {airframe.max_thrust_n:.1f} N "
@@ -341,15 +341,8 @@ def run_design(spec: DesignSpec, client=None, *, out_dir: str | Path | None = No
     searches = {d.index: _bisection(spec) for d in feasible}
 
     def runs_for(index: int, omega: float):
-        from ..campaign.sampling import Run
-
-        design = by_index[index]
-        base = _ID_SHAPE * slots.index(index) + int(round(omega * 1000)) * 100
-        config = spec.probe_config(design)
-        deviation = reference_deviation(PAPER_SHAPE, omega, config)
-        return [Run(base + k, s.seed, {"design": index, "omega_rad_s": omega, "role": "envelope",
-                                       "reference_deviation_m": deviation}, s)
-                for k, s in enumerate(probe_scenarios(PAPER_SHAPE, omega, config))]
+        return probe_runs(PAPER_SHAPE, omega, spec.probe_config(by_index[index]), slots.index(index),
+                          {"design": index, "role": "envelope"})
 
     identity = {"study": "design", **spec.canonical()}
     probes, flown = search(searches, runs_for, lambda runs: fly_rows(runs, client, out, identity,
@@ -372,9 +365,7 @@ def run_design(spec: DesignSpec, client=None, *, out_dir: str | Path | None = No
 
 
 def _bisection(spec: DesignSpec):
-    from .bisection import Bisection
-
-    return Bisection(spec.start_rad_s, spec.tolerance_rad_s, 0.1, 4.0, 1.25)
+    return EnvelopeConfig(start_rad_s=spec.start_rad_s, tolerance_rad_s=spec.tolerance_rad_s).bisection()
 
 
 def _design_row(spec: DesignSpec, design: Design, reason: str | None, search_, probes: Sequence[ProbeResult],

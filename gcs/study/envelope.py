@@ -118,19 +118,22 @@ class ProbeResult:
         return json_safe({k: v for k, v in self.__dict__.items() if k != "rows"})
 
 
-def _run_id(shape_index: int, omega: float, tolerance: float, k: int) -> int:
-    return shape_index * _ID_SHAPE + int(round(omega * 1000)) * _ID_OMEGA + k
+def probe_runs(shape: Shape, omega: float, probe: ProbeConfig, slot: int, inputs: dict) -> list:
+    """The campaign runs of one probe: one per seed, ids from the search's ``slot``, ω and the seed's index.
 
-
-def _runs_of(config: EnvelopeConfig, shape_index: int, omega: float):
+    Each run's inputs are ``inputs``, ω, the flight's index and the reference's deviation.
+    """
     from ..campaign.sampling import Run
 
+    deviation = reference_deviation(shape, omega, probe)
+    base = slot * _ID_SHAPE + int(round(omega * 1000)) * _ID_OMEGA
+    return [Run(base + k, s.seed, {**inputs, "omega_rad_s": omega, "flight": k, "reference_deviation_m": deviation},
+                s) for k, s in enumerate(probe_scenarios(shape, omega, probe))]
+
+
+def _runs_of(config: EnvelopeConfig, shape_index: int, omega: float) -> list:
     shape = config.shapes[shape_index]
-    scenarios = probe_scenarios(shape, omega, config.probe)
-    deviation = reference_deviation(shape, omega, config.probe)
-    return [Run(_run_id(shape_index, omega, config.tolerance_rad_s, k), s.seed,
-                {"shape": shape.name, "omega_rad_s": omega, "flight": k, "reference_deviation_m": deviation}, s)
-            for k, s in enumerate(scenarios)]
+    return probe_runs(shape, omega, config.probe, shape_index, {"shape": shape.name})
 
 
 def predictions(config: EnvelopeConfig) -> dict[str, dict[str, float | None]]:

@@ -177,10 +177,9 @@ def reference_deviation(shape: Shape, omega_rad_s: float, config: ProbeConfig) -
     """RMS deviation (m) of the reference the autopilot flies from the nominal figure-8 (its governor's; 0: none)."""
     from firmware_py.interface.scenario import Scenario
     from firmware_py.navigation.mission_plan import FeasibilityLimits, shape_figure8
-    from firmware_py.params import all_param_defs
+    from firmware_py.params import param_defaults
 
-    values = {d.name: d.default for d in all_param_defs()}
-    values.update(config.params)
+    values = {**param_defaults(), **config.params}
     airframe = Scenario(airframe=dict(config.airframe)).design_airframe()
     shaping = shape_figure8(shape.amplitude_m, shape.amplitude_m, omega_rad_s, shape.plane, airframe,
                             FeasibilityLimits.from_params(values), float(values["FEAS_SHAPE_DEV"]))
@@ -198,7 +197,7 @@ def _accepted(shape: Shape, omega: float, config: ProbeConfig, airframe: Airfram
     from ..missions import MissionOptionError, check_mission, figure8_items
 
     try:
-        check_mission(figure8_items(_figure8(shape, omega, config)), params=params, airframe=airframe)
+        check_mission(figure8_items(_figure8(shape, omega, config)), params=params, airframe=airframe, hint=False)
     except MissionOptionError:
         return False
     return True

@@ -343,9 +343,9 @@ def build_vehicle(args: argparse.Namespace) -> tuple[VehicleSim, ActuatorScale]:
     return sim, ActuatorScale.from_airframe(airframe)
 
 
-def add_faults(sim: VehicleSim, args: argparse.Namespace, scheduled=()) -> None:
-    """Give ``sim`` its fault model: the ``--fault`` options (vehicle units only) and ``scheduled``, the
-    ``--sim-param`` physics. Every vehicle has one (injections may be forwarded by the autopilot).
+def add_faults(sim: VehicleSim, args: argparse.Namespace) -> None:
+    """Give ``sim`` its fault model: the ``--fault`` options (vehicle units only) and the ``--sim-param``
+    physics. Every vehicle has one (injections may be forwarded by the autopilot).
 
     Raises
     ------
@@ -357,7 +357,7 @@ def add_faults(sim: VehicleSim, args: argparse.Namespace, scheduled=()) -> None:
     from .faults import FaultModel, install, parse_sim_params
 
     faults = [f for f in parse_faults(getattr(args, "fault", ())) if f.unit in VEHICLE_UNITS]
-    install(sim, FaultModel(sim.plant.airframe, [*faults, *scheduled], parse_sim_params(getattr(args, "sim_param", ())),
+    install(sim, FaultModel(sim.plant.airframe, faults, parse_sim_params(getattr(args, "sim_param", ())),
                             seed=getattr(args, "seed", 0)))
 
 

@@ -210,8 +210,13 @@ class MissionSpec:
 
     def scenario_items(self) -> list[dict]:
         """The items in a scenario's form (NaN as null)."""
-        return [{k: (None if isinstance(v, float) and math.isnan(v) else v)
-                 for k, v in zip(ITEM_FIELDS, dataclasses.astuple(item)[:len(ITEM_FIELDS)])} for item in self.items]
+        return scenario_items(self.items)
+
+
+def scenario_items(items) -> list[dict]:
+    """Mission items in a scenario's form (:data:`~firmware_py.interface.scenario.ITEM_FIELDS`, NaN as null)."""
+    return [{k: (None if isinstance(v, float) and math.isnan(v) else v)
+             for k, v in zip(ITEM_FIELDS, dataclasses.astuple(item)[:len(ITEM_FIELDS)])} for item in items]
 
 
 @dataclass(frozen=True)

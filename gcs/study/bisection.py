@@ -6,7 +6,8 @@ the threshold (from a value believed to pass, steps up geometrically until a pro
 or down until one passes), then halves the bracket until it is no wider than the tolerance.
 The answer is the largest value that passed (``lo``) with the smallest that failed above it
 (``hi``). Because the probe sequence depends only on the verdicts, a study killed midway is
-resumed by replaying the verdicts it recorded (:meth:`Bisection.replay`).
+resumed by asking the same probes again: the campaign engine's journal answers those already
+flown (:meth:`Bisection.replay` does the same from a table of verdicts).
 
 Probes are rounded to :data:`GRID_DECIMALS` decimals, so a resumed study asks for exactly
 the values it asked for before.

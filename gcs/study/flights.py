@@ -127,11 +127,12 @@ def probe_scenarios(shape: Shape, omega_rad_s: float, config: ProbeConfig) -> li
         For bad airframe overrides.
     """
     from ..campaign.sampling import run_seed
-    from ..missions import figure8_items, figure8_timing, planned_duration_s
+    from ..campaign.spec import scenario_items
+    from ..missions import MAV_CMD_MMC_FIGURE8, figure8_items, figure8_timing, planned_duration_s
 
     fig = _figure8(shape, omega_rad_s, config)
     items = figure8_items(fig)
-    seq = next(i.seq for i in items if i.command == 31010)
+    seq = next(i.seq for i in items if i.command == MAV_CMD_MMC_FIGURE8)
     ramp_s, steady_s, _ = figure8_timing(fig)
     base = Scenario(airframe=dict(config.airframe), params=dict(config.params))
     design = base.design_airframe()
@@ -144,10 +145,7 @@ def probe_scenarios(shape: Shape, omega_rad_s: float, config: ProbeConfig) -> li
             "seed": run_seed(config.seed, k), "airframe": dict(config.airframe), "params": dict(config.params),
             "wind": wind, "sensors": {"preset": "mocap"},
             "controller": config.controller,
-            "mission": [{n: (None if isinstance(v, float) and math.isnan(v) else v)
-                         for n, v in zip(("seq", "frame", "command", "current", "autocontinue", "param1", "param2",
-                                          "param3", "param4", "x", "y", "z"), dataclasses.astuple(item)[:12])}
-                        for item in items],
+            "mission": scenario_items(items),
             "mission_checked": True,  # flown whatever the check says: the envelope compares the two
             "window": dataclasses.asdict(Window(seq, None, ramp_s, steady_s)),
             "timeouts": dataclasses.asdict(Timeouts(vehicle_s, max(120.0, 4.0 * vehicle_s))),

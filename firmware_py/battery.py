@@ -96,7 +96,8 @@ class SimulatedBattery:
         if callable(subscribe):
             self._values = {}
             subscribe(self._forget)
-        self.state = self._evaluate(0.0)
+        self._now = self._evaluate(0.0)
+        self._state: BatteryState | None = None
 
     def _p(self, name: str) -> float:
         values = self._values
@@ -123,7 +124,8 @@ class SimulatedBattery:
                 self._pack_values = cached
         return cached
 
-    def _evaluate(self, shaft_power_w: float) -> BatteryState:
+    def _evaluate(self, shaft_power_w: float) -> tuple[float, float, float, float]:
+        """(terminal voltage, current, remaining, time left) at ``shaft_power_w`` now."""
         cells, capacity, v_full, v_empty, resistance, efficiency, avionics = self._pack()
         remaining = min(max(1.0 - self.consumed_mah / capacity, 0.0), 1.0)
         v_oc = cells * (v_empty + (v_full - v_empty) * remaining)
@@ -137,10 +139,25 @@ class SimulatedBattery:
         voltage = v_oc - resistance * current
         left_mah = remaining * capacity
         time_left = math.inf if current <= 0.0 else left_mah * 3.6 / current
-        return BatteryState(voltage, voltage / cells, cells, current, voltage * current,
-                            self.consumed_mah, self.consumed_wh, remaining, time_left)
+        return voltage, current, remaining, time_left
 
-    def update(self, time_s: float, rotor_speed_rad_s: Sequence[float], running: bool = True) -> BatteryState:
+    @property
+    def state(self) -> BatteryState:
+        """The battery after the last :meth:`update` (built when read)."""
+        state = self._state
+        if state is None:
+            voltage, current, remaining, time_left = self._now
+            cells = self._pack()[0]
+            state = self._state = BatteryState(voltage, voltage / cells, cells, current, voltage * current,
+                                               self.consumed_mah, self.consumed_wh, remaining, time_left)
+        return state
+
+    @property
+    def remaining(self) -> float:
+        """State of charge in [0, 1] after the last :meth:`update`."""
+        return self._now[2]
+
+    def update(self, time_s: float, rotor_speed_rad_s: Sequence[float], running: bool = True) -> None:
         """Advance to vehicle time ``time_s`` with the rotors at ``rotor_speed_rad_s``.
 
         Parameters
@@ -155,14 +172,15 @@ class SimulatedBattery:
         shaft = 0.0
         if running:
             shaft = sum(self.drag * abs(w) ** 3 for w in rotor_speed_rad_s if math.isfinite(w))
-        state = self._evaluate(shaft)
+        now = self._evaluate(shaft)
         last = self._last_time_s
         self._last_time_s = time_s
         if last is not None and time_s > last:
             dt = time_s - last
             drain = self._p("SIM_BAT_DRAIN")
-            self.consumed_mah += state.current_a * dt / 3.6 * drain
-            self.consumed_wh += state.power_w * dt / 3600.0 * drain
-            state = self._evaluate(shaft)
-        self.state = state
-        return state
+            voltage, current = now[0], now[1]
+            self.consumed_mah += current * dt / 3.6 * drain
+            self.consumed_wh += voltage * current * dt / 3600.0 * drain
+            now = self._evaluate(shaft)
+        self._now = now
+        self._state = None

@@ -71,7 +71,8 @@ class ScenarioScript:
         self._settle_end_s = 0.0
         self._landed_before = True  # the commander's landed flag in the previous frame
         self._fall_end_s = 0.0
-        self._modes: dict = {}
+        self._last_mode = None  # the commander's mode in the previous frame, and its code
+        self._last_code = _UNKNOWN_MODE
         self._software: FlightSoftware | None = None
         self._battery = None
         self._next_battery_us = 0
@@ -92,9 +93,11 @@ class ScenarioScript:
         if est is not None and est.time_us >= self._next_battery_us:
             self._battery_step(ap, commander, est)
         ref = ap.reference
-        mode = self._modes.get(commander.mode)
-        if mode is None:
-            mode = self._modes[commander.mode] = MODE_CODES.get(commander.mode.value, _UNKNOWN_MODE)
+        if commander.mode is self._last_mode:
+            mode = self._last_code
+        else:
+            self._last_mode = commander.mode
+            mode = self._last_code = MODE_CODES.get(commander.mode.value, _UNKNOWN_MODE)
         seq = commander.mission[commander.mission_leg].index if mode == _MISSION_CODE and commander.mission else -1
         mask = failsafe_mask(commander.active_failsafes) if commander.in_failsafe else 0
         if est is not None and ref is not None:
@@ -199,7 +202,7 @@ class ScenarioScript:
         self._battery.update(t_us * 1e-6, est.rotor_speed_rad_s, running=commander.armed)
         if t_us >= self._next_report_us:
             self._next_report_us = t_us + 100_000
-            ap.failures.battery_report(commander, self._battery.state.remaining)
+            ap.failures.battery_report(commander, self._battery.remaining)
 
     # ------------------------------------------------------------------ the record
     def close(self) -> None:

@@ -17,7 +17,8 @@ from firmware_py.commander import Mode
 from firmware_py.interface.geodesy import ned_to_geodetic
 from firmware_py.mavlink.dialect import mavlink as M
 from firmware_py.mavlink.modes import MODES
-from firmware_py.mavlink.telemetry import CAPABILITIES
+from firmware_py.mavlink.telemetry import CAPABILITIES, DEFAULT_RATES_HZ
+from firmware_py.mavlink.service import BUNDLE_PERIOD_US
 
 from support.gcs_harness import Client, ack_of, make_vehicle, param_store, send_command
 
@@ -203,6 +204,7 @@ def test_the_queued_truth_leads_the_streams_of_its_poll(flying):
     vehicle time it has reached, so the truth must come first."""
     v = flying
     g = v.clients["gcs"]
+    v.service.flush()
     g.drain()
     t = v.service.telemetry
     for table in t.streams.values():
@@ -211,7 +213,7 @@ def test_the_queued_truth_leads_the_streams_of_its_poll(flying):
     t._next_due_us = -math.inf
     before = len(g.received)
     v.service.queue_wire(*_truth_wire(v))
-    v.run(0.004)
+    v.run(BUNDLE_PERIOD_US * 1e-6)  # to the bundle's flush
     new = [m.get_type() for m in g.received[before:]]
     assert new[0] == "HIL_STATE_QUATERNION" and len(new) > 5 and "ATTITUDE" in new
 
@@ -221,6 +223,7 @@ def test_a_polls_broadcasts_share_datagrams_and_replies_go_at_once(flying):
 
     v = flying
     g = v.clients["gcs"]
+    v.service.flush()
     g.drain()
     link = v.service.link("gcs")
     sizes = []
@@ -230,6 +233,8 @@ def test_a_polls_broadcasts_share_datagrams_and_replies_go_at_once(flying):
         before = (link.counters.tx_messages, link.counters.tx_datagrams, len(g.received))
         v.service.queue_wire(*_truth_wire(v))
         v.run(1.0)
+        v.service.flush()
+        g.drain()
         messages = link.counters.tx_messages - before[0]
         datagrams = link.counters.tx_datagrams - before[1]
         new = g.received[before[2]:]
@@ -261,6 +266,59 @@ def test_a_polls_broadcasts_share_datagrams_and_replies_go_at_once(flying):
         g.drain()
     link.flush_bundle()
     assert g.of_type("COMMAND_ACK", since)
+
+
+def test_broadcasts_leave_on_the_bundle_grid_at_the_default_rates():
+    """Held frames leave on the 50 ms grid of vehicle time (the 20 Hz streams at once, nothing
+    held longer than a period), at the documented rates; with the vehicle time stalled, by the
+    wall clock."""
+    wall = [100.0]
+    v = make_vehicle(clients=("gcs",), wall=lambda: wall[0])
+    g = v.clients["gcs"]
+    link = v.service.link("gcs")
+    sent = []  # (vehicle time us at the sendto, datagram)
+    link.sock = _Spy(link.sock, lambda data, dest: sent.append((v.service.vehicle_time_us, data)))
+    try:
+        v.run(3.0)
+        assert sent
+        period = BUNDLE_PERIOD_US
+        announced = {"HOME_POSITION", "MISSION_CURRENT"}  # streams also sent when they change
+        streams = {M.mavlink_map[i].msgname for i in DEFAULT_RATES_HZ} - announced | {"HIL_STATE_QUATERNION"}
+        parser = M.MAVLink(None)
+        attitude, on_grid = [], 0
+        for k, (t_us, data) in enumerate(sent):
+            types = []
+            for msg in parser.parse_buffer(data) or []:
+                types.append(msg.get_type())
+                if msg.get_type() == "ATTITUDE":
+                    attitude.append(msg.time_boot_ms * 1000)
+                    assert msg.time_boot_ms * 1000 == t_us  # the 20 Hz streams leave at once
+                if hasattr(msg, "time_boot_ms"):
+                    assert t_us - period < msg.time_boot_ms * 1000 <= t_us  # nothing held longer than a period
+            if t_us % period < 4000:
+                on_grid += 1
+            else:  # off the grid only with an announcement (the first poll flushes too)
+                assert k == 0 or set(types) - streams, (t_us, types)
+        assert on_grid <= 3.0 * 1e6 / period + 1
+        assert {b - a for a, b in zip(attitude, attitude[1:])} <= {48_000, 52_000}  # 50 ms on 4 ms frames
+        assert len(attitude) in (60, 61)  # 20 Hz over the 3 s
+        # An announcement leaves with its poll, with what was held.
+        v.step(1)
+        count = len(sent)
+        v.service.statustext(M.MAV_SEVERITY_INFO, "at once")
+        v.step(1)
+        assert len(sent) == count + 1 and b"at once" in sent[-1][1]
+        # The vehicle stops: what is held still leaves, by the wall clock.
+        v.service.queue_wire(*_truth_wire(v))
+        v.service.poll(wall[0])
+        assert len(sent) == count + 1
+        wall[0] += BUNDLE_PERIOD_US * 1e-6
+        v.service.poll(wall[0])
+        assert len(sent) == count + 2 and any(m.get_type() == "HIL_STATE_QUATERNION"
+                                              for m in M.MAVLink(None).parse_buffer(sent[-1][1]))
+    finally:
+        link.sock = link.sock.inner
+        v.close()
 
 
 class _Spy:

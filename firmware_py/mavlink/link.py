@@ -163,6 +163,7 @@ class UdpLink:
         self._rx.robust_parsing = True
         self.peers: dict[tuple[str, int], float] = {}
         self._bundle: list[bytes] | None = None
+        self._bundle_extra = 0  # frames held beyond one per element (send_wires packs several in one)
         self._closed = False
         log.info("MAVLink link %s on udp://%s:%d, first peer %s", self.name, *self.local_address, config.remote)
 
@@ -291,6 +292,20 @@ class UdpLink:
         tx.seq = packer.seq
         self._send_frame(buf, None)
 
+    def send_wires(self, messages: list[tuple[int, tuple]]) -> None:
+        """:meth:`send_wire` of several messages (``(msg_id, values)``), framed in one call."""
+        if self._closed or not messages:
+            return
+        if self._bundle is None or (self.signing is not None and self.signing.key is not None):
+            for msg_id, values in messages:  # each frame on its own: sent now, or signed one by one
+                self.send_wire(msg_id, values)
+            return
+        tx, packer = self._tx, self._packer
+        packer.seq = tx.seq
+        self._bundle.append(packer.pack(messages))
+        self._bundle_extra += len(messages) - 1
+        tx.seq = packer.seq
+
     def fileno(self) -> int:
         """The socket's file descriptor (for polling several links in one system call)."""
         return self.sock.fileno()
@@ -312,6 +327,11 @@ class UdpLink:
         if frames and not self._closed:
             self._emit(frames, None)
 
+    @property
+    def holding(self) -> bool:
+        """True between :meth:`begin_bundle` and :meth:`flush_bundle`."""
+        return self._bundle is not None
+
     def _send_frame(self, buf: bytes, addr: tuple[str, int] | None) -> None:
         held = self._bundle
         if held is not None:
@@ -330,14 +350,18 @@ class UdpLink:
         sig = self.signing
         if sig is not None and sig.key is not None:
             frames = sig.sign_frames(frames)
+        extra, self._bundle_extra = self._bundle_extra, 0  # frames in elements of several (send_wires)
+        if len(frames) == 1:
+            self._send_datagram(frames[0], 1 + extra, addr)
+            return
         datagram, size = [], 0
         for frame in frames:
             if size + len(frame) > BUNDLE_BYTES and datagram:
-                self._send_datagram(b"".join(datagram), len(datagram), addr)
-                datagram, size = [], 0
+                self._send_datagram(b"".join(datagram), len(datagram) + extra, addr)
+                datagram, size, extra = [], 0, 0
             datagram.append(frame)
             size += len(frame)
-        self._send_datagram(b"".join(datagram), len(datagram), addr)
+        self._send_datagram(b"".join(datagram), len(datagram) + extra, addr)
 
     def _send_datagram(self, data: bytes, frames: int, addr: tuple[str, int] | None) -> None:
         c = self.counters

@@ -157,6 +157,7 @@ class ParamService:
             link, pending = self._queues[key]
             for _ in range(min(LIST_BURST, len(pending))):
                 link.send(self.value_message(self.names[pending.pop(0)]))
+            self.service.send_soon()
             if not pending:
                 del self._queues[key]
 

@@ -38,7 +38,7 @@ from .param_service import ParamService
 from .signing import Signing
 from .telemetry import Telemetry
 
-__all__ = ["GcsService", "default_links", "GCS_PORT", "API_PORT"]
+__all__ = ["BUNDLE_PERIOD_US", "GcsService", "default_links", "GCS_PORT", "API_PORT"]
 
 log = logging.getLogger(__name__)
 
@@ -46,6 +46,12 @@ log = logging.getLogger(__name__)
 _SEVERITY = {"info": mavlink.MAV_SEVERITY_INFO, "warning": mavlink.MAV_SEVERITY_WARNING,
              "critical": mavlink.MAV_SEVERITY_CRITICAL}
 _STATUSTEXT_LEN = 50
+#: The streams and the forwarded truth leave in bundles, at most every this much vehicle time
+#: and of wall clock: on the 50 ms grid of the fastest default streams (20 Hz), which leave at
+#: once; the rest waits at most that long. Announcements (STATUSTEXT, mission progress,
+#: HEARTBEAT, parameter values) leave at the end of their poll with what was held, replies to one
+#: peer at once (docs/gcs.md, "Telemetry").
+BUNDLE_PERIOD_US = 50_000
 _FTP_ACK, _FTP_NAK, _FTP_ERR_UNKNOWN_COMMAND = 128, 129, 7
 
 
@@ -98,6 +104,9 @@ class GcsService:
     allow_unsigned_remote : bool
         Permit an unsigned link on a non-loopback address next to a signed one (refused by
         default: it would bypass the signing).
+    bundle_period_us : int
+        Broadcast frames are held and sent together at most this often, in vehicle time and
+        in wall-clock time (:data:`BUNDLE_PERIOD_US`; 0 sends them with every poll).
 
     Attributes
     ----------
@@ -107,7 +116,8 @@ class GcsService:
 
     def __init__(self, autopilot, links: Sequence[LinkConfig] | None = None, *, instance: int = 0,
                  system_id: int | None = None, unix_clock: Callable[[], float] = time.time,
-                 max_datagrams_per_poll: int = 64, allow_unsigned_remote: bool = False) -> None:
+                 max_datagrams_per_poll: int = 64, allow_unsigned_remote: bool = False,
+                 bundle_period_us: int = BUNDLE_PERIOD_US) -> None:
         configs = list(links) if links is not None else default_links(instance)
         if any(c.signing is not None for c in configs) and not allow_unsigned_remote:
             for c in configs:
@@ -158,6 +168,16 @@ class GcsService:
         for link in self.links:
             self._readable.register(link.fileno(), select.POLLIN)
             self._link_of_fd[link.fileno()] = link
+        if not (isinstance(bundle_period_us, int) and 0 <= bundle_period_us <= 1_000_000):
+            raise ValueError(f"bundle period {bundle_period_us!r} us outside [0, 1000000]")
+        self._bundle_us = bundle_period_us
+        self._bundle_s = bundle_period_us * 1e-6
+        self._next_flush_us = 0
+        self._next_flush_s = -math.inf
+        self._soon = False  # something not to hold was sent: flush at the end of the poll
+        self._holding = False  # the links hold the broadcast frames for a bundle
+        self._signing_links = [link for link in self.links if link.signing is not None]
+        self._estimator = getattr(autopilot, "estimator", None)
         self._closed = False
         self._dispatch = {
             "HEARTBEAT": self._on_heartbeat,
@@ -186,8 +206,16 @@ class GcsService:
         self._text_id = 0
 
     # ------------------------------------------------------------------ lifecycle
+    def flush(self) -> None:
+        """Send the broadcast frames held for the next bundle now."""
+        self._holding = False
+        if not self._closed:
+            for link in self.links:
+                link.flush_bundle()
+
     def close(self) -> None:
-        """Close every socket (idempotent)."""
+        """Send what is held, close every socket (idempotent)."""
+        self.flush()
         self._closed = True
         for link in self.links:
             link.close()
@@ -246,19 +274,22 @@ class GcsService:
             self.vehicle_time_us = est.time_us
         elif frame is not None:
             self.vehicle_time_us = frame.time_us
-        unix = self.unix_clock()
         links = self.links
-        for link in links:
-            if link.signing is not None and link.signing.key is not None:
-                link.signing.tick(unix)
-            link.begin_bundle()
+        for link in self._signing_links:
+            if link.signing.key is not None:
+                link.signing.tick(self.unix_clock())
+        if not self._holding:
+            self._holding = True
+            for link in links:
+                link.begin_bundle()
         try:
             # The queued messages first: the forwarded ground truth is a frame older than the streams
             # (it travels with the next frame), and a recorder's sample-and-hold table takes each
             # value at the vehicle time it has reached when the value arrives.
-            queued, self._queued = self._queued, []
-            for msg_id, values in queued:
-                self.broadcast_wire(msg_id, values)
+            if self._queued:
+                queued, self._queued = self._queued, []
+                for msg_id, values in queued:
+                    self.broadcast_wire(msg_id, values)
             for fd, _ in self._readable.poll(0):  # one system call for every link; mostly nothing there
                 link = self._link_of_fd[fd]
                 for msg, addr, _ in link.receive(now_wall_s, self.max_datagrams_per_poll, ready=True):
@@ -269,8 +300,15 @@ class GcsService:
             self._heartbeat(now_wall_s)
             self.telemetry.poll(self.vehicle_time_us if est is not None else None)
         finally:
-            for link in links:
-                link.flush_bundle()
+            t_us = self.vehicle_time_us
+            if self._soon or t_us >= self._next_flush_us or now_wall_s >= self._next_flush_s or \
+                    t_us < self._next_flush_us - self._bundle_us:  # due, or the vehicle restarted
+                self._soon = self._holding = False
+                period = self._bundle_us
+                self._next_flush_us = t_us - t_us % period + period if period else t_us
+                self._next_flush_s = now_wall_s + self._bundle_s
+                for link in links:
+                    link.flush_bundle()
         if now_wall_s >= self._next_expiry_s:
             self._next_expiry_s = now_wall_s + 1.0
             for link in self.links:
@@ -312,9 +350,14 @@ class GcsService:
 
     # ------------------------------------------------------------------ sending
     def broadcast(self, msg) -> None:
-        """Send ``msg`` on every link to every destination."""
+        """Send ``msg`` on every link to every destination, at the end of the poll (not held for the bundle)."""
+        self._soon = True
         for link in self.links:
             link.send(msg)
+
+    def send_soon(self) -> None:
+        """What was sent is not to be held for the bundle: send it at the end of the poll."""
+        self._soon = True
 
     def broadcast_wire(self, msg_id: int, values: tuple) -> None:
         """:meth:`broadcast` of a message given as wire values (:meth:`UdpLink.send_wire`)."""
@@ -413,8 +456,8 @@ class GcsService:
             c.set_home(est.position_ned_m, manual=False)
         if c.home_ned_m != self._home:
             self.home_changed()
-        estimator = getattr(ap, "estimator", None)
-        baro_fault = bool(getattr(estimator, "baro_fault", False))
+        estimator = self._estimator
+        baro_fault = estimator is not None and bool(getattr(estimator, "baro_fault", False))
         if baro_fault != self._baro_fault:
             self._baro_fault = baro_fault
             source = estimator.height_reference
@@ -430,9 +473,9 @@ class GcsService:
                 self._next_report_us = t_us + 100_000
                 failures = getattr(ap, "failures", None)
                 if failures is not None:
-                    failures.battery_report(c, self.battery.state.remaining)
+                    failures.battery_report(c, self.battery.remaining)
                 else:
-                    c.report_battery(self.battery.state.remaining)
+                    c.report_battery(self.battery.remaining)
         if self._gcs_heard_s is not None:
             silent = now_wall_s - self._gcs_heard_s
             if not self.link_lost and silent > float(ap.params["COM_DL_LOSS_T"]):

@@ -187,24 +187,30 @@ class Telemetry:
             return
         next_due = math.inf
         for link in self.service.links:
+            wires = []  # this link's due messages given as wire values, framed together
             for msg_id, entry in self.streams[link.name].items():
                 due = entry[1]
                 if due is not None and t_us < due:
-                    next_due = min(next_due, due)
+                    if due < next_due:
+                        next_due = due
                     continue
                 # Due (or new: sent now): next on the following multiple of the interval, which
                 # skips any missed while frames came late.
                 period = entry[0]
                 entry[1] = due = t_us - t_us % period + period
-                next_due = min(next_due, due)
+                if due < next_due:
+                    next_due = due
                 built = self._wire.get(msg_id)
                 if built is None:
                     built = self._wire[msg_id] = self._frame_values(msg_id)
                 wire, msg = built
                 if wire is not None:
-                    link.send_wire(msg_id, wire)
+                    wires.append((msg_id, wire))
                 elif msg is not None:
+                    link.send_wires(wires)
+                    wires = []
                     link.send(msg)
+            link.send_wires(wires)
         self._next_due_us = next_due
 
     def _frame_values(self, msg_id: int) -> tuple:

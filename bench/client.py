@@ -103,6 +103,9 @@ def run_once(client: str, hover_s: float, sitl_options: list[str], profile: Path
                                                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
             samples = []
             while pilot.poll() is None:
+                if launcher.poll() is not None:  # the SITL is gone: the client would only wait out its guard
+                    raise RuntimeError(f"mmc-sitl exited with status {launcher.returncode} during the flight:\n"
+                                       + out_path.read_text(errors="replace")[-2000:])
                 samples.append((time.time(), {name: cpu_s(pid) for name, pid in pids.items()}))
                 time.sleep(0.05)
             for spy in spies:

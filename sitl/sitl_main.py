@@ -27,8 +27,8 @@ import sys
 
 from firmware_py.interface.ids import EXIT_ERROR, EXIT_OK, EXIT_PEER_ABORTED, EXIT_USAGE, sim_port, system_id
 from firmware_py.interface.process import (
-    add_lockstep_options, add_scenario_options, child_env, die_with_parent, format_spin, nonnegative_float, parse_home,
-    pin_cpus, positive_float, python_module, scenario_conflicts,
+    CPU_ANY, CPU_PAIR, add_lockstep_options, add_scenario_options, child_env, die_with_parent, format_spin,
+    nonnegative_float, pair_cpu, parse_home, pin_cpus, positive_float, python_module, scenario_conflicts,
 )
 from firmware_py.interface.transport import PeerAborted
 from firmware_py.mavlink.signing_options import gcs_signing_argv, prepare_gcs_signing
@@ -92,10 +92,18 @@ def _cpu_pair(text: str) -> tuple[int, int]:
     return pair
 
 
+def placement(args: argparse.Namespace) -> frozenset[int] | None:
+    """The CPUs ``--cpu`` gives both programs of this instance (None: the scheduler places them)."""
+    if args.cpu == CPU_PAIR:
+        return frozenset({pair_cpu(args.instance)})
+    return None if args.cpu == CPU_ANY else args.cpu
+
+
 def _common(args: argparse.Namespace, program: int) -> list[str]:
     """Options both children take; ``program`` 0 is the vehicle, 1 the autopilot (for ``--split-cpus``)."""
     spin = args.spin
-    if spin[1] and args.split_cpus is None and args.cpu is not None and len(args.cpu) == 1:
+    cpus = placement(args) if args.split_cpus is None else None
+    if spin[1] and args.split_cpus is None and cpus is not None and len(cpus) == 1:
         spin = (0.0, False)  # both programs on one CPU: a busy-poll would only hold the other one up
     if spin[1] and getattr(args, "count", 1) > 1 and 2 * args.count > len(os.sched_getaffinity(0)):
         spin = (0.0, False)  # more programs than CPUs: a busy-poll takes a core another pair needs
@@ -107,8 +115,8 @@ def _common(args: argparse.Namespace, program: int) -> list[str]:
            "--start-timeout", repr(start_timeout), "--spin", format_spin(spin)]
     if args.split_cpus is not None:
         out += ["--cpu", str(args.split_cpus[program])]
-    elif args.cpu is not None:
-        out += ["--cpu", ",".join(map(str, sorted(args.cpu)))]
+    elif cpus is not None:
+        out += ["--cpu", ",".join(map(str, sorted(cpus)))]
     return out + (["-v"] if args.verbose else [])
 
 
@@ -180,7 +188,7 @@ def _fly_scenario_inprocess(args: argparse.Namespace) -> int:
     from .scenario import fly
 
     try:
-        pin_cpus(args.cpu)
+        pin_cpus(None if args.cpu in (CPU_PAIR, CPU_ANY) else args.cpu)  # one process: pinned only if asked
         record = fly(Scenario.load(args.scenario), parse_home(args.home))
     except (ScenarioError, ValueError) as exc:
         log.error("%s", exc)
@@ -204,7 +212,7 @@ def _run_inprocess(args: argparse.Namespace) -> int:
     from .vehicle_main import InProcessPeer, TrajectoryLog, build_vehicle
 
     try:
-        pin_cpus(args.cpu)
+        pin_cpus(None if args.cpu in (CPU_PAIR, CPU_ANY) else args.cpu)  # one process: pinned only if asked
         sim, scale = build_vehicle(args)
         airframe = load_airframe(args.airframe) if args.airframe else reference_airframe()
         software = build_software(args, airframe, sim.home)
@@ -248,7 +256,7 @@ def main(argv: list[str] | None = None) -> int:
         system_id(args.instance)
         system_id(args.instance + args.count - 1)
         parse_home(args.home)
-        if args.split_cpus is not None and (args.cpu is not None or args.inprocess):
+        if args.split_cpus is not None and (args.cpu != CPU_PAIR or args.inprocess):
             raise ValueError("--split-cpus places the two programs: it goes with neither --cpu nor --inprocess")
         if args.count > 1 and (args.inprocess or args.split_cpus is not None):
             raise ValueError("--count starts pairs of programs: it goes with neither --inprocess nor --split-cpus")

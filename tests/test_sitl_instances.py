@@ -75,8 +75,19 @@ def test_several_pairs_do_not_busy_poll_cores_they_share():
     assert _option(sitl_main.vehicle_argv(many), "--spin") == "0.0"
     asked = instance_args(_args("--count", str(cpus), "--spin", "0.001"), 0)
     assert _option(sitl_main.vehicle_argv(asked), "--spin") == "0.001"
-    one = instance_args(_args(), 0)
-    assert _option(sitl_main.vehicle_argv(one), "--spin") == format_spin(one.spin) == "auto"
+    one = instance_args(_args(), 0)  # one pair on one CPU (the default): no busy-poll either
+    assert _option(sitl_main.vehicle_argv(one), "--spin") == "0.0"
+    floating = instance_args(_args("--cpu", "any"), 0)  # placed by the scheduler: the adaptive busy-poll
+    assert _option(sitl_main.vehicle_argv(floating), "--spin") == format_spin(floating.spin) == "auto"
+
+
+def test_each_pair_shares_one_cpu_of_its_own_by_default():
+    cpus = sorted(os.sched_getaffinity(0))
+    for k in range(2 * len(cpus)):
+        one = instance_args(_args("--count", str(2 * len(cpus))), k)
+        given = {_option(argv, "--cpu") for argv in (sitl_main.vehicle_argv(one), sitl_main.autopilot_argv(one))}
+        assert given == {str(cpus[(len(cpus) - 1 - k) % len(cpus)])}  # the same CPU for both, in turn
+    assert "--cpu" not in sitl_main.vehicle_argv(instance_args(_args("--cpu", "any"), 0))
 
 
 def test_many_pairs_wait_longer_for_each_other_at_start():

@@ -21,6 +21,7 @@ import pytest
 from support.processes import kill_groups
 
 from firmware_py.interface.ids import EXIT_PEER_TIMEOUT, EXIT_USAGE
+from firmware_py.interface.process import pair_cpu
 from gcs.sitl_process import free_instance
 from sitl.vehicle_main import read_trajectory
 
@@ -214,8 +215,18 @@ def test_split_cpus_gives_each_program_its_own_cpu(launcher):
     assert _placement_of_children(launcher, "--split-cpus", f"{v},{a}", spins=spins) == [{v}, {a}]
     assert spins == ["auto", "auto"]
     spins = []
-    _placement_of_children(launcher, spins=spins)
+    _placement_of_children(launcher, "--cpu", "any", spins=spins)  # the scheduler places them
     assert spins == ["auto", "auto"]
+
+
+def test_by_default_the_two_programs_share_one_cpu_chosen_by_the_instance(launcher):
+    allowed = sorted(os.sched_getaffinity(0))
+    for instance in (0, 1):
+        assert pair_cpu(instance) == allowed[(len(allowed) - 1 - instance) % len(allowed)]
+    spins = []
+    cpus = _placement_of_children(launcher, spins=spins)
+    assert len(cpus[0]) == 1 and cpus[0] == cpus[1]  # one CPU, the same for both
+    assert spins == ["0.0", "0.0"]  # on one CPU a busy-poll would only hold the other program up
 
 
 @pytest.mark.parametrize("args, message", [
@@ -223,6 +234,7 @@ def test_split_cpus_gives_each_program_its_own_cpu(launcher):
     (["--split-cpus", "0"], "two different CPU numbers"),
     (["--split-cpus", "0,4096"], "CPUs allowed here are"),
     (["--split-cpus", "0,1", "--cpu", "0"], "goes with neither --cpu nor --inprocess"),
+    (["--cpu", "bogus"], "must be pair, any or a CPU list"),
 ])
 def test_bad_split_cpus_is_a_clear_error(launcher, args, message):
     p = launcher.start("sitl", ["-m", "sitl.sitl_main", *args])

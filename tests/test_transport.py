@@ -15,7 +15,7 @@ import pytest
 
 from firmware_py.interface.framing import LinkStats
 from firmware_py.interface.process import SPIN_AUTO_S, format_spin, parse_cpus, parse_spin, pin_cpus
-from firmware_py.interface.transport import CoreWatch, LinkError, UdpEndpoint, runnable_tasks
+from firmware_py.interface.transport import PROBE_EVERY, PROBE_SPINS, CoreWatch, LinkError, UdpEndpoint, runnable_tasks
 
 ROOT = Path(__file__).resolve().parent.parent
 PY = sys.executable
@@ -81,6 +81,31 @@ def test_adaptive_spin_stops_while_the_peer_is_slow_and_resumes_when_it_is_quick
         assert not off.spinning
     finally:
         off.close()
+
+
+def test_adaptive_spin_probes_again_for_a_peer_whose_answers_wait_on_its_own_wake_up():
+    """Stopped spinning, it spins longer on every PROBE_EVERY-th receive: a peer answering later than
+    the spin (it blocks too) but within the probe turns spinning back on, for a while whatever the
+    timing, so that the peer's own probe finds this end spinning."""
+    spin = 0.001
+    endpoint = UdpEndpoint(0, LinkStats(), spin, spin_adaptive=True, core_watch=CoreWatch(2, read=lambda: 1))
+    try:
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as peer:
+            peer.bind(("127.0.0.1", 0))
+            assert endpoint.receive(0.02) is None and not endpoint.spinning
+            receives = 0
+            while not endpoint.spinning and receives < 4 * PROBE_EVERY:
+                timer = threading.Timer(3 * spin, peer.sendto, (b"late", endpoint.address))  # after the spin
+                timer.start()
+                try:
+                    assert endpoint.receive(1.0) == (b"late", peer.getsockname())
+                finally:
+                    timer.join()
+                receives += 1
+            assert endpoint.spinning and receives >= PROBE_EVERY - 1  # found by a probe, not before
+            assert 3 * spin < PROBE_SPINS * spin
+    finally:
+        endpoint.close()
 
 
 def test_core_watch_says_free_only_while_no_reading_found_more_tasks_than_cpus():

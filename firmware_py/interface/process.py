@@ -69,14 +69,41 @@ def parse_cpus(text: str) -> frozenset[int]:
     return frozenset(cpus)
 
 
+#: ``mmc-sitl --cpu``'s default: both programs of a pair on one CPU, picked by the instance.
+CPU_PAIR = "pair"
+#: ``mmc-sitl --cpu any``: the scheduler places the two programs.
+CPU_ANY = "any"
+
+
+def parse_placement(text: str) -> frozenset[int] | str:
+    """argparse type of ``mmc-sitl --cpu``: :data:`CPU_PAIR`, :data:`CPU_ANY` or a CPU list (:func:`parse_cpus`)."""
+    word = text.strip().lower()
+    if word in (CPU_PAIR, CPU_ANY):
+        return word
+    try:
+        return parse_cpus(text)
+    except argparse.ArgumentTypeError:
+        raise argparse.ArgumentTypeError(f"must be {CPU_PAIR}, {CPU_ANY} or a CPU list such as 0, 0,1 or 0-3, "
+                                         f"got {text!r}") from None
+
+
+def pair_cpu(instance: int) -> int:
+    """The CPU of instance ``instance``'s pair under ``--cpu pair``: the allowed CPUs from the last, in turn
+    (instance 0 on the last: the first ones take most interrupts and other work)."""
+    try:
+        allowed = sorted(os.sched_getaffinity(0))
+    except (OSError, AttributeError):
+        allowed = [0]
+    return allowed[(len(allowed) - 1 - instance) % len(allowed)]
+
+
 def pin_cpus(cpus: Iterable[int] | None) -> None:
     """Restrict this process to ``cpus`` (None: leave the placement to the scheduler).
 
     The lockstep hands over twice per frame; within one CPU a hand-over is a context
     switch, across two it is the wake-up of an idle virtual CPU, which on the project's
-    VMs goes through the host (vehicle and autopilot pinned to different CPUs ran 30-40 %
-    slower). Left alone, the scheduler mostly keeps the two together by itself; pinning
-    pays when several simulations share the machine: give each pair its own CPU.
+    VMs goes through the host (200-240 µs per round trip while the host is busy, against 23
+    within a CPU): ``mmc-sitl`` pins each pair to one CPU of its own by default (:func:`pair_cpu`).
 
     Raises
     ------
@@ -146,8 +173,10 @@ _LOCKSTEP_OPTIONS = (
     ("--cpu", {"type": parse_cpus},
      ("pin the program to these CPUs, e.g. 0 (give both programs the same ones: a hand-over between two CPUs "
       "costs a wake-up; default: the scheduler places them)"),
-     ("pin both programs to these CPUs, e.g. 0 (a CPU of its own for each of several simulations running side "
-      "by side; default: the scheduler places them)")),
+     ("where the two programs run: pair (default: both on one CPU, the last allowed one for instance 0, the "
+      "one before for instance 1, ...: a hand-over within a CPU is a context switch, between two it wakes an "
+      "idle CPU, which on virtual machines can take ten times longer; the other CPUs stay free for clients), "
+      "any (the scheduler places them), or CPUs to pin both to, e.g. 0")),
 )
 
 
@@ -161,6 +190,8 @@ def add_lockstep_options(parser: argparse.ArgumentParser, *, launcher: bool = Fa
         Word the help for ``mmc-sitl``, which passes the options on to both programs.
     """
     for name, keywords, program_help, launcher_help in _LOCKSTEP_OPTIONS:
+        if launcher and name == "--cpu":
+            keywords = {"type": parse_placement, "default": CPU_PAIR, "metavar": "pair|any|LIST"}
         parser.add_argument(name, **keywords, help=launcher_help if launcher else program_help)
 
 

@@ -18,6 +18,12 @@ __all__ = ["CoreWatch", "LinkError", "LinkTimeout", "PeerAborted", "UdpEndpoint"
 log = logging.getLogger(__name__)
 
 _RECV_BUFFER = 2048
+#: An adaptive receive that stopped spinning probes on every this many receives: it spins
+#: :data:`PROBE_SPINS` times longer, long enough for a peer that blocks to wake and answer (on
+#: some virtual machines a blocking hand-over between cores takes longer than the spin itself).
+PROBE_EVERY = 32
+#: A probe spins this many times the spin time.
+PROBE_SPINS = 10
 _TIMEVAL = struct.Struct("@ll")  # struct timeval of SO_RCVTIMEO
 
 
@@ -142,6 +148,8 @@ class UdpEndpoint:
         self.core_watch = core_watch if core_watch is not None or not spin_adaptive else CoreWatch(os.cpu_count() or 1)
         #: Whether the next waiting receive spins first (adaptive: the last one was quick).
         self.spinning = spin_s > 0.0
+        self._probe_in = PROBE_EVERY  # adaptive, not spinning: receives until one spins long, to try again
+        self._grace = 0  # receives left that spin after a probe found the peer answering
         self.drop_rate = drop_rate
         self._drop = random.Random(drop_seed) if drop_rate > 0.0 else None
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -193,17 +201,30 @@ class UdpEndpoint:
         clock = time.perf_counter
         start = clock()
         deadline = start + timeout_s
-        if self.spinning and (self.core_watch is None or self.core_watch.free()):
-            spin_end = start + min(self.spin_s, timeout_s)
+        spin_s = self.spin_s
+        if self.spin_adaptive and not self.spinning and spin_s > 0.0:
+            self._probe_in -= 1
+            if self._probe_in <= 0:  # a probe: spin long enough for a peer that blocks to wake and answer
+                self._probe_in = PROBE_EVERY
+                spin_s = PROBE_SPINS * self.spin_s
+        if (self.spinning or spin_s > self.spin_s) and (self.core_watch is None or self.core_watch.free()):
+            spin_end = start + min(spin_s, timeout_s)
             yield_cpu = os.sched_yield
             while clock() < spin_end:
                 got = self._try_recv()
                 if got is not None:
+                    if spin_s > self.spin_s:  # the probe found the peer answering: spin for a while, so that its
+                        self.spinning = True  # own probe finds this end spinning too
+                        self._grace = PROBE_EVERY
                     return got
                 yield_cpu()  # let ksoftirqd deliver loopback packets when both ends spin
         got = self._blocking_receive(deadline)
         if self.spin_adaptive:
-            self.spinning = got is not None and clock() - start <= self.spin_s
+            quick = got is not None and clock() - start <= self.spin_s
+            if self._grace > 0 and got is not None:
+                self._grace -= 1
+                quick = True
+            self.spinning = quick
         return got
 
     def _blocking_receive(self, deadline: float):

@@ -454,7 +454,8 @@ class GcsService:
         t_us = self.vehicle_time_us
         if est is not None and c.home_ned_m is None and est.converged and est.healthy and not c.armed:
             c.set_home(est.position_ned_m, manual=False)
-        if c.home_ned_m != self._home:
+        home = c.home_ned_m
+        if home is not self._home and home != self._home:
             self.home_changed()
         estimator = self._estimator
         baro_fault = estimator is not None and bool(getattr(estimator, "baro_fault", False))
@@ -490,8 +491,9 @@ class GcsService:
     def _heartbeat(self, now_wall_s: float) -> None:
         c = self.autopilot.commander
         est = self.autopilot.estimate
-        key = (c.mode, est is None or est.healthy, len(getattr(c, "_failsafes", ())), self.commands.reboot_request)
         t_us = self.vehicle_time_us
+        key = (c.mode, est is None or est.healthy, len(c._failsafes) if hasattr(c, "_failsafes") else 0,
+               self.commands.reboot_request)
         if now_wall_s >= self._next_heartbeat_s or t_us >= self._next_heartbeat_us or key != self._heartbeat_key:
             self._next_heartbeat_s = now_wall_s + 1.0
             self._next_heartbeat_us = t_us + 1_000_000

@@ -74,9 +74,10 @@ _CONTROL = (M.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL | M.MAV_SYS_STATUS_SENS
 
 
 def _clamp_int(value: float, low: int, high: int) -> int:
-    if not math.isfinite(value):
+    if not -math.inf < value < math.inf:
         return low
-    return max(low, min(high, int(round(value))))
+    v = round(value)
+    return low if v < low else (high if v > high else v)
 
 
 class Telemetry:
@@ -173,8 +174,10 @@ class Telemetry:
 
         Called every frame; returns at once while no stream is due (most frames).
         """
-        self._cache.clear()
-        self._wire.clear()
+        if self._cache:
+            self._cache.clear()
+        if self._wire:
+            self._wire.clear()
         if t_us is None:
             return
         if self._last_t_us is not None and t_us < self._last_t_us:  # the vehicle restarted

@@ -119,7 +119,8 @@ class Wind:
                 return cached[2], t + h_s
         out, at, t = [], self.at, t_s
         for _ in range(steps):
-            out.extend(at(t))
+            held = self._held  # while it holds (turbulence without gusts), at() would return it
+            out += held if held is not None and t < self._next_update_s else at(t)
             t += h_s
         return array("d", out), t
 
@@ -134,7 +135,10 @@ class Wind:
             while t_s >= self._next_update_s:
                 self._next_update_s += 1.0 / cfg.update_rate_hz
                 g = self._rng.gauss
-                self._turb = [self._phi * v + self._drive * s * g(0.0, 1.0) for v, s in zip(self._turb, sig)]
+                phi, drive = self._phi, self._drive
+                v0, v1, v2 = self._turb
+                self._turb = [phi * v0 + drive * sig[0] * g(0.0, 1.0), phi * v1 + drive * sig[1] * g(0.0, 1.0),
+                              phi * v2 + drive * sig[2] * g(0.0, 1.0)]
         wn = cfg.steady_ned_m_s[0] + self._turb[0]
         we = cfg.steady_ned_m_s[1] + self._turb[1]
         wd = cfg.steady_ned_m_s[2] + self._turb[2]

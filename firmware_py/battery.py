@@ -18,7 +18,7 @@ from typing import Mapping, Sequence
 
 from firmware_py.params import ParamDef
 
-__all__ = ["PARAMS", "BatteryState", "SimulatedBattery"]
+__all__ = ["PARAMS", "REPORT_US", "UPDATE_US", "BatteryMonitor", "BatteryState", "SimulatedBattery"]
 
 _G = "Battery"
 
@@ -36,6 +36,8 @@ PARAMS: tuple[ParamDef, ...] = (
 )
 
 _DEFAULTS = {p.name: p.default for p in PARAMS}
+#: Vehicle time between two updates of the estimate, and between two reports to the commander (µs).
+UPDATE_US, REPORT_US = 20_000, 100_000
 
 
 @dataclass(frozen=True)
@@ -184,3 +186,36 @@ class SimulatedBattery:
             now = self._evaluate(shaft)
         self._now = now
         self._state = None
+
+
+class BatteryMonitor:
+    """The battery estimate on its schedule: updated every :data:`UPDATE_US` of vehicle time, its
+    state of charge reported every :data:`REPORT_US` (the commander's low- and critical-battery
+    failsafes). The ground-station service and a scenario flight run the same one, so that a run's
+    battery failsafes do not depend on whether a ground station is attached.
+
+    Parameters
+    ----------
+    battery : SimulatedBattery
+    report : callable
+        ``report(remaining)``: the commander's (or the failure injection's) battery report.
+
+    Attributes
+    ----------
+    next_us : int
+        Vehicle time of the next update: call :meth:`step` once the estimate reaches it.
+    """
+
+    def __init__(self, battery: SimulatedBattery, report) -> None:
+        self.battery = battery
+        self.report = report
+        self.next_us = 0
+        self._next_report_us = 0
+
+    def step(self, t_us: int, rotor_speed_rad_s: Sequence[float], running: bool) -> None:
+        """Update the estimate at vehicle time ``t_us`` (µs), and report if a report is due."""
+        self.next_us = t_us + UPDATE_US
+        self.battery.update(t_us * 1e-6, rotor_speed_rad_s, running=running)
+        if t_us >= self._next_report_us:
+            self._next_report_us = t_us + REPORT_US
+            self.report(self.battery.remaining)

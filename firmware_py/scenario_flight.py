@@ -11,9 +11,9 @@ commander, starts it, lands when it ends in a hold, and ends the run once disarm
 frame it records the autopilot's half of the flight record
 (:data:`firmware_py.interface.flight_record.AUTOPILOT_COLUMNS`).
 
-It also runs the battery estimate the ground-station service runs
-(:class:`firmware_py.battery.SimulatedBattery`, same schedule), so that a run's
-low-battery failsafes do not depend on whether a ground station is attached.
+It also runs the battery monitor the ground-station service runs
+(:class:`firmware_py.battery.BatteryMonitor`), so that a run's low-battery failsafes do not
+depend on whether a ground station is attached.
 """
 
 from __future__ import annotations
@@ -74,9 +74,7 @@ class ScenarioScript:
         self._last_mode = None  # the commander's mode in the previous frame, and its code
         self._last_code = _UNKNOWN_MODE
         self._software: FlightSoftware | None = None
-        self._battery = None
-        self._next_battery_us = 0
-        self._next_report_us = 0
+        self._battery = None  # the BatteryMonitor, made with the first estimate
 
     # ------------------------------------------------------------------ the sequence
     def __call__(self, software: FlightSoftware, frame: SensorFrame, command: ActuatorCommand) -> None:
@@ -90,7 +88,7 @@ class ScenarioScript:
         elif phase != "done":
             self._advance(software, ap, commander, t_us * 1e-6)
         est = ap.estimate
-        if est is not None and est.time_us >= self._next_battery_us:
+        if est is not None and (self._battery is None or est.time_us >= self._battery.next_us):
             self._battery_step(ap, commander, est)
         ref = ap.reference
         if commander.mode is self._last_mode:
@@ -191,18 +189,15 @@ class ScenarioScript:
         software.request_finish(reason, ok=ok)
 
     def _battery_step(self, ap, commander, est) -> None:
-        """The ground-station service's battery estimate and its reports, on the same schedule (every 20 ms)."""
-        t_us = est.time_us
+        """The ground-station service's battery monitor (:class:`firmware_py.battery.BatteryMonitor`)."""
         if self._battery is None:
-            from firmware_py.battery import SimulatedBattery
+            from firmware_py.battery import BatteryMonitor, SimulatedBattery
 
             af = ap.airframe
-            self._battery = SimulatedBattery(ap.params, af.drag_torque_coeff_n_m_s2 * af.rotor_efficiency)
-        self._next_battery_us = t_us + 20_000
-        self._battery.update(t_us * 1e-6, est.rotor_speed_rad_s, running=commander.armed)
-        if t_us >= self._next_report_us:
-            self._next_report_us = t_us + 100_000
-            ap.failures.battery_report(commander, self._battery.remaining)
+            failures = ap.failures
+            battery = SimulatedBattery(ap.params, af.drag_torque_coeff_n_m_s2 * af.rotor_efficiency)
+            self._battery = BatteryMonitor(battery, lambda remaining: failures.battery_report(commander, remaining))
+        self._battery.step(est.time_us, est.rotor_speed_rad_s, commander.armed)
 
     # ------------------------------------------------------------------ the record
     def close(self) -> None:

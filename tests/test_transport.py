@@ -85,25 +85,37 @@ def test_adaptive_spin_stops_while_the_peer_is_slow_and_resumes_when_it_is_quick
 
 def test_adaptive_spin_probes_again_for_a_peer_whose_answers_wait_on_its_own_wake_up():
     """Stopped spinning, it spins longer on every PROBE_EVERY-th receive: a peer answering later than
-    the spin (it blocks too) but within the probe turns spinning back on, for a while whatever the
-    timing, so that the peer's own probe finds this end spinning."""
+    the spin (it blocks too) but within the probe turns spinning back on, and it stays on for a
+    while whatever the timing, so that the peer's own probe finds this end spinning."""
     spin = 0.001
     endpoint = UdpEndpoint(0, LinkStats(), spin, spin_adaptive=True, core_watch=CoreWatch(2, read=lambda: 1))
+    late = 3 * spin  # every answer comes this long after the receive starts: after a spin, within a probe
+    started = [0.0]
+    endpoint._try_recv = lambda flags=0: (b"late", ("127.0.0.1", 9)) if time.perf_counter() - started[0] >= late \
+        else None
+
+    def blocking(deadline):
+        while time.perf_counter() - started[0] < late:
+            time.sleep(spin / 4)
+        return b"late", ("127.0.0.1", 9)
+
+    endpoint._blocking_receive = blocking
     try:
-        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as peer:
-            peer.bind(("127.0.0.1", 0))
-            assert endpoint.receive(0.02) is None and not endpoint.spinning
-            receives = 0
-            while not endpoint.spinning and receives < 4 * PROBE_EVERY:
-                timer = threading.Timer(3 * spin, peer.sendto, (b"late", endpoint.address))  # after the spin
-                timer.start()
-                try:
-                    assert endpoint.receive(1.0) == (b"late", peer.getsockname())
-                finally:
-                    timer.join()
-                receives += 1
-            assert endpoint.spinning and receives >= PROBE_EVERY - 1  # found by a probe, not before
-            assert 3 * spin < PROBE_SPINS * spin
+        endpoint.spinning = False
+        receives = 0
+        while not endpoint.spinning and receives < 4 * PROBE_EVERY:
+            started[0] = time.perf_counter()
+            assert endpoint.receive(1.0) == (b"late", ("127.0.0.1", 9))
+            receives += 1
+        assert endpoint.spinning and receives % PROBE_EVERY == 0  # found by a probe, not before
+        assert late < PROBE_SPINS * spin
+        for _ in range(PROBE_EVERY):  # then it keeps spinning for a while though every answer is late
+            assert endpoint.spinning
+            started[0] = time.perf_counter()
+            endpoint.receive(1.0)
+        started[0] = time.perf_counter()
+        endpoint.receive(1.0)
+        assert not endpoint.spinning  # and stops again
     finally:
         endpoint.close()
 
@@ -122,15 +134,17 @@ def test_core_watch_says_free_only_while_no_reading_found_more_tasks_than_cpus()
 
 def test_adaptive_spin_does_not_busy_poll_while_the_cores_are_taken():
     for free, spins in ((True, True), (False, False)):
-        endpoint = UdpEndpoint(0, LinkStats(), 0.005, spin_adaptive=True,
+        endpoint = UdpEndpoint(0, LinkStats(), 0.02, spin_adaptive=True,
                                core_watch=CoreWatch(2, read=lambda free=free: 1 if free else 3, every=1))
         tries = []
         plain = endpoint._try_recv
         endpoint._try_recv = lambda flags=socket.MSG_DONTWAIT, tries=tries, plain=plain: tries.append(flags) or plain(flags)
         try:
-            assert endpoint.receive(0.02) is None
+            assert endpoint.receive(0.05) is None
             polled = sum(1 for flags in tries if flags == socket.MSG_DONTWAIT)
-            assert (polled > 5) == spins, f"free {free}: {polled} non-blocking polls"
+            # spinning: many tries (at least a few on a loaded machine, where each yield gives the CPU away);
+            # not: at most the one after the blocking receive
+            assert (polled >= 3 if spins else polled <= 1), f"free {free}: {polled} non-blocking polls"
         finally:
             endpoint.close()
 

@@ -25,7 +25,7 @@ import select
 import time
 from typing import Callable, Sequence
 
-from firmware_py.battery import SimulatedBattery
+from firmware_py.battery import BatteryMonitor, SimulatedBattery
 from firmware_py.interface.ids import API_LOCAL_PORT, API_PORT, GCS_LOCAL_PORT, GCS_PORT
 
 from .commands import CommandService
@@ -157,8 +157,11 @@ class GcsService:
         self._next_heartbeat_s = -math.inf
         self._next_heartbeat_us = 0
         self._heartbeat_key = None
-        self._next_battery_us = 0
-        self._next_report_us = 0
+        failures = getattr(autopilot, "failures", None)
+        commander = autopilot.commander
+        self._battery_monitor = BatteryMonitor(self.battery, (
+            commander.report_battery if failures is None else lambda remaining: failures.battery_report(commander,
+                                                                                                        remaining)))
         self._next_expiry_s = -math.inf
         self._home = None
         self._baro_fault = False  # the estimator's barometer fault, as last announced
@@ -467,16 +470,8 @@ class GcsService:
                     f"height from {source}" if source != "baro" else "no other height source"))
             else:
                 self.statustext(mavlink.MAV_SEVERITY_INFO, f"barometer recovered: height from {source}")
-        if est is not None and t_us >= self._next_battery_us:
-            self._next_battery_us = t_us + 20_000
-            self.battery.update(t_us * 1e-6, est.rotor_speed_rad_s, running=c.armed)
-            if t_us >= self._next_report_us:
-                self._next_report_us = t_us + 100_000
-                failures = getattr(ap, "failures", None)
-                if failures is not None:
-                    failures.battery_report(c, self.battery.remaining)
-                else:
-                    c.report_battery(self.battery.remaining)
+        if est is not None and t_us >= self._battery_monitor.next_us:
+            self._battery_monitor.step(t_us, est.rotor_speed_rad_s, c.armed)
         if self._gcs_heard_s is not None:
             silent = now_wall_s - self._gcs_heard_s
             if not self.link_lost and silent > float(ap.params["COM_DL_LOSS_T"]):

@@ -208,10 +208,11 @@ class SensorConfig:
     pose: PoseConfig | None = None
 
     def __post_init__(self) -> None:
-        values = dataclasses.asdict(self)
-        for name, value in values.items():
+        for f in dataclasses.fields(self):
+            name = f.name
             if name in ("name", "perfect", "gnss", "pose", "mag_field_ned_gauss", "temperature_offset_c"):
                 continue
+            value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
                 raise ValueError(f"SensorConfig.{name} must be finite and non-negative, got {value!r}")
         for name in ("imu_rate_hz", "mag_rate_hz", "baro_rate_hz"):
@@ -247,9 +248,10 @@ def _presets() -> dict[str, SensorConfig]:
     }
 
 
+_PRESET_TABLE = _presets()  # frozen configurations: built once, shared
 #: Names of the position-source presets: ordinary GNSS, RTK GNSS, motion capture alone,
 #: motion capture with an ordinary GNSS receiver also present.
-PRESETS: tuple[str, ...] = tuple(_presets())
+PRESETS: tuple[str, ...] = tuple(_PRESET_TABLE)
 
 
 def preset(name: str, *, perfect: bool = False, **changes: object) -> SensorConfig:
@@ -269,7 +271,7 @@ def preset(name: str, *, perfect: bool = False, **changes: object) -> SensorConf
     ValueError
         If the name is unknown or a changed value is invalid.
     """
-    table = _presets()
+    table = _PRESET_TABLE
     if name not in table:
         raise ValueError(f"unknown sensor preset {name!r}; choose one of {', '.join(PRESETS)}")
     return dataclasses.replace(table[name], perfect=perfect, **changes)

@@ -305,14 +305,37 @@ def design(airframe, params: Mapping) -> DesignReport:
     ------
     DesignError
         If any channel's design is refused (see :func:`design_channel`).
+
+    Notes
+    -----
+    A design is kept by its inputs: the same airframe and weights give the same report object
+    (the airframe is a frozen dataclass, compared by value).
     """
     integral = bool(int(params["CTL_INT_EN"]))
-    models = channel_models(airframe, integral, float(params["LQR_SERVO_TAU"]))
+    servo_tau_s = float(params["LQR_SERVO_TAU"])
     weights = _weights(params, integral)
+    key = (airframe, integral, servo_tau_s, tuple((tuple(q), r) for q, r in weights.values()))
+    try:
+        report = _DESIGNS.get(key)
+    except TypeError:  # an airframe that cannot be hashed: designed every time
+        key, report = None, None
+    if report is not None:
+        return report
+    models = channel_models(airframe, integral, servo_tau_s)
     channels = {}
     for name, model in models.items():
         q, r = weights[name]
         channels[name] = design_channel(model, q, r)
     report = DesignReport(airframe_name=airframe.name, integral=integral, channels=channels)
     log.debug("%s", report.summary())
+    if key is not None:
+        if len(_DESIGNS) >= _DESIGNS_KEPT:
+            _DESIGNS.clear()
+        _DESIGNS[key] = report
     return report
+
+
+#: Designs already made, by airframe and weights (a campaign's runs share their design airframe:
+#: the same gains, solved once per worker); :data:`_DESIGNS_KEPT` at the most.
+_DESIGNS: dict[tuple, DesignReport] = {}
+_DESIGNS_KEPT = 64

@@ -191,12 +191,23 @@ def test_streams_built_as_wire_values_hold_the_named_fields(flying):
             actuator=[*cmd.rotor_speed_rad_s, *cmd.mass_position_m, *est.rotor_speed_rad_s, *est.mass_position_m]
             + [0.0] * 24),
     }
-    assert set(t.wire_builders) == set(expected)
+    assert set(expected) <= set(t.wire_builders)
     for msg_id, msg in expected.items():
         wire = t.wire_builders[msg_id]()
         assert wire == tuple(wire_values(msg)), msg.get_type()
         assert pymavlink_message(msg_id, wire).to_dict() == msg.to_dict()
         assert t.build(msg_id).to_dict() == msg.to_dict()  # the pymavlink builder is the same message
+    # the streams built as constructor arguments: their wire values are those of the pymavlink message
+    others = set(t.wire_builders) - set(expected)
+    assert {M.MAVLINK_MSG_ID_SYS_STATUS, M.MAVLINK_MSG_ID_BATTERY_STATUS, M.MAVLINK_MSG_ID_GPS_RAW_INT,
+            M.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW} <= others
+    for msg_id in others:
+        msg, wire = t.build(msg_id), t.wire_builders[msg_id]()
+        if msg is None:
+            assert wire is None
+            continue
+        assert wire == tuple(wire_values(msg)), msg.get_type()
+        assert pymavlink_message(msg_id, wire).to_dict() == msg.to_dict()
 
 
 def test_the_queued_truth_leads_the_streams_of_its_poll(flying):

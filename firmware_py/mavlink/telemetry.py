@@ -80,6 +80,30 @@ def _clamp_int(value: float, low: int, high: int) -> int:
     return low if v < low else (high if v > high else v)
 
 
+_ARG_ORDER: dict[int, tuple] = {}
+
+
+def _wire_of(msg_id: int, args: tuple | None) -> tuple | None:
+    """The wire values (:class:`firmware_py.interface.framing.Packer` order) of a message given as the
+    arguments of its pymavlink constructor (omitted trailing extension fields: zeros)."""
+    if args is None:
+        return None
+    order = _ARG_ORDER.get(msg_id)
+    if order is None:
+        cls = M.mavlink_map[msg_id]
+        index = {name: k for k, name in enumerate(cls.fieldnames)}
+        order = _ARG_ORDER[msg_id] = tuple((index[name], length)
+                                           for name, length in zip(cls.ordered_fieldnames, cls.array_lengths))
+    out = []
+    n = len(args)
+    for k, length in order:
+        if length:
+            out.extend(args[k] if k < n else (0,) * length)
+        else:
+            out.append(args[k] if k < n else 0)
+    return tuple(out)
+
+
 class Telemetry:
     """Builds telemetry messages from the autopilot's state and schedules the streams.
 
@@ -116,8 +140,8 @@ class Telemetry:
             M.MAVLINK_MSG_ID_CURRENT_MODE: self.current_mode,
             M.MAVLINK_MSG_ID_SYSTEM_TIME: self.system_time,
         }
-        #: The streams at 10-20 Hz, built straight as wire values (:class:`firmware_py.interface.framing.Packer`
-        #: order): no pymavlink object on the way to a link.
+        #: The streams, built straight as wire values (:class:`firmware_py.interface.framing.Packer` order): no
+        #: pymavlink object on the way to a link.
         self.wire_builders = {
             M.MAVLINK_MSG_ID_ATTITUDE: self._attitude_wire,
             M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: self._attitude_quaternion_wire,
@@ -126,6 +150,8 @@ class Telemetry:
             M.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED: self._position_target_local_ned_wire,
             M.MAVLINK_MSG_ID_ACTUATOR_OUTPUT_STATUS: self._actuator_output_status_wire,
         }
+        for msg_id, args in self._args_builders().items():  # built as constructor arguments, then reordered
+            self.wire_builders[msg_id] = lambda msg_id=msg_id, args=args: _wire_of(msg_id, args())
 
     # ------------------------------------------------------------------ schedule
     def add_link(self, link) -> None:
@@ -247,6 +273,42 @@ class Telemetry:
             return M.MAV_LANDED_STATE_LANDING
         return M.MAV_LANDED_STATE_IN_AIR
 
+    # ------------------------------------------------------------------ builders from constructor arguments
+    def _args_builders(self) -> dict:
+        """The streams whose builders give the pymavlink constructor's arguments (or None)."""
+        return {M.MAVLINK_MSG_ID_SYS_STATUS: self._sys_status_args, M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: self._extended_sys_state_args, M.MAVLINK_MSG_ID_GPS_RAW_INT: self._gps_raw_int_args, M.MAVLINK_MSG_ID_VFR_HUD: self._vfr_hud_args, M.MAVLINK_MSG_ID_BATTERY_STATUS: self._battery_status_args, M.MAVLINK_MSG_ID_HOME_POSITION: self._home_position_args, M.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW: self._servo_output_raw_args}
+
+    def _from_args(self, msg_id: int, args):
+        return None if args is None else M.mavlink_map[msg_id](*args)
+
+    def sys_status(self):
+        """SYS_STATUS: sensor presence and health, the pre-arm check bit, battery."""
+        return self._from_args(M.MAVLINK_MSG_ID_SYS_STATUS, self._sys_status_args())
+
+    def extended_sys_state(self):
+        """EXTENDED_SYS_STATE: the landed state (MAVSDK in_air, QGC flying)."""
+        return self._from_args(M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, self._extended_sys_state_args())
+
+    def gps_raw_int(self):
+        """GPS_RAW_INT of the latest GNSS fix the autopilot received (None without GNSS)."""
+        return self._from_args(M.MAVLINK_MSG_ID_GPS_RAW_INT, self._gps_raw_int_args())
+
+    def vfr_hud(self):
+        """VFR_HUD: ground speed (also as airspeed: there is no air-data sensor), climb, throttle."""
+        return self._from_args(M.MAVLINK_MSG_ID_VFR_HUD, self._vfr_hud_args())
+
+    def battery_status(self):
+        """BATTERY_STATUS of the simulated pack (QGroundControl's only battery source)."""
+        return self._from_args(M.MAVLINK_MSG_ID_BATTERY_STATUS, self._battery_status_args())
+
+    def home_position(self):
+        """HOME_POSITION (None until home is set)."""
+        return self._from_args(M.MAVLINK_MSG_ID_HOME_POSITION, self._home_position_args())
+
+    def servo_output_raw(self):
+        """SERVO_OUTPUT_RAW: the actuator commands as PWM."""
+        return self._from_args(M.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW, self._servo_output_raw_args())
+
     # ------------------------------------------------------------------ builders
     def heartbeat(self):
         """HEARTBEAT: MAV_TYPE_COAXIAL, MAV_AUTOPILOT_GENERIC, PX4-encoded custom mode."""
@@ -259,7 +321,7 @@ class Telemetry:
         return M.MAVLink_heartbeat_message(M.MAV_TYPE_COAXIAL, M.MAV_AUTOPILOT_GENERIC, base, custom_mode_of(c.mode),
                                            self.service.system_status(), 3)
 
-    def sys_status(self):
+    def _sys_status_args(self):
         """SYS_STATUS: sensor presence and health, the pre-arm check bit, battery."""
         svc = self.service
         est = self._ap.estimate
@@ -302,14 +364,14 @@ class Telemetry:
         rx = sum(link.counters.rx_datagrams for link in svc.links)
         bad = sum(link.counters.rx_bad + link.counters.rx_truncated + link.counters.rx_rejected_signing
                   for link in svc.links)
-        return M.MAVLink_sys_status_message(
+        return (
             present, enabled, health & present, 0, _clamp_int(bat.voltage_v * 1000.0, 0, _UINT16_MAX - 1),
             _clamp_int(bat.current_a * 100.0, -1, 32767), _clamp_int(bat.remaining * 100.0, 0, 100),
             _clamp_int(10000.0 * bad / rx, 0, 10000) if rx else 0, min(bad, _UINT16_MAX), 0, 0, 0, 0)
 
-    def extended_sys_state(self):
+    def _extended_sys_state_args(self):
         """EXTENDED_SYS_STATE: the landed state (MAVSDK in_air, QGC flying)."""
-        return M.MAVLink_extended_sys_state_message(M.MAV_VTOL_STATE_UNDEFINED, self.landed_state())
+        return (M.MAV_VTOL_STATE_UNDEFINED, self.landed_state())
 
     def attitude(self):
         """ATTITUDE (Euler angles, body rates)."""
@@ -369,7 +431,7 @@ class Telemetry:
             return None
         return (self._time_boot_ms(), *est.position_ned_m, *est.velocity_ned_m_s)
 
-    def gps_raw_int(self):
+    def _gps_raw_int_args(self):
         """GPS_RAW_INT of the latest GNSS fix the autopilot received (None without GNSS)."""
         fix = self.service.last_gps
         if fix is None:
@@ -378,7 +440,7 @@ class Telemetry:
         ground = math.hypot(vn, ve)
         cog = (math.degrees(math.atan2(ve, vn)) % 360.0) if ground > 0.05 else 0.0
         # eph/epv are dilutions (x100); with no constellation model, report accuracy in m as 1 m per unit.
-        return M.MAVLink_gps_raw_int_message(
+        return (
             fix.time_us, fix.fix_type, _clamp_int(fix.lat_deg * 1e7, -900000000, 900000000),
             _clamp_int(fix.lon_deg * 1e7, -1800000000, 1800000000), _clamp_int(fix.alt_m * 1000.0, -2**31, 2**31 - 1),
             _clamp_int(fix.eph_m * 100.0, 0, _UINT16_MAX - 1), _clamp_int(fix.epv_m * 100.0, 0, _UINT16_MAX - 1),
@@ -386,7 +448,7 @@ class Telemetry:
             min(fix.satellites_visible, 254), 0, _clamp_int(fix.eph_m * 1000.0, 0, 2**32 - 1),
             _clamp_int(fix.epv_m * 1000.0, 0, 2**32 - 1), 0, 0, 0)
 
-    def vfr_hud(self):
+    def _vfr_hud_args(self):
         """VFR_HUD: ground speed (also as airspeed: there is no air-data sensor), climb, throttle."""
         est = self._ap.estimate
         if est is None:
@@ -401,9 +463,9 @@ class Telemetry:
         if cmd.armed:
             throttle = 100.0 * sum(w * w for w in cmd.rotor_speed_rad_s) / (2.0 * w_max * w_max)
         hdg = _clamp_int(math.degrees(est.euler_rad[2]) % 360.0, 0, 359)
-        return M.MAVLink_vfr_hud_message(ground, ground, hdg, _clamp_int(throttle, 0, 100), alt, -vd)
+        return (ground, ground, hdg, _clamp_int(throttle, 0, 100), alt, -vd)
 
-    def battery_status(self):
+    def _battery_status_args(self):
         """BATTERY_STATUS of the simulated pack (QGroundControl's only battery source)."""
         bat = self.service.battery.state
         voltages = [_UINT16_MAX] * 10
@@ -419,19 +481,19 @@ class Telemetry:
         else:
             charge = M.MAV_BATTERY_CHARGE_STATE_OK
         time_left = 0 if not math.isfinite(bat.time_remaining_s) else _clamp_int(bat.time_remaining_s, 0, 2**31 - 1)
-        return M.MAVLink_battery_status_message(
+        return (
             0, M.MAV_BATTERY_FUNCTION_ALL, M.MAV_BATTERY_TYPE_LIPO, 32767, voltages,
             _clamp_int(bat.current_a * 100.0, -1, 32767), _clamp_int(bat.consumed_mah, 0, 2**31 - 1),
             _clamp_int(bat.consumed_wh * 36.0, 0, 2**31 - 1), _clamp_int(bat.remaining * 100.0, 0, 100),
             time_left, charge, [0, 0, 0, 0], 0, 0)
 
-    def home_position(self):
+    def _home_position_args(self):
         """HOME_POSITION (None until home is set)."""
         home = self._home_ned()
         if home is None:
             return None
         lat, lon, alt = ned_to_geodetic(self._ap.home, *home)
-        return M.MAVLink_home_position_message(
+        return (
             _clamp_int(lat * 1e7, -900000000, 900000000), _clamp_int(lon * 1e7, -1800000000, 1800000000),
             _clamp_int(alt * 1000.0, -2**31, 2**31 - 1), home[0], home[1], home[2], [1.0, 0.0, 0.0, 0.0],
             0.0, 0.0, 0.0, int(self.service.vehicle_time_us))
@@ -460,7 +522,7 @@ class Telemetry:
         measured = (*est.rotor_speed_rad_s, *est.mass_position_m) if est is not None else (0.0, 0.0, 0.0, 0.0)
         return (int(self.service.vehicle_time_us), 0xFF, *rotors, *cmd.mass_position_m, *measured, *_ZEROS24)
 
-    def servo_output_raw(self):
+    def _servo_output_raw_args(self):
         """SERVO_OUTPUT_RAW: the actuator commands as PWM."""
         ap = self._ap
         cmd = ap.command
@@ -469,7 +531,7 @@ class Telemetry:
         rotors = [_clamp_int(1000.0 + 1000.0 * (w / w_max if cmd.armed else 0.0), 1000, 2000)
                   for w in cmd.rotor_speed_rad_s]
         masses = [_clamp_int(1500.0 + 500.0 * x / travel, 1000, 2000) for x in cmd.mass_position_m]
-        return M.MAVLink_servo_output_raw_message(int(self.service.vehicle_time_us) & 0xFFFFFFFF, 0,
+        return (int(self.service.vehicle_time_us) & 0xFFFFFFFF, 0,
                                                   *rotors, *masses, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0)
 
     def autopilot_version(self):

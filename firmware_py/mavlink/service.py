@@ -11,7 +11,8 @@ once per step (in-process or two-process), right after ``autopilot.step(frame)``
         service.poll(time.monotonic(), frame)   # non-blocking
     service.close()
 
-``poll`` never blocks: it reads what the sockets hold (within a budget), answers, runs the
+``poll`` never blocks: it reads what the sockets hold (within a budget, at most every
+:data:`RX_PERIOD_S` of wall clock), answers, runs the
 failsafe checks that belong to the link (ground-station heartbeat loss, measured in wall
 clock; battery) and sends what is due. All state changes go through the commander's
 requests, in the thread that steps the autopilot, so no locking is needed.
@@ -38,7 +39,7 @@ from .param_service import ParamService
 from .signing import Signing
 from .telemetry import Telemetry
 
-__all__ = ["BUNDLE_PERIOD_US", "GcsService", "default_links", "GCS_PORT", "API_PORT"]
+__all__ = ["BUNDLE_PERIOD_US", "RX_PERIOD_S", "GcsService", "default_links", "GCS_PORT", "API_PORT"]
 
 log = logging.getLogger(__name__)
 
@@ -52,6 +53,9 @@ _STATUSTEXT_LEN = 50
 #: HEARTBEAT, parameter values) leave at the end of their poll with what was held, replies to one
 #: peer at once (docs/gcs.md, "Telemetry").
 BUNDLE_PERIOD_US = 50_000
+#: The links are read at most this often (wall clock, s): at ``--speedup 0`` a poll comes every
+#: 0.1-0.2 ms, and a system call for sockets that mostly hold nothing cost as much as the rest of it.
+RX_PERIOD_S = 0.0005
 _FTP_ACK, _FTP_NAK, _FTP_ERR_UNKNOWN_COMMAND = 128, 129, 7
 
 
@@ -177,6 +181,7 @@ class GcsService:
         self._bundle_s = bundle_period_us * 1e-6
         self._next_flush_us = 0
         self._next_flush_s = -math.inf
+        self._next_rx_s = -math.inf
         self._soon = False  # something not to hold was sent: flush at the end of the poll
         self._holding = False  # the links hold the broadcast frames for a bundle
         self._signing_links = [link for link in self.links if link.signing is not None]
@@ -293,10 +298,12 @@ class GcsService:
                 queued, self._queued = self._queued, []
                 for msg_id, values in queued:
                     self.broadcast_wire(msg_id, values)
-            for fd, _ in self._readable.poll(0):  # one system call for every link; mostly nothing there
-                link = self._link_of_fd[fd]
-                for msg, addr, _ in link.receive(now_wall_s, self.max_datagrams_per_poll, ready=True):
-                    self._handle(link, addr, msg)
+            if now_wall_s >= self._next_rx_s:  # at most every RX_PERIOD_S of wall clock: mostly nothing there
+                self._next_rx_s = now_wall_s + RX_PERIOD_S
+                for fd, _ in self._readable.poll(0):  # one system call for every link
+                    link = self._link_of_fd[fd]
+                    for msg, addr, _ in link.receive(now_wall_s, self.max_datagrams_per_poll, ready=True):
+                        self._handle(link, addr, msg)
             self._vehicle_checks(now_wall_s)
             self.params.poll()
             self.missions.poll(now_wall_s)

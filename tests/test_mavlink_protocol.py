@@ -89,9 +89,17 @@ def test_available_modes_match_heartbeat_encoding(vehicle):
 # ---------------------------------------------------------------------------------- telemetry
 def test_streams_rates_interval_and_request_message(vehicle):
     g, a = vehicle.clients["gcs"], vehicle.clients["api"]
+
+    def flushed() -> None:  # what the service holds for its next bundle, received now (counts at window edges)
+        vehicle.service.flush()
+        g.drain()
+        a.drain()
+
     vehicle.run(3.0)
+    flushed()
     since = len(g.received)
     vehicle.run(2.0)
+    flushed()
     counts = {name: len(g.of_type(name, since)) for name in
               ("ATTITUDE", "ATTITUDE_QUATERNION", "GLOBAL_POSITION_INT", "LOCAL_POSITION_NED", "SYS_STATUS",
                "EXTENDED_SYS_STATE", "BATTERY_STATUS", "VFR_HUD", "GPS_RAW_INT", "POSITION_TARGET_LOCAL_NED",
@@ -107,8 +115,10 @@ def test_streams_rates_interval_and_request_message(vehicle):
         vehicle.run(0.004)
     assert send_command(vehicle, g, M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_ATTITUDE, 20000).result == 0
     assert send_command(vehicle, g, M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_LOCAL_POSITION_NED, -1).result == 0
+    flushed()
     since_g, since_a = len(g.received), len(a.received)
     vehicle.run(1.0)
+    flushed()
     assert 49 <= len(g.of_type("ATTITUDE", since_g)) <= 51
     assert 19 <= len(a.of_type("ATTITUDE", since_a)) <= 21
     # Whenever they were requested, streams keep to the multiples of their interval (frames are 4 ms apart).

@@ -173,7 +173,10 @@ class SimulatedBattery:
         """
         shaft = 0.0
         if running:
-            shaft = sum(self.drag * abs(w) ** 3 for w in rotor_speed_rad_s if math.isfinite(w))
+            drag = self.drag
+            for w in rotor_speed_rad_s:
+                if -math.inf < w < math.inf:
+                    shaft += drag * abs(w) ** 3
         now = self._evaluate(shaft)
         last = self._last_time_s
         self._last_time_s = time_s

@@ -494,9 +494,13 @@ class GcsService:
         c = self.autopilot.commander
         est = self.autopilot.estimate
         t_us = self.vehicle_time_us
-        key = (c.mode, est is None or est.healthy, len(c._failsafes) if hasattr(c, "_failsafes") else 0,
-               self.commands.reboot_request)
-        if now_wall_s >= self._next_heartbeat_s or t_us >= self._next_heartbeat_us or key != self._heartbeat_key:
+        key = self._heartbeat_key
+        healthy = est is None or est.healthy
+        failsafes = len(c._failsafes) if hasattr(c, "_failsafes") else 0
+        if (now_wall_s >= self._next_heartbeat_s or t_us >= self._next_heartbeat_us or key is None
+                or c.mode is not key[0] or healthy != key[1] or failsafes != key[2]
+                or self.commands.reboot_request != key[3]):
+            key = (c.mode, healthy, failsafes, self.commands.reboot_request)
             self._next_heartbeat_s = now_wall_s + 1.0
             self._next_heartbeat_us = t_us + 1_000_000
             self._heartbeat_key = key

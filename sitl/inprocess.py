@@ -44,10 +44,7 @@ class InProcessSim:
         self.plant = plant
         self.sensors = sensors
         self.autopilot = autopilot
-        self.frame_s = 1.0 / imu_rate_hz
-        steps = self.frame_s / plant.dt_s
-        if abs(steps - round(steps)) > 1e-9 or round(steps) < 1:
-            raise ValueError(f"IMU rate {imu_rate_hz} Hz must divide the physics rate {1 / plant.dt_s:g} Hz")
+        self.frame_s = plant.frame_s(imu_rate_hz)
 
     def step(self) -> Sample:
         """One frame: sample the sensors, ask the autopilot, advance the plant."""

@@ -151,6 +151,20 @@ class Plant:
         self._truth = None
         return self.truth
 
+    def frame_s(self, imu_rate_hz: float) -> float:
+        """The duration of a lockstep frame at ``imu_rate_hz``, checked to be a whole number of physics steps.
+
+        Raises
+        ------
+        ValueError
+            If the rate does not divide the physics rate.
+        """
+        frame_s = 1.0 / imu_rate_hz
+        steps = frame_s / self.dt_s
+        if abs(steps - round(steps)) > 1e-9 or round(steps) < 1:
+            raise ValueError(f"IMU rate {imu_rate_hz:g} Hz must divide the physics rate {1 / self.dt_s:g} Hz")
+        return frame_s
+
     # ------------------------------------------------------------------ stepping
     def step(self, command: ActuatorCommand | None, duration_s: float) -> TruthState:
         """Hold ``command`` for ``duration_s`` (a whole number of physics steps) and advance.

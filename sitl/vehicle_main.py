@@ -219,10 +219,7 @@ class VehicleSim:
         self.sensors = sensors
         self.home = home
         self.watch = watch
-        self.frame_s = 1.0 / imu_rate_hz
-        steps = self.frame_s / plant.dt_s
-        if abs(steps - round(steps)) > 1e-9 or round(steps) < 1:
-            raise ValueError(f"IMU rate {imu_rate_hz:g} Hz must divide the physics rate {1 / plant.dt_s:g} Hz")
+        self.frame_s = plant.frame_s(imu_rate_hz)
         if truth_rate_hz < 0:
             raise ValueError("truth rate must be >= 0")
         self.truth_every = max(1, round(imu_rate_hz / truth_rate_hz)) if truth_rate_hz > 0 else 0

@@ -11,7 +11,10 @@ from firmware_py.interface.conditions import apply_conditions, parse_conditions
 from firmware_py.interface.messages import ActuatorCommand
 from sitl.actuators import first_order_response
 from sitl.environment import Gust, Wind, WindConfig
+from firmware_py.interface.geodesy import Home
 from sitl.plant import Plant, PlantError
+from sitl.sensors import SensorSuite, preset
+from sitl.vehicle_main import VehicleSim
 
 AF = reference_airframe()
 STOP = ActuatorCommand((0.0, 0.0), (0.0, 0.0))
@@ -174,3 +177,13 @@ def test_wind_pushes_the_vehicle_downwind():
     truth = plant.step(ActuatorCommand((om, om), (0.0, 0.0)), 1.0)
     assert truth.velocity_ned_m_s[1] > 0.3
     assert truth.wind_ned_m_s == (0.0, 5.0, 0.0)
+
+
+def test_a_frame_is_a_whole_number_of_physics_steps():
+    plant = Plant(physics_rate_hz=1000.0)
+    assert plant.frame_s(250.0) == 0.004
+    for bad in (300.0, 2000.0):
+        with pytest.raises(ValueError, match="must divide the physics rate 1000 Hz"):
+            plant.frame_s(bad)
+    with pytest.raises(ValueError, match="must divide the physics rate"):
+        VehicleSim(plant, SensorSuite(preset("gps"), plant.nominal_airframe), Home(), imu_rate_hz=300.0)

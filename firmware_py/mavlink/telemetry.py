@@ -80,7 +80,23 @@ def _clamp_int(value: float, low: int, high: int) -> int:
     return low if v < low else (high if v > high else v)
 
 
+#: The streams whose builder (a method of :class:`Telemetry`) gives the pymavlink constructor's
+#: arguments, or None when the message is unavailable.
+_ARGS_BUILDERS = {
+    M.MAVLINK_MSG_ID_SYS_STATUS: "_sys_status_args",
+    M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: "_extended_sys_state_args",
+    M.MAVLINK_MSG_ID_GPS_RAW_INT: "_gps_raw_int_args",
+    M.MAVLINK_MSG_ID_VFR_HUD: "_vfr_hud_args",
+    M.MAVLINK_MSG_ID_BATTERY_STATUS: "_battery_status_args",
+    M.MAVLINK_MSG_ID_HOME_POSITION: "_home_position_args",
+    M.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW: "_servo_output_raw_args",
+}
 _ARG_ORDER: dict[int, tuple] = {}
+
+
+def _message_of(msg_id: int, args: tuple | None):
+    """The pymavlink message of its constructor's arguments (None: None)."""
+    return None if args is None else M.mavlink_map[msg_id](*args)
 
 
 def _wire_of(msg_id: int, args: tuple | None) -> tuple | None:
@@ -122,20 +138,13 @@ class Telemetry:
         self._next_due_us = -math.inf
         self.builders = {
             M.MAVLINK_MSG_ID_HEARTBEAT: self.heartbeat,
-            M.MAVLINK_MSG_ID_SYS_STATUS: self.sys_status,
-            M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: self.extended_sys_state,
             M.MAVLINK_MSG_ID_ATTITUDE: self.attitude,
             M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: self.attitude_quaternion,
             M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: self.global_position_int,
             M.MAVLINK_MSG_ID_LOCAL_POSITION_NED: self.local_position_ned,
-            M.MAVLINK_MSG_ID_GPS_RAW_INT: self.gps_raw_int,
-            M.MAVLINK_MSG_ID_VFR_HUD: self.vfr_hud,
-            M.MAVLINK_MSG_ID_BATTERY_STATUS: self.battery_status,
-            M.MAVLINK_MSG_ID_HOME_POSITION: self.home_position,
             M.MAVLINK_MSG_ID_MISSION_CURRENT: lambda: service.missions.current_message(),
             M.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED: self.position_target_local_ned,
             M.MAVLINK_MSG_ID_ACTUATOR_OUTPUT_STATUS: self.actuator_output_status,
-            M.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW: self.servo_output_raw,
             M.MAVLINK_MSG_ID_AUTOPILOT_VERSION: self.autopilot_version,
             M.MAVLINK_MSG_ID_CURRENT_MODE: self.current_mode,
             M.MAVLINK_MSG_ID_SYSTEM_TIME: self.system_time,
@@ -150,7 +159,9 @@ class Telemetry:
             M.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED: self._position_target_local_ned_wire,
             M.MAVLINK_MSG_ID_ACTUATOR_OUTPUT_STATUS: self._actuator_output_status_wire,
         }
-        for msg_id, args in self._args_builders().items():  # built as constructor arguments, then reordered
+        for msg_id, name in _ARGS_BUILDERS.items():  # built as constructor arguments, then reordered
+            args = getattr(self, name)
+            self.builders[msg_id] = lambda msg_id=msg_id, args=args: _message_of(msg_id, args())
             self.wire_builders[msg_id] = lambda msg_id=msg_id, args=args: _wire_of(msg_id, args())
 
     # ------------------------------------------------------------------ schedule
@@ -273,41 +284,9 @@ class Telemetry:
             return M.MAV_LANDED_STATE_LANDING
         return M.MAV_LANDED_STATE_IN_AIR
 
-    # ------------------------------------------------------------------ builders from constructor arguments
-    def _args_builders(self) -> dict:
-        """The streams whose builders give the pymavlink constructor's arguments (or None)."""
-        return {M.MAVLINK_MSG_ID_SYS_STATUS: self._sys_status_args, M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: self._extended_sys_state_args, M.MAVLINK_MSG_ID_GPS_RAW_INT: self._gps_raw_int_args, M.MAVLINK_MSG_ID_VFR_HUD: self._vfr_hud_args, M.MAVLINK_MSG_ID_BATTERY_STATUS: self._battery_status_args, M.MAVLINK_MSG_ID_HOME_POSITION: self._home_position_args, M.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW: self._servo_output_raw_args}
-
-    def _from_args(self, msg_id: int, args):
-        return None if args is None else M.mavlink_map[msg_id](*args)
-
     def sys_status(self):
         """SYS_STATUS: sensor presence and health, the pre-arm check bit, battery."""
-        return self._from_args(M.MAVLINK_MSG_ID_SYS_STATUS, self._sys_status_args())
-
-    def extended_sys_state(self):
-        """EXTENDED_SYS_STATE: the landed state (MAVSDK in_air, QGC flying)."""
-        return self._from_args(M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, self._extended_sys_state_args())
-
-    def gps_raw_int(self):
-        """GPS_RAW_INT of the latest GNSS fix the autopilot received (None without GNSS)."""
-        return self._from_args(M.MAVLINK_MSG_ID_GPS_RAW_INT, self._gps_raw_int_args())
-
-    def vfr_hud(self):
-        """VFR_HUD: ground speed (also as airspeed: there is no air-data sensor), climb, throttle."""
-        return self._from_args(M.MAVLINK_MSG_ID_VFR_HUD, self._vfr_hud_args())
-
-    def battery_status(self):
-        """BATTERY_STATUS of the simulated pack (QGroundControl's only battery source)."""
-        return self._from_args(M.MAVLINK_MSG_ID_BATTERY_STATUS, self._battery_status_args())
-
-    def home_position(self):
-        """HOME_POSITION (None until home is set)."""
-        return self._from_args(M.MAVLINK_MSG_ID_HOME_POSITION, self._home_position_args())
-
-    def servo_output_raw(self):
-        """SERVO_OUTPUT_RAW: the actuator commands as PWM."""
-        return self._from_args(M.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW, self._servo_output_raw_args())
+        return self.builders[M.MAVLINK_MSG_ID_SYS_STATUS]()
 
     # ------------------------------------------------------------------ builders
     def heartbeat(self):

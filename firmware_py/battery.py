@@ -199,19 +199,22 @@ class BatteryMonitor:
 
     Parameters
     ----------
-    battery : SimulatedBattery
-    report : callable
-        ``report(remaining)``: the commander's (or the failure injection's) battery report.
+    autopilot : Autopilot
+        Its parameters and airframe give the pack; the reports go to its commander, through its
+        failure injection (``failures``, the battery faults) when it has one.
 
     Attributes
     ----------
+    battery : SimulatedBattery
     next_us : int
         Vehicle time of the next update: call :meth:`step` once the estimate reaches it.
     """
 
-    def __init__(self, battery: SimulatedBattery, report) -> None:
-        self.battery = battery
-        self.report = report
+    def __init__(self, autopilot) -> None:
+        af = autopilot.airframe
+        self.battery = SimulatedBattery(autopilot.params, af.drag_torque_coeff_n_m_s2 * af.rotor_efficiency)
+        self._commander = autopilot.commander
+        self._failures = getattr(autopilot, "failures", None)
         self.next_us = 0
         self._next_report_us = 0
 
@@ -221,4 +224,7 @@ class BatteryMonitor:
         self.battery.update(t_us * 1e-6, rotor_speed_rad_s, running=running)
         if t_us >= self._next_report_us:
             self._next_report_us = t_us + REPORT_US
-            self.report(self.battery.remaining)
+            if self._failures is not None:
+                self._failures.battery_report(self._commander, self.battery.remaining)
+            else:
+                self._commander.report_battery(self.battery.remaining)

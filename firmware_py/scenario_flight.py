@@ -191,12 +191,9 @@ class ScenarioScript:
     def _battery_step(self, ap, commander, est) -> None:
         """The ground-station service's battery monitor (:class:`firmware_py.battery.BatteryMonitor`)."""
         if self._battery is None:
-            from firmware_py.battery import BatteryMonitor, SimulatedBattery
+            from firmware_py.battery import BatteryMonitor
 
-            af = ap.airframe
-            failures = ap.failures
-            battery = SimulatedBattery(ap.params, af.drag_torque_coeff_n_m_s2 * af.rotor_efficiency)
-            self._battery = BatteryMonitor(battery, lambda remaining: failures.battery_report(commander, remaining))
+            self._battery = BatteryMonitor(ap)
         self._battery.step(est.time_us, est.rotor_speed_rad_s, commander.armed)
 
     # ------------------------------------------------------------------ the record

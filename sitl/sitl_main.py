@@ -94,9 +94,12 @@ def _cpu_pair(text: str) -> tuple[int, int]:
 
 def placement(args: argparse.Namespace) -> frozenset[int] | None:
     """The CPUs ``--cpu`` gives both programs of this instance (None: the scheduler places them)."""
-    if args.cpu == CPU_PAIR:
-        return frozenset({pair_cpu(args.instance)})
-    return None if args.cpu == CPU_ANY else args.cpu
+    return frozenset({pair_cpu(args.instance)}) if args.cpu == CPU_PAIR else _listed_cpus(args)
+
+
+def _listed_cpus(args: argparse.Namespace) -> frozenset[int] | None:
+    """The CPUs ``--cpu`` lists, None for ``pair`` and ``any`` (one process in-process: pinned only if asked)."""
+    return None if args.cpu in (CPU_PAIR, CPU_ANY) else args.cpu
 
 
 def _common(args: argparse.Namespace, program: int) -> list[str]:
@@ -188,7 +191,7 @@ def _fly_scenario_inprocess(args: argparse.Namespace) -> int:
     from .scenario import fly
 
     try:
-        pin_cpus(None if args.cpu in (CPU_PAIR, CPU_ANY) else args.cpu)  # one process: pinned only if asked
+        pin_cpus(_listed_cpus(args))
         record = fly(Scenario.load(args.scenario), parse_home(args.home))
     except (ScenarioError, ValueError) as exc:
         log.error("%s", exc)
@@ -212,7 +215,7 @@ def _run_inprocess(args: argparse.Namespace) -> int:
     from .vehicle_main import InProcessPeer, TrajectoryLog, build_vehicle
 
     try:
-        pin_cpus(None if args.cpu in (CPU_PAIR, CPU_ANY) else args.cpu)  # one process: pinned only if asked
+        pin_cpus(_listed_cpus(args))
         sim, scale = build_vehicle(args)
         airframe = load_airframe(args.airframe) if args.airframe else reference_airframe()
         software = build_software(args, airframe, sim.home)

@@ -201,19 +201,19 @@ class UdpEndpoint:
         clock = time.perf_counter
         start = clock()
         deadline = start + timeout_s
-        spin_s = self.spin_s
-        if self.spin_adaptive and not self.spinning and spin_s > 0.0:
+        probe = False
+        if self.spin_adaptive and not self.spinning and self.spin_s > 0.0:
             self._probe_in -= 1
             if self._probe_in <= 0:  # a probe: spin long enough for a peer that blocks to wake and answer
                 self._probe_in = PROBE_EVERY
-                spin_s = PROBE_SPINS * self.spin_s
-        if (self.spinning or spin_s > self.spin_s) and (self.core_watch is None or self.core_watch.free()):
-            spin_end = start + min(spin_s, timeout_s)
+                probe = True
+        if (self.spinning or probe) and (self.core_watch is None or self.core_watch.free()):
+            spin_end = start + min(self.spin_s * (PROBE_SPINS if probe else 1), timeout_s)
             yield_cpu = os.sched_yield
             while clock() < spin_end:
                 got = self._try_recv()
                 if got is not None:
-                    if spin_s > self.spin_s:  # the probe found the peer answering: spin for a while, so that its
+                    if probe:  # the probe found the peer answering: spin for a while, so that its
                         self.spinning = True  # own probe finds this end spinning too
                         self._grace = PROBE_EVERY
                     return got

@@ -327,11 +327,6 @@ class UdpLink:
         if frames and not self._closed:
             self._emit(frames, None)
 
-    @property
-    def holding(self) -> bool:
-        """True between :meth:`begin_bundle` and :meth:`flush_bundle`."""
-        return self._bundle is not None
-
     def _send_frame(self, buf: bytes, addr: tuple[str, int] | None) -> None:
         held = self._bundle
         if held is not None:

@@ -26,7 +26,7 @@ import select
 import time
 from typing import Callable, Sequence
 
-from firmware_py.battery import BatteryMonitor, SimulatedBattery
+from firmware_py.battery import BatteryMonitor
 from firmware_py.interface.ids import API_LOCAL_PORT, API_PORT, GCS_LOCAL_PORT, GCS_PORT
 
 from .commands import CommandService
@@ -142,8 +142,8 @@ class GcsService:
         except OSError:
             self.close()
             raise
-        af = autopilot.airframe
-        self.battery = SimulatedBattery(autopilot.params, af.drag_torque_coeff_n_m_s2 * af.rotor_efficiency)
+        self._battery_monitor = BatteryMonitor(autopilot)
+        self.battery = self._battery_monitor.battery
         self.telemetry = Telemetry(self)
         for link in self.links:
             self.telemetry.add_link(link)
@@ -161,11 +161,6 @@ class GcsService:
         self._next_heartbeat_s = -math.inf
         self._next_heartbeat_us = 0
         self._heartbeat_key = None
-        failures = getattr(autopilot, "failures", None)
-        commander = autopilot.commander
-        self._battery_monitor = BatteryMonitor(self.battery, (
-            commander.report_battery if failures is None else lambda remaining: failures.battery_report(commander,
-                                                                                                        remaining)))
         self._next_expiry_s = -math.inf
         self._home = None
         self._baro_fault = False  # the estimator's barometer fault, as last announced
@@ -493,14 +488,9 @@ class GcsService:
     def _heartbeat(self, now_wall_s: float) -> None:
         c = self.autopilot.commander
         est = self.autopilot.estimate
+        key = (c.mode, est is None or est.healthy, len(getattr(c, "_failsafes", ())), self.commands.reboot_request)
         t_us = self.vehicle_time_us
-        key = self._heartbeat_key
-        healthy = est is None or est.healthy
-        failsafes = len(c._failsafes) if hasattr(c, "_failsafes") else 0
-        if (now_wall_s >= self._next_heartbeat_s or t_us >= self._next_heartbeat_us or key is None
-                or c.mode is not key[0] or healthy != key[1] or failsafes != key[2]
-                or self.commands.reboot_request != key[3]):
-            key = (c.mode, healthy, failsafes, self.commands.reboot_request)
+        if now_wall_s >= self._next_heartbeat_s or t_us >= self._next_heartbeat_us or key != self._heartbeat_key:
             self._next_heartbeat_s = now_wall_s + 1.0
             self._next_heartbeat_us = t_us + 1_000_000
             self._heartbeat_key = key

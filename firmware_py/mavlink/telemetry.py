@@ -510,8 +510,8 @@ class Telemetry:
         rotors = [_clamp_int(1000.0 + 1000.0 * (w / w_max if cmd.armed else 0.0), 1000, 2000)
                   for w in cmd.rotor_speed_rad_s]
         masses = [_clamp_int(1500.0 + 500.0 * x / travel, 1000, 2000) for x in cmd.mass_position_m]
-        return (int(self.service.vehicle_time_us) & 0xFFFFFFFF, 0,
-                                                  *rotors, *masses, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0)
+        return (int(self.service.vehicle_time_us) & 0xFFFFFFFF, 0, *rotors, *masses, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0,
+                0)
 
     def autopilot_version(self):
         """AUTOPILOT_VERSION with the protocol capabilities."""

@@ -40,7 +40,7 @@ from firmware_py.interface.hil_codec import ActuatorScale, command_message, fram
 from firmware_py.interface.ids import AUTOPILOT_COMPONENT, ID_HIL_ACTUATOR_CONTROLS, ID_HIL_SENSOR, VEHICLE_COMPONENT
 from firmware_py.interface.messages import ActuatorCommand, SensorFrame
 from firmware_py.interface.process import parse_cpus, parse_spin, pin_cpus
-from firmware_py.interface.transport import UdpEndpoint
+from firmware_py.interface.transport import DatagramEndpoint
 
 PY = sys.executable
 FRAME_S = 0.004
@@ -56,7 +56,7 @@ def _free_port() -> int:
 def _echo(port: int, spin_s: float) -> None:
     """Child of the floor measurement: answer each HIL_SENSOR with HIL_ACTUATOR_CONTROLS."""
     stats = LinkStats()
-    endpoint = UdpEndpoint(port, stats, spin_s)
+    endpoint = DatagramEndpoint(port, stats, spin_s)
     parser = DatagramParser(1, VEHICLE_COMPONENT, (ID_HIL_SENSOR,), stats)
     packer = Packer(1, AUTOPILOT_COMPONENT)
     scale = ActuatorScale(1.0, 1.0)
@@ -83,7 +83,7 @@ def bench_floor(frames: int, spin_s: float, cpu: str | None = None) -> float:
         if cpu is not None:
             pin_cpus(parse_cpus(cpu))
         stats = LinkStats()
-        endpoint = UdpEndpoint(0, stats, spin_s)
+        endpoint = DatagramEndpoint(0, stats, spin_s)
         parser = DatagramParser(1, AUTOPILOT_COMPONENT, (ID_HIL_ACTUATOR_CONTROLS,), stats)
         packer = Packer(1, VEHICLE_COMPONENT)
         runs = []

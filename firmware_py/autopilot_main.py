@@ -34,7 +34,7 @@ from firmware_py.interface.process import (
     StopRequested, add_link_options, add_scenario_options, install_stop_handlers, parse_home, pin_cpus,
     scenario_conflicts, write_stats,
 )
-from firmware_py.interface.transport import LinkError
+from firmware_py.interface.transport import SIM_LINKS, LinkError, describe_address
 
 from firmware_py.hil_link import AutopilotLink, FlightSoftware, LinkService
 from firmware_py.mavlink.signing_options import add_gcs_signing_options, gcs_signing, prepare_gcs_signing
@@ -167,6 +167,9 @@ def build_parser() -> argparse.ArgumentParser:
     add_link_options(parser)
     parser.add_argument("--vehicle-port", type=int, help="override the vehicle's sim port (default 4560 + instance)")
     parser.add_argument("--bind-port", type=int, default=0, help="local sim-link port (default: any free port)")
+    parser.add_argument("--sim-link", choices=SIM_LINKS, default="udp",
+                        help="reach the vehicle on its UDP port (default) or on the unix socket named after it "
+                             "(unix: Linux only, cheaper per frame; mmc-sitl's default)")
     add_scenario_options(parser)
     parser.add_argument("--fault", action="append", default=[], metavar="UNIT[N]:TYPE@T",
                         help="a fault of the autopilot's own units at vehicle time T s: battery:wrong@30, "
@@ -241,7 +244,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         link = AutopilotLink(software, ActuatorScale.from_airframe(airframe), args.instance, home, args.vehicle_port,
                              args.bind_port, args.peer_timeout, args.start_timeout, args.spin[0],
-                             args.test_drop_rate, args.test_drop_seed, spin_adaptive=args.spin[1])
+                             args.test_drop_rate, args.test_drop_seed, spin_adaptive=args.spin[1],
+                             sim_link=args.sim_link)
     except (LinkError, ValueError) as exc:
         log.error("%s", exc)
         return EXIT_USAGE
@@ -272,7 +276,7 @@ def main(argv: list[str] | None = None) -> int:
     write_stats(args.stats_json, {
         "program": "mmc-autopilot", "exit": status, "message": link.message, "frames": link.frames,
         "last_time_usec": link.last_time_usec, "finished": software.finish_reason, "link": stats,
-        "address": list(link.address),
+        "address": describe_address(link.address),
     })
     return status
 

@@ -25,12 +25,12 @@ from firmware_py.interface.hil_codec import (
     heartbeat_status, notice_messages, statustext_text, truth_from_message, truth_message,
 )
 from firmware_py.interface.ids import (
-    AUTOPILOT_COMPONENT, EXIT_OK, EXIT_PEER_ABORTED, EXIT_PEER_TIMEOUT, HOST, ID_ACTUATOR_OUTPUT_STATUS,
+    AUTOPILOT_COMPONENT, EXIT_OK, EXIT_PEER_ABORTED, EXIT_PEER_TIMEOUT, ID_ACTUATOR_OUTPUT_STATUS,
     ID_ATT_POS_MOCAP, ID_HEARTBEAT, ID_HIL_GPS, ID_HIL_SENSOR, ID_HIL_STATE_QUATERNION, ID_STATUSTEXT,
     VEHICLE_COMPONENT, sim_port, system_id,
 )
 from firmware_py.interface.messages import ActuatorCommand, AutopilotLike, SensorFrame, TruthState
-from firmware_py.interface.transport import UdpEndpoint
+from firmware_py.interface.transport import DatagramEndpoint, describe_address, sim_address
 
 __all__ = ["AutopilotLink", "FlightSoftware", "LinkService"]
 
@@ -182,9 +182,12 @@ class AutopilotLink:
         Wall-clock time to wait for the first frame.
     spin_s, spin_adaptive : float, bool
         Busy-poll time of each receive, and whether only while the vehicle answers within
-        it (see :class:`firmware_py.interface.transport.UdpEndpoint`).
+        it (see :class:`firmware_py.interface.transport.DatagramEndpoint`).
     drop_rate, drop_seed : float, int
         Test only: injected loss of outgoing datagrams.
+    sim_link : {"udp", "unix"}
+        How to reach the vehicle: its UDP port, or the unix socket named after it (the
+        vehicle serves both; see :mod:`firmware_py.interface.transport`).
     """
 
     HEARTBEAT_PERIOD_S = 0.1
@@ -192,7 +195,7 @@ class AutopilotLink:
     def __init__(self, software: FlightSoftware, scale: ActuatorScale, instance: int = 0, home: Home | None = None,
                  vehicle_port: int | None = None, bind_port: int = 0, timeout_s: float = 1.5,
                  start_timeout_s: float = 30.0, spin_s: float = 0.0, drop_rate: float = 0.0,
-                 drop_seed: int = 0, spin_adaptive: bool = False) -> None:
+                 drop_seed: int = 0, spin_adaptive: bool = False, sim_link: str = "udp") -> None:
         for name, value in (("timeout_s", timeout_s), ("start_timeout_s", start_timeout_s)):
             if not (math.isfinite(value) and value > 0.0):
                 raise ValueError(f"{name} must be positive, got {value!r}")
@@ -201,7 +204,7 @@ class AutopilotLink:
         self.instance = instance
         self.home = home or Home()
         self.system = system_id(instance)
-        self.vehicle = (HOST, sim_port(instance) if vehicle_port is None else vehicle_port)
+        self.vehicle = sim_address(sim_link, sim_port(instance) if vehicle_port is None else vehicle_port)
         self.timeout_s = timeout_s
         self.start_timeout_s = start_timeout_s
         self.stats = LinkStats()
@@ -212,7 +215,7 @@ class AutopilotLink:
              ID_HEARTBEAT, ID_STATUSTEXT),
             self.stats,
         )
-        self.endpoint = UdpEndpoint(bind_port, self.stats, spin_s, drop_rate, drop_seed, spin_adaptive)
+        self.endpoint = DatagramEndpoint(bind_port, self.stats, spin_s, drop_rate, drop_seed, spin_adaptive, kind=sim_link)
         self.address = self.endpoint.address
         self.last_time_usec = -1
         self.frames = 0
@@ -234,8 +237,8 @@ class AutopilotLink:
         """
         clock = time.perf_counter
         heartbeat = self.packer.pack([heartbeat_message(AUTOPILOT_COMPONENT, mavlink2.MAV_STATE_STANDBY)])
-        log.info("autopilot on udp %s:%d, looking for the vehicle at udp %s:%d (system id %d)",
-                 *self.address, *self.vehicle, self.system)
+        log.info("autopilot on %s, looking for the vehicle at %s (system id %d)",
+                 describe_address(self.address), describe_address(self.vehicle), self.system)
         start = clock()
         last_frame = start
         next_heartbeat = start
@@ -257,7 +260,7 @@ class AutopilotLink:
                     last_frame = clock()
             now = clock()
             if self.frames == 0 and now >= start + self.start_timeout_s:
-                self.message = (f"no frame from the vehicle at udp {self.vehicle[0]}:{self.vehicle[1]} within "
+                self.message = (f"no frame from the vehicle at {describe_address(self.vehicle)} within "
                                 f"{self.start_timeout_s:g} s: is mmc-vehicle running with -i {self.instance}?")
                 log.error("%s", self.message)
                 return EXIT_PEER_TIMEOUT
@@ -266,7 +269,7 @@ class AutopilotLink:
                     self.message = "run finished; the vehicle did not confirm the end"
                     log.warning("%s", self.message)
                     return EXIT_OK
-                self.message = (f"vehicle at udp {self.vehicle[0]}:{self.vehicle[1]} stopped sending: no HIL_SENSOR "
+                self.message = (f"vehicle at {describe_address(self.vehicle)} stopped sending: no HIL_SENSOR "
                                 f"for {self.timeout_s:g} s wall clock after the frame of "
                                 f"t = {self.last_time_usec * 1e-6:.3f} s (time_usec {self.last_time_usec})")
                 log.error("%s", self.message)

@@ -30,7 +30,7 @@ from firmware_py.interface.process import (
     CPU_ANY, CPU_PAIR, add_lockstep_options, add_scenario_options, child_env, die_with_parent, format_spin,
     nonnegative_float, pair_cpu, parse_home, pin_cpus, positive_float, python_module, scenario_conflicts,
 )
-from firmware_py.interface.transport import PeerAborted
+from firmware_py.interface.transport import SIM_LINKS, UNIX_AVAILABLE, PeerAborted, describe_address, sim_address
 from firmware_py.mavlink.signing_options import gcs_signing_argv, prepare_gcs_signing
 from .instances import Pair, instance_args, stop_all, supervise
 from .vehicle_main import add_vehicle_options
@@ -59,6 +59,10 @@ def build_parser() -> argparse.ArgumentParser:
                         help="1: real time (default), N: N times faster, 0: as fast as possible")
     parser.add_argument("--duration", type=positive_float, help="stop after this many seconds of vehicle time")
     add_lockstep_options(parser, launcher=True)
+    parser.add_argument("--sim-link", choices=SIM_LINKS, default="unix" if UNIX_AVAILABLE else "udp",
+                        help="how the autopilot reaches the vehicle: unix (default on Linux: the socket named after "
+                             "the sim port, no IP stack on the way) or udp (127.0.0.1:4560+i; the vehicle serves "
+                             "both, its UDP port stays open for other simulators' autopilots)")
     parser.add_argument("--split-cpus", type=_cpu_pair, metavar="V,A",
                         help="pin the vehicle to CPU V and the autopilot to CPU A (with --spin 0.002 the fastest "
                              "lockstep at --speedup 0 on a machine with two free cores, which stay fully busy)")
@@ -180,7 +184,7 @@ def autopilot_argv(args: argparse.Namespace) -> list[str]:
                  "--script-hover", repr(args.script_hover), "--script-give-up", repr(args.script_give_up)]
     for fault in args.fault:
         argv += ["--fault", fault]
-    return argv + gcs_signing_argv(args) + _common(args, 1)
+    return argv + ["--sim-link", args.sim_link] + gcs_signing_argv(args) + _common(args, 1)
 
 
 def _fly_scenario_inprocess(args: argparse.Namespace) -> int:
@@ -306,6 +310,12 @@ def main(argv: list[str] | None = None) -> int:
     return supervise(pairs, lambda: stop["signal"])
 
 
+def _sim_link(args: argparse.Namespace, one: argparse.Namespace) -> str:
+    """The sim link of an instance, as the banner gives it."""
+    used = describe_address(sim_address(args.sim_link, sim_port(one.instance)))
+    return used if args.sim_link == "udp" else f"{used} (udp 127.0.0.1:{sim_port(one.instance)} open too)"
+
+
 def _banner(args: argparse.Namespace, each: list[argparse.Namespace], pairs: list[Pair], notes: list) -> str:
     """Where to connect: one block for one instance, a line per instance for several."""
     def ids(one, pair) -> str:
@@ -316,7 +326,7 @@ def _banner(args: argparse.Namespace, each: list[argparse.Namespace], pairs: lis
     if len(pairs) == 1:
         one = each[0]
         return (f"mmc-sitl: {ids(one, pairs[0])}\n"
-                f"  sim link:       udp 127.0.0.1:{sim_port(one.instance)} (vehicle) <-> autopilot\n"
+                f"  sim link:       {_sim_link(args, one)} (vehicle) <-> autopilot\n"
                 f"  QGroundControl: UDP {one.gcs_port} (QGroundControl's default; it connects by itself)\n"
                 f"  MAVSDK:         udpin://0.0.0.0:{one.api_port}\n"
                 f"  signing:        {notes[0] or 'no GCS link'}\n"
@@ -324,7 +334,7 @@ def _banner(args: argparse.Namespace, each: list[argparse.Namespace], pairs: lis
     lines = [f"mmc-sitl: {len(pairs)} instances, {each[0].instance} to {each[-1].instance}; QGroundControl: UDP "
              f"{each[0].gcs_port} (all of them)"]
     for one, pair, note in zip(each, pairs, notes):
-        lines.append(f"  {ids(one, pair)}; sim link udp 127.0.0.1:{sim_port(one.instance)}; MAVSDK "
+        lines.append(f"  {ids(one, pair)}; sim link {_sim_link(args, one)}; MAVSDK "
                      f"udpin://0.0.0.0:{one.api_port}; signing: {note or 'no GCS link'}")
     lines.append(f"  speedup {args.speedup:g}; when one instance ends the others keep flying; Ctrl-C stops all")
     return "\n".join(lines)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import math
+import select
 import time
 from typing import Callable, Sequence
 
@@ -16,7 +17,9 @@ from firmware_py.interface.ids import (
     AUTOPILOT_COMPONENT, ID_COMMAND_LONG, ID_HEARTBEAT, ID_HIL_ACTUATOR_CONTROLS, ID_STATUSTEXT, VEHICLE_COMPONENT,
     sim_port, system_id,
 )
-from firmware_py.interface.transport import LinkError, LinkTimeout, PeerAborted, UdpEndpoint
+from firmware_py.interface.transport import (
+    UNIX_AVAILABLE, DatagramEndpoint, LinkError, LinkTimeout, PeerAborted, describe_address,
+)
 
 __all__ = ["VehicleLink"]
 
@@ -40,14 +43,17 @@ class VehicleLink:
         Wall-clock time to wait for the autopilot's first heartbeat.
     spin_s, spin_adaptive : float, bool
         Busy-poll time of each receive, and whether only while the peer answers within it
-        (see :class:`UdpEndpoint`).
+        (see :class:`DatagramEndpoint`).
     drop_rate, drop_seed : float, int
         Test only: injected loss of outgoing datagrams.
+    unix : bool
+        Also serve the unix socket named after the port (default: where the platform has
+        one); the link goes on over whichever socket the autopilot's first heartbeat came on.
     """
 
     def __init__(self, instance: int = 0, port: int | None = None, resend_s: float = 0.005,
                  timeout_s: float = 1.5, start_timeout_s: float = 30.0, spin_s: float = 0.0, drop_rate: float = 0.0,
-                 drop_seed: int = 0, spin_adaptive: bool = False) -> None:
+                 drop_seed: int = 0, spin_adaptive: bool = False, unix: bool = UNIX_AVAILABLE) -> None:
         for name, value in (("resend_s", resend_s), ("timeout_s", timeout_s), ("start_timeout_s", start_timeout_s)):
             if not (math.isfinite(value) and value > 0.0):
                 raise ValueError(f"{name} must be positive, got {value!r}")
@@ -61,9 +67,18 @@ class VehicleLink:
         self.parser = DatagramParser(self.system, AUTOPILOT_COMPONENT,
                                      (ID_HIL_ACTUATOR_CONTROLS, ID_HEARTBEAT, ID_STATUSTEXT, ID_COMMAND_LONG),
                                      self.stats)
-        self.endpoint = UdpEndpoint(sim_port(instance) if port is None else port, self.stats, spin_s,
-                                    drop_rate, drop_seed, spin_adaptive)
+        self.endpoint = DatagramEndpoint(sim_port(instance) if port is None else port, self.stats, spin_s,
+                                         drop_rate, drop_seed, spin_adaptive)
         self.address = self.endpoint.address
+        #: The sockets served until the autopilot connects: the UDP port and its unix socket.
+        self.endpoints = [self.endpoint]
+        if unix:
+            try:
+                self.endpoints.append(DatagramEndpoint(self.address[1], self.stats, spin_s, drop_rate, drop_seed,
+                                                       spin_adaptive, self.endpoint.core_watch, kind="unix"))
+            except LinkError:
+                self.endpoint.close()
+                raise
         self.peer: tuple[str, int] | None = None
         #: Set when the autopilot announced the end of the run: its STATUSTEXT, or "".
         self.peer_finished: str | None = None
@@ -79,21 +94,31 @@ class VehicleLink:
         LinkTimeout
             If no heartbeat arrives within ``start_timeout_s``.
         """
-        log.info("waiting for the autopilot on udp %s:%d (system id %d)", *self.address, self.system)
+        where = " or ".join(describe_address(e.address) for e in self.endpoints)
+        log.info("waiting for the autopilot on %s (system id %d)", where, self.system)
         deadline = time.perf_counter() + self.start_timeout_s
+        sockets = {e.sock: e for e in self.endpoints}
         while True:
-            got = self.endpoint.receive(max(0.0, deadline - time.perf_counter()))
-            if got is not None:
+            try:
+                ready = select.select(list(sockets), [], [], max(0.0, deadline - time.perf_counter()))[0]
+            except InterruptedError:
+                ready = []
+            for sock in ready:
+                endpoint = sockets[sock]
+                got = endpoint.receive(0.0)
+                if got is None:
+                    continue
                 data, address = got
                 for msg_id, values in self.parser.parse(data):
                     if msg_id == ID_HEARTBEAT and heartbeat_status(values) not in (
                             mavlink2.MAV_STATE_POWEROFF, mavlink2.MAV_STATE_FLIGHT_TERMINATION):
                         self.peer = address
-                        log.info("autopilot connected from udp %s:%d", *address)
+                        self.endpoint = endpoint
+                        log.info("autopilot connected from %s", describe_address(address))
                         return address
             if time.perf_counter() >= deadline:
-                raise LinkTimeout(f"no autopilot heartbeat on udp {self.address[0]}:{self.address[1]} within "
-                                  f"{self.start_timeout_s:g} s: is mmc-autopilot running with -i {self.instance}?")
+                raise LinkTimeout(f"no autopilot heartbeat on {where} within {self.start_timeout_s:g} s: "
+                                  f"is mmc-autopilot running with -i {self.instance}?")
 
     def exchange(self, messages: Sequence[tuple[int, tuple]], time_usec: int,
                  while_waiting: Callable[[], None] | None = None) -> tuple:
@@ -136,7 +161,7 @@ class VehicleLink:
                 if got is not None and (answer := self._handle(got, time_usec)) is not None:
                     return answer
                 raise LinkTimeout(
-                    f"autopilot at udp {peer[0]}:{peer[1]} stopped answering: no HIL_ACTUATOR_CONTROLS for the frame "
+                    f"autopilot at {describe_address(peer)} stopped answering: no HIL_ACTUATOR_CONTROLS for the frame "
                     f"of t = {time_usec * 1e-6:.3f} s (time_usec {time_usec}) within {self.timeout_s:g} s wall clock "
                     f"({stats.resent} re-sends so far)")
             if now >= next_resend:
@@ -207,5 +232,6 @@ class VehicleLink:
             self.endpoint.send(data, self.peer)
 
     def close(self) -> None:
-        """Close the socket."""
-        self.endpoint.close()
+        """Close the sockets."""
+        for endpoint in self.endpoints:
+            endpoint.close()

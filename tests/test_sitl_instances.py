@@ -230,7 +230,8 @@ def test_instances_answer_on_their_ports_and_one_crash_leaves_the_others_flying(
         assert sorted(pairs) == [base, base + 1, base + 2]
         assert all(sysid == 1 + i for i, (sysid, _v, _a) in pairs.items())
         for i in pairs:
-            assert f"sim link udp 127.0.0.1:{4560 + i}; MAVSDK udpin://0.0.0.0:{api + i - base}" in run.text("out")
+            assert (f"sim link unix @mmc-sitl-{4560 + i} (udp 127.0.0.1:{4560 + i} open too); MAVSDK "
+                    f"udpin://0.0.0.0:{api + i - base}") in run.text("out")
         run.wait_log("lockstep started", 3)
         for k, sock in enumerate(socks):
             systems, times = _heartbeat_times(sock, 3.0)  # HEARTBEAT at 1 Hz: a margin for a loaded machine

@@ -107,18 +107,22 @@ def _wait_gone(pids, timeout_s: float = 3.0) -> bool:
     return False
 
 
-def test_launcher_runs_an_instance_and_matches_the_inprocess_mode(launcher, tmp_path):
+@pytest.mark.parametrize("sim_link", ["unix", "udp"])
+def test_launcher_runs_an_instance_and_matches_the_inprocess_mode(launcher, tmp_path, sim_link):
     n = free_instance()
     two = launcher.start("sitl", ["-m", "sitl.sitl_main", *FLIGHT, "--speedup", "0", "-i", str(n),
-                                  "--log", str(tmp_path / "two.traj")])
+                                  "--log", str(tmp_path / "two.traj"), *(["--sim-link", "udp"] if sim_link == "udp" else [])])
     pids = launcher.banner_pids("sitl")
     assert two.wait(40) == 0, launcher.text("sitl", "err")
     banner = launcher.text("sitl")
     assert f"system id {1 + n}" in banner and f"udp 127.0.0.1:{4560 + n}" in banner
+    assert ("sim link:       unix @mmc-sitl-" in banner) == (sim_link == "unix")
     assert "UDP 14550" in banner and f"udpin://0.0.0.0:{14540 + n}" in banner
     assert _wait_gone(pids)
     err = launcher.text("sitl", "err")
-    assert "takeoff-hover-land complete" in err and f"udp 127.0.0.1:{4560 + n} (system id {1 + n})" in err
+    assert "takeoff-hover-land complete" in err
+    assert f"udp 127.0.0.1:{4560 + n} or unix @mmc-sitl-{4560 + n} (system id {1 + n})" in err  # the vehicle serves both
+    assert re.search(rf"mmc-vehicle INFO: autopilot connected from {sim_link} ", err), err
     one = launcher.start("inproc", ["-m", "sitl.sitl_main", *FLIGHT, "--speedup", "0", "--inprocess",
                                     "--log", str(tmp_path / "one.traj")])
     assert one.wait(40) == 0, launcher.text("inproc", "err")
@@ -170,6 +174,17 @@ def test_a_busy_sim_port_is_a_clear_error(launcher):
         vehicle = launcher.start("vehicle", ["-m", "sitl.vehicle_main", "--port", str(s.getsockname()[1])])
         assert vehicle.wait(10) == EXIT_USAGE
     assert "cannot bind udp 127.0.0.1" in launcher.text("vehicle", "err")
+
+
+def test_a_busy_unix_sim_socket_is_a_clear_error(launcher):
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s, socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as u:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+        u.bind(b"\0mmc-sitl-%d" % port)
+        s.close()  # the UDP port is free, its unix socket is not
+        vehicle = launcher.start("vehicle", ["-m", "sitl.vehicle_main", "--port", str(port)])
+        assert vehicle.wait(10) == EXIT_USAGE
+    assert f"cannot bind unix @mmc-sitl-{port}" in launcher.text("vehicle", "err")
 
 
 def _spin_of(pid: int) -> str:

@@ -1,4 +1,4 @@
-"""The sim link's transport and the programs' link options: the UDP endpoint's receive and spin, --spin, --cpu."""
+"""The sim link's transport and the programs' link options: the endpoint's sockets, receive and spin, --spin, --cpu."""
 
 from __future__ import annotations
 
@@ -15,15 +15,51 @@ import pytest
 
 from firmware_py.interface.framing import LinkStats
 from firmware_py.interface.process import SPIN_AUTO_S, format_spin, parse_cpus, parse_spin, pin_cpus
-from firmware_py.interface.transport import PROBE_EVERY, PROBE_SPINS, CoreWatch, LinkError, UdpEndpoint, runnable_tasks
+from firmware_py.interface.transport import (
+    PROBE_EVERY, PROBE_SPINS, UNIX_AVAILABLE, CoreWatch, DatagramEndpoint, LinkError, describe_address, runnable_tasks,
+    sim_address, unix_name,
+)
 
 ROOT = Path(__file__).resolve().parent.parent
 PY = sys.executable
 
 
+def test_sim_addresses_and_how_they_are_named():
+    assert sim_address("udp", 4561) == ("127.0.0.1", 4561)
+    assert sim_address("unix", 4561) == unix_name(4561) == b"\0mmc-sitl-4561"
+    assert describe_address(("127.0.0.1", 4561)) == "udp 127.0.0.1:4561"
+    assert describe_address(b"\0mmc-sitl-4561") == "unix @mmc-sitl-4561"
+    with pytest.raises(ValueError, match="sim link must be one of udp, unix"):
+        sim_address("tcp", 4561)
+
+
+@pytest.mark.skipif(not UNIX_AVAILABLE, reason="abstract unix sockets are Linux only")
+def test_unix_endpoints_carry_the_same_datagrams_and_refuse_a_taken_name():
+    stats, peer_stats = LinkStats(), LinkStats()
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    named = DatagramEndpoint(port, stats, kind="unix")
+    anonymous = DatagramEndpoint(0, peer_stats, kind="unix")
+    try:
+        assert named.address == unix_name(port) and anonymous.address != named.address
+        anonymous.send(b"frame", sim_address("unix", port))
+        data, source = named.receive(1.0)
+        assert data == b"frame" and source == anonymous.address
+        named.send(b"answer", source)
+        assert anonymous.receive(1.0) == (b"answer", named.address)
+        with pytest.raises(LinkError, match=f"cannot bind unix @mmc-sitl-{port}"):
+            DatagramEndpoint(port, LinkStats(), kind="unix")
+    finally:
+        named.close()
+    anonymous.send(b"late", unix_name(port))  # nobody bound: counted, not raised
+    anonymous.close()
+    assert peer_stats.send_errors == 1 and peer_stats.datagrams_out == 1 and stats.datagrams_in == 1
+
+
 def test_endpoint_receive_waits_within_its_timeout_and_never_blocks_on_zero():
     stats = LinkStats()
-    endpoint = UdpEndpoint(0, stats)
+    endpoint = DatagramEndpoint(0, stats)
     try:
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as peer:
             peer.bind(("127.0.0.1", 0))
@@ -50,8 +86,8 @@ def test_endpoint_receive_waits_within_its_timeout_and_never_blocks_on_zero():
 
 
 def test_adaptive_spin_stops_while_the_peer_is_slow_and_resumes_when_it_is_quick():
-    endpoint = UdpEndpoint(0, LinkStats(), SPIN_AUTO_S, spin_adaptive=True)
-    fixed = UdpEndpoint(0, LinkStats(), SPIN_AUTO_S)
+    endpoint = DatagramEndpoint(0, LinkStats(), SPIN_AUTO_S, spin_adaptive=True)
+    fixed = DatagramEndpoint(0, LinkStats(), SPIN_AUTO_S)
     try:
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as peer:
             peer.bind(("127.0.0.1", 0))
@@ -76,7 +112,7 @@ def test_adaptive_spin_stops_while_the_peer_is_slow_and_resumes_when_it_is_quick
     finally:
         endpoint.close()
         fixed.close()
-    off = UdpEndpoint(0, LinkStats(), 0.0, spin_adaptive=True)
+    off = DatagramEndpoint(0, LinkStats(), 0.0, spin_adaptive=True)
     try:
         assert not off.spinning
     finally:
@@ -88,7 +124,7 @@ def test_adaptive_spin_probes_again_for_a_peer_whose_answers_wait_on_its_own_wak
     the spin (it blocks too) but within the probe turns spinning back on, and it stays on for a
     while whatever the timing, so that the peer's own probe finds this end spinning."""
     spin = 0.001
-    endpoint = UdpEndpoint(0, LinkStats(), spin, spin_adaptive=True, core_watch=CoreWatch(2, read=lambda: 1))
+    endpoint = DatagramEndpoint(0, LinkStats(), spin, spin_adaptive=True, core_watch=CoreWatch(2, read=lambda: 1))
     late = 3 * spin  # every answer comes this long after the receive starts: after a spin, within a probe
     started = [0.0]
     endpoint._try_recv = lambda flags=0: (b"late", ("127.0.0.1", 9)) if time.perf_counter() - started[0] >= late \
@@ -134,7 +170,7 @@ def test_core_watch_says_free_only_while_no_reading_found_more_tasks_than_cpus()
 
 def test_adaptive_spin_does_not_busy_poll_while_the_cores_are_taken():
     for free, spins in ((True, True), (False, False)):
-        endpoint = UdpEndpoint(0, LinkStats(), 0.02, spin_adaptive=True,
+        endpoint = DatagramEndpoint(0, LinkStats(), 0.02, spin_adaptive=True,
                                core_watch=CoreWatch(2, read=lambda free=free: 1 if free else 3, every=1))
         tries = []
         plain = endpoint._try_recv

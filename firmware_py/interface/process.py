@@ -130,7 +130,7 @@ def parse_spin(text: str) -> tuple[float, bool]:
     """argparse type of ``--spin``: ``auto`` or seconds >= 0, as ``(seconds, adaptive)``.
 
     ``auto`` busy-polls :data:`SPIN_AUTO_S` while the peer answers within it and a core is
-    free (see :class:`UdpEndpoint`); seconds busy-poll that long before every blocking receive.
+    free (see :class:`DatagramEndpoint`); seconds busy-poll that long before every blocking receive.
     """
     if text.strip().lower() == "auto":
         return SPIN_AUTO_S, True

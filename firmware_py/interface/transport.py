@@ -1,4 +1,11 @@
-"""The sim link's transport: a loopback UDP socket with a spin-then-block receive, and its errors."""
+"""The sim link's transport: a loopback datagram socket with a spin-then-block receive, and its errors.
+
+Two kinds of socket carry the same datagrams (:data:`SIM_LINKS`): ``udp`` on 127.0.0.1, the
+port scheme of PX4 and ArduPilot SITL (the vehicle on 4560 + N), which any MAVLink simulator
+or autopilot can join; and ``unix``, a datagram socket in Linux's abstract namespace named
+after the same port (:func:`unix_name`: ``@mmc-sitl-4560``), for the two programs on one
+machine: no IP stack on the way, about a third of a lockstep hand-over's system time.
+"""
 
 from __future__ import annotations
 
@@ -8,12 +15,14 @@ import os
 import random
 import socket
 import struct
+import sys
 import time
 
 from .framing import LinkStats
 from .ids import HOST
 
-__all__ = ["CoreWatch", "LinkError", "LinkTimeout", "PeerAborted", "UdpEndpoint", "runnable_tasks"]
+__all__ = ["SIM_LINKS", "UNIX_AVAILABLE", "CoreWatch", "DatagramEndpoint", "LinkError", "LinkTimeout", "PeerAborted",
+           "describe_address", "runnable_tasks", "sim_address", "unix_name"]
 
 log = logging.getLogger(__name__)
 
@@ -25,6 +34,34 @@ PROBE_EVERY = 32
 #: A probe spins this many times the spin time.
 PROBE_SPINS = 10
 _TIMEVAL = struct.Struct("@ll")  # struct timeval of SO_RCVTIMEO
+
+#: The sim link's kinds of socket.
+SIM_LINKS = ("udp", "unix")
+#: Whether this platform has datagram sockets in an abstract namespace (Linux).
+UNIX_AVAILABLE = sys.platform.startswith("linux") and hasattr(socket, "AF_UNIX")
+
+
+def unix_name(port: int) -> bytes:
+    """The abstract unix-socket name of sim port ``port`` (``b"\\0mmc-sitl-4560"``, shown as ``@mmc-sitl-4560``)."""
+    return b"\0mmc-sitl-%d" % port
+
+
+def sim_address(kind: str, port: int):
+    """The address of sim port ``port`` on a ``kind`` link: ``(HOST, port)`` or :func:`unix_name`."""
+    if kind == "udp":
+        return (HOST, port)
+    if kind == "unix":
+        return unix_name(port)
+    raise ValueError(f"sim link must be one of {', '.join(SIM_LINKS)}, got {kind!r}")
+
+
+def describe_address(address) -> str:
+    """An address as the logs and messages give it: ``udp 127.0.0.1:4560`` or ``unix @mmc-sitl-4560``."""
+    if isinstance(address, tuple):
+        return f"udp {address[0]}:{address[1]}"
+    if isinstance(address, bytes):
+        address = address.decode("utf-8", "replace")
+    return f"unix @{address.lstrip(chr(0))}"
 
 
 class LinkError(RuntimeError):
@@ -106,8 +143,8 @@ class CoreWatch:
             self._fd = None
 
 
-class UdpEndpoint:
-    """A loopback UDP socket with a spin-then-block receive and test-only loss injection.
+class DatagramEndpoint:
+    """A loopback datagram socket (UDP or unix) with a spin-then-block receive and test-only loss injection.
 
     A waiting receive is one blocking ``recvfrom`` bounded by the kernel's receive
     timeout (``SO_RCVTIMEO``, set in whole milliseconds and only when it changes), not a
@@ -117,7 +154,8 @@ class UdpEndpoint:
     Parameters
     ----------
     port : int
-        Local port to bind on 127.0.0.1 (0: any free port).
+        Local port to bind on 127.0.0.1, or whose :func:`unix_name` to bind (0: any free
+        port, or an automatic abstract name).
     stats : LinkStats
     spin_s : float
         Busy-poll this long before blocking (cuts the wake-up latency when the peer
@@ -134,10 +172,14 @@ class UdpEndpoint:
         Test only: probability of dropping each outgoing datagram.
     drop_seed : int
         Test only: seed of the drop decisions (they do not depend on wall time).
+    kind : {"udp", "unix"}
+        The socket (:data:`SIM_LINKS`); addresses are ``(host, port)`` tuples on ``udp`` and
+        abstract names (bytes) on ``unix``.
     """
 
     def __init__(self, port: int, stats: LinkStats, spin_s: float = 0.0, drop_rate: float = 0.0,
-                 drop_seed: int = 0, spin_adaptive: bool = False, core_watch: CoreWatch | None = None) -> None:
+                 drop_seed: int = 0, spin_adaptive: bool = False, core_watch: CoreWatch | None = None,
+                 kind: str = "udp") -> None:
         if not 0.0 <= drop_rate < 1.0:
             raise ValueError(f"drop rate must be within [0, 1), got {drop_rate!r}")
         if not 0.0 <= spin_s <= 1.0:
@@ -152,12 +194,16 @@ class UdpEndpoint:
         self._grace = 0  # receives left that spin after a probe found the peer answering
         self.drop_rate = drop_rate
         self._drop = random.Random(drop_seed) if drop_rate > 0.0 else None
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        if kind == "unix" and not UNIX_AVAILABLE:
+            raise LinkError("the unix sim link needs Linux (abstract socket names); use --sim-link udp")
+        local = sim_address(kind, port) if port else ((HOST, 0) if kind == "udp" else "")
+        self.kind = kind
+        self.sock = socket.socket(socket.AF_INET if kind == "udp" else socket.AF_UNIX, socket.SOCK_DGRAM)
         try:
-            self.sock.bind((HOST, port))
+            self.sock.bind(local)
         except OSError as exc:
             self.sock.close()
-            raise LinkError(f"cannot bind udp {HOST}:{port}: {exc.strerror or exc} "
+            raise LinkError(f"cannot bind {describe_address(local)}: {exc.strerror or exc} "
                             f"(another instance running? use -i N for another port)") from exc
         self.sock.setblocking(True)
         self.address = self.sock.getsockname()

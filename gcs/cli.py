@@ -281,6 +281,9 @@ def _paper(args: argparse.Namespace) -> int:
     runs = result["runs"]
     if runs:
         print(_summary_table(runs))
+        speed_line = _speed_line(result.get("speeds", ()), result.get("jobs", 1))
+        if speed_line:
+            print(speed_line)
     for key, note in result.get("notes", ()):
         print(f"mmc-gcs: note: {key}: {note}", file=sys.stderr)
     for key, status in result["failed"]:
@@ -291,6 +294,19 @@ def _paper(args: argparse.Namespace) -> int:
     else:
         print(f"mmc-gcs: no run produced results; logs are in {out}", file=sys.stderr)
     return EXIT_FLIGHT if result["failed"] or not runs else EXIT_OK
+
+
+def _speed_line(speeds, jobs: int) -> str:
+    """The paper runs' speed: each flight from the arm command on, and each SITL's start-up."""
+    flights = sorted(x for _, _, x in speeds if math.isfinite(x))
+    startups = sorted(s for _, s, _ in speeds if math.isfinite(s))
+    if not flights:
+        return ""
+    line = (f"flights (arm command to the end): {flights[0]:.1f}-{flights[-1]:.1f}x real time, median "
+            f"{flights[len(flights) // 2]:.1f}x, {jobs} at a time")
+    if startups:
+        line += f"; start-up (SITL launch to link up) {startups[0]:.2f}-{startups[-1]:.2f} s"
+    return line
 
 
 def _summary_table(runs) -> str:
@@ -395,6 +411,7 @@ def _fly(args: argparse.Namespace) -> int:
                 bar.close()
                 return _error(f"recording failed: {exc}; what was recorded is in {out}", EXIT_OUTPUT)
             outcome = fly_mission(conn, spec, params=params, controller=args.controller, on_phase=on_phase)
+            flown_at = time.monotonic()
             bar.close(f"{outcome.status} at t = {outcome.sim_s:.1f} s")
             for note in outcome.notes:
                 print(f"mmc-gcs: note: {note}", file=sys.stderr)
@@ -430,6 +447,10 @@ def _fly(args: argparse.Namespace) -> int:
     m = result.metrics
     print(f"figure-8 flown ({label}): RMS error {m.pos_rms_m:.4f} m, max {m.pos_max_m:.4f} m, "
           f"mass peak {m.mass_peak_m:.4f} m, {m.sim_s:.1f} s of vehicle time in {wall:.1f} s")
+    if math.isfinite(outcome.flight_speedup):
+        print(f"the flight (arm to disarm): {outcome.flight_sim_s:.1f} s of vehicle time in {outcome.flight_wall_s:.2f} s "
+              f"wall, {outcome.flight_speedup:.1f}x real time; before it (connect, parameters, upload, estimator) "
+              f"{flown_at - started - outcome.flight_wall_s:.2f} s")
     print(f"results: {out}\n  recording: {recorder.tlog_path}, {recorder.csv_path}\n  report:    {paths['report']}\n"
           f"  summary:   {paths['summary']}")
     return status

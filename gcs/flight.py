@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import logging
 import math
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Mapping
@@ -86,6 +87,10 @@ class FlightOutcome:
         Vehicle time at the end.
     notes : list of str
         Things worth knowing that did not stop the flight.
+    flight_sim_s, flight_wall_s : float
+        The flight itself, from the arm command to the end: vehicle seconds and wall-clock
+        seconds (NaN if it never armed). What comes before (connecting, parameters, the
+        upload, the estimator) is the set-up.
     """
 
     status: str = "ok"
@@ -94,6 +99,15 @@ class FlightOutcome:
     error: BaseException | None = None
     sim_s: float = math.nan
     notes: list[str] = field(default_factory=list)
+    flight_sim_s: float = math.nan
+    flight_wall_s: float = math.nan
+
+    @property
+    def flight_speedup(self) -> float:
+        """Vehicle seconds per wall-clock second during the flight (NaN if it never armed)."""
+        if not (self.flight_wall_s > 0.0):
+            return math.nan
+        return self.flight_sim_s / self.flight_wall_s
 
 
 def measured_window(spec: Figure8Spec, window_s: tuple[float, float] | None = None) -> tuple[float, float]:
@@ -178,11 +192,16 @@ def fly_mission(conn: Connection, spec: Figure8Spec, *, params: Mapping[str, flo
         raise ValueError("stop_after_window needs the MMC figure-8 item with heading None")
     outcome = FlightOutcome()
     phase = "start"
+    armed_at: list[float] = []  # wall clock and vehicle time of the arm command
 
     def enter(name: str) -> None:
         nonlocal phase
         phase = name
         log.info("flight: %s (vehicle t = %s s)", name, conn.state.time_s)
+        if name == "arming" and conn.state.time_s is not None:
+            armed_at[:] = [time.monotonic(), conn.state.time_s]
+        elif name == "done":
+            _time_flight(outcome, armed_at, conn.state.time_s)
         if on_phase is not None:
             on_phase(name)
 
@@ -228,8 +247,16 @@ def fly_mission(conn: Connection, spec: Figure8Spec, *, params: Mapping[str, flo
         log.info("flight stopped while %s: %s", phase, exc)
         if not isinstance(exc, (VehicleLost, FlightAborted)):  # lost: nobody to tell; aborted: the vehicle acts
             _try_to_land(conn)
+        _time_flight(outcome, armed_at, conn.state.time_s)
     outcome.sim_s = conn.state.time_s if conn.state.time_s is not None else math.nan
     return outcome
+
+
+def _time_flight(outcome: FlightOutcome, armed_at: list[float], sim_now_s: float | None) -> None:
+    """The flight's vehicle and wall-clock time from the arm command (``armed_at``: wall, vehicle) to now."""
+    if armed_at and sim_now_s is not None:
+        outcome.flight_wall_s = time.monotonic() - armed_at[0]
+        outcome.flight_sim_s = sim_now_s - armed_at[1]
 
 
 def _finish_landing(conn: Connection, outcome: FlightOutcome, force_disarm: bool, grace_s: float = 5.0) -> None:

@@ -37,6 +37,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
+from firmware_py.interface.process import pair_cpu
+
 from .connection import FlightAborted, GcsError
 from .console import Progress
 from .flight import CONTROLLER_MODES, PARAM_DEFAULTS, FlightOutcome, analyse_run, expected_flight_s, fly_mission
@@ -187,14 +189,18 @@ def _fly_case(case: _Case, out_dir: str, config: PaperConfig, setting: Setting) 
 
     options = ["--condition", case.condition, "--controller", controller, "--sensors", config.sensors,
                "--seed", str(config.seed)]
+    if _worker_slot is not None:  # the pairs of the runs flown at once on different CPUs, whatever their instance
+        options += ["--cpu", str(pair_cpu(_worker_slot))]
     if setting.airframe is not None:
         options += ["--airframe", setting.airframe]
     outcome = FlightOutcome(status="not started")
+    startup_s = math.nan  # from the SITL's launch to the link up: its imports and LQR design
     used: list[int] = []
     csv_path = run_dir / "flight.csv"
     for attempt in range(3):
         instance = free_instance(used)
         used.append(instance)
+        launched = time.monotonic()
         sitl = SitlProcess(instance, options, log_path=run_dir / "sitl.log", speedup=config.speedup,
                            duration_s=expected + 120.0, command=config.sitl_command)
         try:
@@ -209,6 +215,7 @@ def _fly_case(case: _Case, out_dir: str, config: PaperConfig, setting: Setting) 
                             log.warning("%s: SITL did not start (%s); retrying on another instance", case.key, exc)
                             continue
                         break
+                    startup_s = time.monotonic() - launched
                     outcome = fly_mission(conn, spec, params=params, controller=controller,
                                           stop_after_window=setting.stop_after_window, window_s=setting.window_s,
                                           on_phase=lambda p: report(conn.state.time_s, p))
@@ -244,10 +251,12 @@ def _fly_case(case: _Case, out_dir: str, config: PaperConfig, setting: Setting) 
     if aborted:
         notes.append(f"the flight ended early, a result rather than a failure of the run: {outcome.status}")
     return {"case": case, "result": result, "status": outcome.status, "wall_s": time.monotonic() - started,
-            "sim_s": outcome.sim_s, "notes": notes, "aborted": aborted}
+            "sim_s": outcome.sim_s, "notes": notes, "aborted": aborted, "startup_s": startup_s,
+            "flight_speedup": outcome.flight_speedup}
 
 
 _progress_queue = None
+_worker_slot: int | None = None  # this worker's number, 0 .. jobs - 1: where its SITLs run
 
 #: The animation of a nominal run in the report: the measured window at this speed-up (vehicle
 #: seconds per second), frame rate and size; a few seconds of a worker's time per run.
@@ -268,14 +277,20 @@ def _animate_run(run_dir: Path, csv_path: Path, result: RunResult, key: str) -> 
     result.files["animation"] = out["path"]
 
 
-def _worker_init(level: int, progress_queue, log_queue) -> None:
-    """In each worker: progress reports to ``progress_queue``, log records to ``log_queue``.
+def _worker_init(level: int, progress_queue, log_queue, slots) -> None:
+    """In each worker: progress reports to ``progress_queue``, log records to ``log_queue``, its slot.
 
     The records are written by the parent (:func:`_relay_logs`), with its handlers, so that
-    they go above its progress bar instead of through it.
+    they go above its progress bar instead of through it. ``slots`` (a shared counter) numbers
+    the workers: worker k's SITL pairs run on the CPU ``mmc-sitl --cpu pair`` gives instance k,
+    so that the runs flown at once never share a CPU while another stays idle (the instances
+    themselves are drawn at random).
     """
-    global _progress_queue
+    global _progress_queue, _worker_slot
     _progress_queue = progress_queue
+    with slots.get_lock():
+        _worker_slot = slots.value
+        slots.value += 1
     root = logging.getLogger()
     root.handlers = [logging.handlers.QueueHandler(log_queue)]
     root.setLevel(level)
@@ -345,7 +360,8 @@ def run_paper(out_dir: str | Path = "results/paper", config: PaperConfig | None 
     live: dict[str, tuple[float, float, str]] = {}
     outputs: list[dict[str, Any]] = []
     with concurrent.futures.ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=_worker_init,
-                                                initargs=(log_level, progress_queue, log_queue)) as pool:
+                                                initargs=(log_level, progress_queue, log_queue,
+                                                          ctx.Value("i", 0))) as pool:
         futures = {pool.submit(_fly_case, case, str(out), config, settings[case.setting]): case for case in cases}
         pending = set(futures)
         # The bar (and its hold on console logging) starts after the workers have been forked.
@@ -387,7 +403,9 @@ def run_paper(out_dir: str | Path = "results/paper", config: PaperConfig | None 
     wall = time.monotonic() - started
     if paths:
         _append_method(Path(paths["report"]), config, settings, jobs, wall, failed, notes)
-    return {**paths, "runs": runs, "failed": failed, "notes": notes, "wall_s": wall, "overlays": overlays}
+    speeds = [(o["case"].key, o.get("startup_s", math.nan), o.get("flight_speedup", math.nan)) for o in outputs]
+    return {**paths, "runs": runs, "failed": failed, "notes": notes, "wall_s": wall, "overlays": overlays,
+            "speeds": speeds, "jobs": jobs}
 
 
 def _expected(setting: Setting, config: PaperConfig) -> float:

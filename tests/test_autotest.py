@@ -173,6 +173,14 @@ def figure8_runs(tmp_path_factory):
     return out, result
 
 
+def test_paper_runs_report_each_flight_speed_and_start_up(figure8_runs):
+    _, result = figure8_runs
+    speeds = {key: (startup_s, speedup) for key, startup_s, speedup in result["speeds"]}
+    assert sorted(speeds) == sorted(f"realistic/{c}-lqr" for c in ("nominal", "cond1", "cond2", "cond3", "cond4"))
+    for key, (startup_s, speedup) in speeds.items():
+        assert 0.0 < startup_s < 60.0 and speedup > 1.0, (key, startup_s, speedup)  # lockstep at --speedup 0
+
+
 @pytest.mark.parametrize("condition", ["nominal", "cond1", "cond2", "cond3", "cond4"])
 def test_figure8_tracking_bounds(figure8_runs, condition, monkeypatch):
     out, result = figure8_runs

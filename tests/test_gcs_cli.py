@@ -363,6 +363,13 @@ def test_disk_full_mid_flight(tmp_path):
     assert np.any(table["armed"] == 1), "the recording stopped before the flight"
 
 
+def test_the_paper_speed_line_gives_the_flights_and_the_start_ups():
+    speeds = [("a", 1.2, 24.0), ("b", 1.4, 30.0), ("c", math.nan, math.nan), ("d", 1.3, 27.0)]
+    assert cli._speed_line(speeds, 2) == ("flights (arm command to the end): 24.0-30.0x real time, median 27.0x, "
+                                          "2 at a time; start-up (SITL launch to link up) 1.20-1.40 s")
+    assert cli._speed_line([("c", math.nan, math.nan)], 2) == ""
+
+
 # ---------------------------------------------------------------------------------- end to end
 def test_fly_records_the_paper_figure8_and_lands_at_its_start(tmp_path):
     out = tmp_path / "fly"
@@ -374,6 +381,11 @@ def test_fly_records_the_paper_figure8_and_lands_at_its_start(tmp_path):
         log = (tmp_path / "gcs.log").read_text()
     assert status == cli.EXIT_OK, log
     assert "RMS error" in log and f"results: {out}" in log
+    speed = re.search(r"the flight \(arm to disarm\): ([\d.]+) s of vehicle time in ([\d.]+) s wall, ([\d.]+)x real "
+                      r"time; before it \(connect, parameters, upload, estimator\) ([\d.]+) s", log)
+    assert speed, log
+    flight_s, wall_s, speedup = float(speed[1]), float(speed[2]), float(speed[3])
+    assert 40.0 < flight_s < 120.0 and wall_s > 0.0 and speedup == pytest.approx(flight_s / wall_s, rel=0.02)
     for name in ("flight.tlog", "flight.csv", "fig5_states.png", "fig6_trajectory.png", "fig7_mass.png",
                  "report.md", "summary.json", "metrics.json", "comparison.md"):
         assert (out / name).stat().st_size > 0, name

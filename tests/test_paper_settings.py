@@ -249,3 +249,32 @@ def test_reimplementation_sags_by_the_thrust_deficit_over_the_altitude_gain():
     # A low-gain, feedback-only design that lags the reference (airframe-reference.md: ~0.3 m RMS, 0.45 m max).
     assert 0.25 < nominal["rmse_m"] < 0.4 and 0.4 < nominal["max_error_m"] < 0.5
     assert nominal["tilt_max_rad"] < 0.2
+
+
+def test_each_paper_worker_flies_its_sitl_pairs_on_a_cpu_of_its_own(monkeypatch, tmp_path):
+    import gcs.paper as paper
+    from firmware_py.interface.process import pair_cpu
+
+    seen = []
+
+    class Stop(Exception):
+        pass
+
+    def capture(instance, options, **_):
+        seen.append(list(options))
+        raise Stop
+
+    monkeypatch.setattr(paper, "SitlProcess", capture)
+    config = PaperConfig(settings=("realistic",), conditions=("nominal",), controllers=("lqr",))
+    setting = config.make_settings()["realistic"]
+    case = paper._Case("realistic", "nominal", "lqr")
+    for slot in (0, 1):
+        monkeypatch.setattr(paper, "_worker_slot", slot)
+        with pytest.raises(Stop):
+            paper._fly_case(case, str(tmp_path), config, setting)
+    cpus = [options[options.index("--cpu") + 1] for options in seen]
+    assert cpus == [str(pair_cpu(0)), str(pair_cpu(1))]
+    monkeypatch.setattr(paper, "_worker_slot", None)  # outside a worker pool: the launcher's own placement
+    with pytest.raises(Stop):
+        paper._fly_case(case, str(tmp_path), config, setting)
+    assert "--cpu" not in seen[-1]

@@ -40,7 +40,7 @@ from firmware_py.interface.hil_codec import ActuatorScale, command_message, fram
 from firmware_py.interface.ids import AUTOPILOT_COMPONENT, ID_HIL_ACTUATOR_CONTROLS, ID_HIL_SENSOR, VEHICLE_COMPONENT
 from firmware_py.interface.messages import ActuatorCommand, SensorFrame
 from firmware_py.interface.process import parse_cpus, parse_spin, pin_cpus
-from firmware_py.interface.transport import DatagramEndpoint
+from firmware_py.interface.transport import SIM_LINKS, UNIX_AVAILABLE, DatagramEndpoint, sim_address
 
 PY = sys.executable
 FRAME_S = 0.004
@@ -53,10 +53,10 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _echo(port: int, spin_s: float) -> None:
+def _echo(port: int, spin_s: float, sim_link: str) -> None:
     """Child of the floor measurement: answer each HIL_SENSOR with HIL_ACTUATOR_CONTROLS."""
     stats = LinkStats()
-    endpoint = DatagramEndpoint(port, stats, spin_s)
+    endpoint = DatagramEndpoint(port, stats, spin_s, kind=sim_link)
     parser = DatagramParser(1, VEHICLE_COMPONENT, (ID_HIL_SENSOR,), stats)
     packer = Packer(1, AUTOPILOT_COMPONENT)
     scale = ActuatorScale(1.0, 1.0)
@@ -69,13 +69,14 @@ def _echo(port: int, spin_s: float) -> None:
             endpoint.send(packer.pack([command_message(command, values[0], scale)]), got[1])
 
 
-def bench_floor(frames: int, spin_s: float, cpu: str | None = None) -> float:
+def bench_floor(frames: int, spin_s: float, cpu: str | None = None, sim_link: str = "udp") -> float:
     """Median-of-3 round trip in microseconds of the bare HIL_SENSOR / HIL_ACTUATOR_CONTROLS exchange.
 
-    ``cpu``: pin both ends to this CPU list (this process only while it measures).
+    ``cpu``: pin both ends to this CPU list (this process only while it measures). ``sim_link``:
+    the sockets (``udp`` or ``unix``).
     """
     port = _free_port()
-    child = subprocess.Popen([PY, __file__, "--echo", str(port), "--spin", repr(spin_s)]
+    child = subprocess.Popen([PY, __file__, "--echo", str(port), "--spin", repr(spin_s), "--sim-link", sim_link]
                              + (["--echo-cpu", cpu] if cpu is not None else []), start_new_session=True)
     placement = os.sched_getaffinity(0)
     try:
@@ -83,7 +84,8 @@ def bench_floor(frames: int, spin_s: float, cpu: str | None = None) -> float:
         if cpu is not None:
             pin_cpus(parse_cpus(cpu))
         stats = LinkStats()
-        endpoint = DatagramEndpoint(0, stats, spin_s)
+        endpoint = DatagramEndpoint(0, stats, spin_s, kind=sim_link)
+        echo = sim_address(sim_link, port)
         parser = DatagramParser(1, AUTOPILOT_COMPONENT, (ID_HIL_ACTUATOR_CONTROLS,), stats)
         packer = Packer(1, VEHICLE_COMPONENT)
         runs = []
@@ -94,7 +96,7 @@ def bench_floor(frames: int, spin_s: float, cpu: str | None = None) -> float:
                 t_us += 4000
                 frame = SensorFrame(t_us, (0.1, 0.1, -9.8), (0.0, 0.0, 0.0), (0.2, 0.0, 0.4), 101300.0, 100.0, 20.0,
                                     (0.0, 0.0), (0.0, 0.0), True, True, None, None)
-                endpoint.send(packer.pack(frame_messages(frame)[-1:]), ("127.0.0.1", port))
+                endpoint.send(packer.pack(frame_messages(frame)[-1:]), echo)
                 while True:
                     got = endpoint.receive(1.0)
                     if got is None:
@@ -122,14 +124,14 @@ def _rss_kb(pid: int) -> int | None:
 
 def bench_two_process(sim_s: float, autopilot: str, spin: str = "auto", rss_every_s: float | None = None,
                       cpu: str | tuple[str, str] | None = None, log_dir: str | None = None,
-                      params: dict[str, float] | None = None) -> dict:
+                      params: dict[str, float] | None = None, sim_link: str = "udp") -> dict:
     """Run a two-process flight of ``sim_s`` vehicle seconds; RTF and (optionally) RSS samples.
 
     ``spin``: the ``--spin`` of both programs. ``cpu``: the ``--cpu`` of both programs, or
     ``(vehicle's, autopilot's)`` (as ``mmc-sitl --split-cpus``); None: the scheduler places them.
     ``log_dir``: the autopilot's ``--log-dir`` (ULog flight logging on). ``params``: parameters
     the autopilot starts with (through a ``--param-file``), e.g. ``{"SIM_BAT_DRAIN": 0}`` for a
-    flight the battery failsafe does not end.
+    flight the battery failsafe does not end. ``sim_link``: the autopilot's ``--sim-link``.
     """
     sensors = "mocap" if autopilot == "standin" else "gps"
     port = _free_port()
@@ -149,7 +151,7 @@ def bench_two_process(sim_s: float, autopilot: str, spin: str = "auto", rss_ever
         pilot = subprocess.Popen(
             [PY, "-m", "firmware_py.autopilot_main", "--autopilot", autopilot, "--script", "takeoff-hover-land",
              "--script-hover", repr(sim_s), "--script-give-up", repr(sim_s + 60), "--vehicle-port", str(port),
-             *common] + (["--cpu", cpus[1]] if cpus[1] is not None else [])
+             "--sim-link", sim_link, *common] + (["--cpu", cpus[1]] if cpus[1] is not None else [])
             + (["--log-dir", log_dir] if log_dir is not None and autopilot == "real" else []) + param_args,
             cwd=ROOT, start_new_session=True, stderr=subprocess.DEVNULL)
         samples = []
@@ -240,23 +242,25 @@ def main(argv=None) -> int:
     parser.add_argument("--cpu", default="0", help="CPU of the one-CPU runs (both programs pinned to it)")
     parser.add_argument("--repeat", type=int, default=3, help="two-process runs per placement (the median is shown)")
     parser.add_argument("--log-dir", help="the autopilot's --log-dir in the RSS run (ULog flight logging on)")
+    parser.add_argument("--sim-link", choices=SIM_LINKS, default="unix" if UNIX_AVAILABLE else "udp",
+                        help="the sim link's sockets (default: mmc-sitl's, unix on Linux)")
     parser.add_argument("--echo", type=int, help=argparse.SUPPRESS)
     parser.add_argument("--echo-cpu", type=parse_cpus, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.echo is not None:
         pin_cpus(args.echo_cpu)
-        _echo(args.echo, float(args.spin))
+        _echo(args.echo, float(args.spin), args.sim_link)
         return 0
     spin_s = parse_spin(args.spin)[0]
     kinds = ["standin"] + (["real"] if _real_available() else [])
-    print(f"lockstep benchmark: 1 kHz physics, 250 Hz frames, speedup 0, --spin {args.spin}; "
+    print(f"lockstep benchmark: 1 kHz physics, 250 Hz frames, speedup 0, --spin {args.spin}, {args.sim_link} sim link; "
           f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
     placements = ((None, "any CPU"), (args.cpu, f"CPU {args.cpu}"))
     allowed = sorted(os.sched_getaffinity(0))
     split = (str(allowed[0]), str(allowed[1])) if len(allowed) >= 2 else None
     for spin in sorted({0.0, spin_s, SPLIT_SPIN_S}):
         for cpu, where in placements:
-            floor = bench_floor(2000, spin, cpu)
+            floor = bench_floor(2000, spin, cpu, args.sim_link)
             print(f"bare floor (spin {spin * 1e6:.0f} us, {where}): {floor:.0f} us per HIL_SENSOR/HIL_ACTUATOR_CONTROLS"
                   f" round trip -> at most {FRAME_S * 1e6 / floor:.0f}x real time for the transport alone")
     for kind in kinds:
@@ -270,7 +274,8 @@ def main(argv=None) -> int:
             runs_of.append((split, repr(SPLIT_SPIN_S), f"vehicle on CPU {split[0]}, autopilot on CPU {split[1]}, "
                                                        f"spin {SPLIT_SPIN_S * 1e3:g} ms (mmc-sitl --split-cpus)"))
         for cpu, spin, where in runs_of:
-            runs = sorted((bench_two_process(args.sim, kind, spin, cpu=cpu) for _ in range(args.repeat)),
+            runs = sorted((bench_two_process(args.sim, kind, spin, cpu=cpu, sim_link=args.sim_link)
+                           for _ in range(args.repeat)),
                           key=lambda r: r["rtf"])
             two = runs[len(runs) // 2]
             spread = ", ".join(f"{r['rtf']:.1f}" for r in runs)
@@ -283,7 +288,8 @@ def main(argv=None) -> int:
             print(f"[{kind}] in-process:  {bench_inprocess(args.sim, kind):.1f}x real time")
     if args.long > 0:
         for kind in kinds:
-            run = bench_two_process(args.long, kind, args.spin, rss_every_s=2.0, log_dir=args.log_dir)
+            run = bench_two_process(args.long, kind, args.spin, rss_every_s=2.0, log_dir=args.log_dir,
+                                    sim_link=args.sim_link)
             rss = [(t, v, a) for t, v, a in run["rss"] if v and a]
             if rss:
                 skip = max(1, len(rss) // 10)

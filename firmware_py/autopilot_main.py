@@ -31,8 +31,8 @@ from firmware_py.interface.ids import (
 )
 from firmware_py.interface.messages import ActuatorCommand, SensorFrame
 from firmware_py.interface.process import (
-    StopRequested, add_link_options, add_scenario_options, install_stop_handlers, parse_home, pin_cpus,
-    scenario_conflicts, write_stats,
+    StopRequested, adaptive_placement, add_link_options, add_scenario_options, install_stop_handlers, parse_home,
+    pin_cpus, scenario_conflicts, write_stats,
 )
 from firmware_py.interface.transport import SIM_LINKS, LinkError, describe_address
 
@@ -246,6 +246,7 @@ def main(argv: list[str] | None = None) -> int:
                              args.bind_port, args.peer_timeout, args.start_timeout, args.spin[0],
                              args.test_drop_rate, args.test_drop_seed, spin_adaptive=args.spin[1],
                              sim_link=args.sim_link)
+        link.placement = adaptive_placement(args, 1, link.endpoint)
     except (LinkError, ValueError) as exc:
         log.error("%s", exc)
         return EXIT_USAGE

@@ -219,6 +219,8 @@ class AutopilotLink:
         self.address = self.endpoint.address
         self.last_time_usec = -1
         self.frames = 0
+        #: An :class:`~firmware_py.interface.placement.AdaptivePlacement` told of every frame, or None.
+        self.placement = None
         self.message = ""
         self._cached = b""
         self._peer_text = ""
@@ -341,6 +343,8 @@ class AutopilotLink:
         self.last_time_usec = t
         self.frames += 1
         self._fresh = True
+        if self.placement is not None:
+            self.placement.frame(t)
         software.serve()
         return None
 

@@ -27,7 +27,7 @@ import sys
 
 from firmware_py.interface.ids import EXIT_ERROR, EXIT_OK, EXIT_PEER_ABORTED, EXIT_USAGE, sim_port, system_id
 from firmware_py.interface.process import (
-    CPU_ANY, CPU_PAIR, add_lockstep_options, add_scenario_options, child_env, die_with_parent, format_spin,
+    CPU_ANY, CPU_AUTO, CPU_PAIR, add_lockstep_options, add_scenario_options, child_env, die_with_parent, format_spin,
     nonnegative_float, pair_cpu, parse_home, pin_cpus, positive_float, python_module, scenario_conflicts,
 )
 from firmware_py.interface.transport import SIM_LINKS, UNIX_AVAILABLE, PeerAborted, describe_address, sim_address
@@ -98,12 +98,27 @@ def _cpu_pair(text: str) -> tuple[int, int]:
 
 def placement(args: argparse.Namespace) -> frozenset[int] | None:
     """The CPUs ``--cpu`` gives both programs of this instance (None: the scheduler places them)."""
-    return frozenset({pair_cpu(args.instance)}) if args.cpu == CPU_PAIR else _listed_cpus(args)
+    return frozenset({pair_cpu(args.instance)}) if args.cpu in (CPU_PAIR, CPU_AUTO) else _listed_cpus(args)
+
+
+def adaptive_cpus(args: argparse.Namespace) -> tuple[int, int, int] | None:
+    """The ``--cpu-adapt P,V,A`` of ``--cpu auto``: the pair's CPU, the vehicle's and the autopilot's when split.
+
+    None (the pair's placement) unless one pair runs at ``--speedup 0`` with two CPUs or more
+    allowed: paced, a busy-poll only burns a core; with several pairs the cores are taken.
+    """
+    if args.cpu != CPU_AUTO or args.speedup != 0.0 or getattr(args, "count", 1) > 1 or args.split_cpus is not None:
+        return None
+    allowed = sorted(os.sched_getaffinity(0))
+    if len(allowed) < 2:
+        return None
+    pair = pair_cpu(args.instance)
+    return pair, pair, pair_cpu(args.instance + 1)
 
 
 def _listed_cpus(args: argparse.Namespace) -> frozenset[int] | None:
-    """The CPUs ``--cpu`` lists, None for ``pair`` and ``any`` (one process in-process: pinned only if asked)."""
-    return None if args.cpu in (CPU_PAIR, CPU_ANY) else args.cpu
+    """The CPUs ``--cpu`` lists, None for ``auto``, ``pair`` and ``any`` (in-process: pinned only if asked)."""
+    return None if args.cpu in (CPU_AUTO, CPU_PAIR, CPU_ANY) else args.cpu
 
 
 def _common(args: argparse.Namespace, program: int) -> list[str]:
@@ -120,8 +135,11 @@ def _common(args: argparse.Namespace, program: int) -> list[str]:
         start_timeout *= max(1.0, 2 * args.count / len(os.sched_getaffinity(0)))
     out = ["-i", str(args.instance), "--peer-timeout", repr(args.peer_timeout),
            "--start-timeout", repr(start_timeout), "--spin", format_spin(spin)]
+    adapt = adaptive_cpus(args)
     if args.split_cpus is not None:
         out += ["--cpu", str(args.split_cpus[program])]
+    elif adapt is not None:
+        out += ["--cpu-adapt", ",".join(map(str, adapt))]
     elif cpus is not None:
         out += ["--cpu", ",".join(map(str, sorted(cpus)))]
     return out + (["-v"] if args.verbose else [])
@@ -263,7 +281,7 @@ def main(argv: list[str] | None = None) -> int:
         system_id(args.instance)
         system_id(args.instance + args.count - 1)
         parse_home(args.home)
-        if args.split_cpus is not None and (args.cpu != CPU_PAIR or args.inprocess):
+        if args.split_cpus is not None and (args.cpu != CPU_AUTO or args.inprocess):
             raise ValueError("--split-cpus places the two programs: it goes with neither --cpu nor --inprocess")
         if args.count > 1 and (args.inprocess or args.split_cpus is not None):
             raise ValueError("--count starts pairs of programs: it goes with neither --inprocess nor --split-cpus")

@@ -85,6 +85,8 @@ class VehicleLink:
         self._peer_text = ""
         #: Faults the autopilot forwarded (MAV_CMD_INJECT_FAILURE) with the last answer: :meth:`take_fault_requests`.
         self.fault_requests: list = []
+        #: An :class:`~firmware_py.interface.placement.AdaptivePlacement` told of every frame, or None.
+        self.placement = None
 
     def wait_for_autopilot(self) -> tuple[str, int]:
         """Wait for the autopilot's HEARTBEAT and lock onto its address.
@@ -138,6 +140,8 @@ class VehicleLink:
         """
         if self.peer is None:
             raise LinkError("exchange before the autopilot connected")
+        if self.placement is not None:
+            self.placement.frame(time_usec)
         data = self.packer.pack(messages)
         peer = self.peer
         endpoint = self.endpoint
@@ -217,6 +221,10 @@ class VehicleLink:
             self.fault_requests.append(fault_from_command(values[0], values[1], values[2]))
         except FaultError as exc:
             log.warning("forwarded failure injection ignored: %s", exc)
+
+    def set_spin(self, spin_s: float) -> None:
+        """:meth:`DatagramEndpoint.set_spin` of the socket in use (the autopilot's, once it connected)."""
+        self.endpoint.set_spin(spin_s)
 
     def take_fault_requests(self) -> list:
         """The forwarded faults since the last call."""

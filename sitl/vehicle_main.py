@@ -35,8 +35,8 @@ from firmware_py.interface.ids import (
 )
 from firmware_py.interface.messages import ActuatorCommand, SensorFrame, TruthState
 from firmware_py.interface.process import (
-    StopRequested, add_link_options, add_scenario_options, install_stop_handlers, nonnegative_float, parse_home,
-    pin_cpus, positive_float, scenario_conflicts, write_stats,
+    StopRequested, adaptive_placement, add_link_options, add_scenario_options, install_stop_handlers,
+    nonnegative_float, parse_home, pin_cpus, positive_float, scenario_conflicts, write_stats,
 )
 from firmware_py.interface.transport import LinkError, LinkTimeout, PeerAborted
 from .environment import WindConfig
@@ -413,6 +413,7 @@ def main(argv: list[str] | None = None) -> int:
         duration = args.duration if scenario is None else min(args.duration or math.inf, scenario.duration_s)
         link = VehicleLink(args.instance, args.port, args.resend_timeout, args.peer_timeout, args.start_timeout,
                            args.spin[0], args.test_drop_rate, args.test_drop_seed, spin_adaptive=args.spin[1])
+        link.placement = adaptive_placement(args, 0, link)  # on the socket the autopilot connects on
     except (AirframeError, PlantError, LinkError, ValueError) as exc:
         log.error("%s", exc)
         return EXIT_USAGE

@@ -249,7 +249,7 @@ def test_by_default_the_two_programs_share_one_cpu_chosen_by_the_instance(launch
     (["--split-cpus", "0"], "two different CPU numbers"),
     (["--split-cpus", "0,4096"], "CPUs allowed here are"),
     (["--split-cpus", "0,1", "--cpu", "0"], "goes with neither --cpu nor --inprocess"),
-    (["--cpu", "bogus"], "must be pair, any or a CPU list"),
+    (["--cpu", "bogus"], "must be auto, pair, any or a CPU list"),
 ])
 def test_bad_split_cpus_is_a_clear_error(launcher, args, message):
     p = launcher.start("sitl", ["-m", "sitl.sitl_main", *args])
@@ -278,3 +278,22 @@ def test_children_run_the_launchers_code_whatever_the_working_directory(tmp_path
                          capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
     assert Path(out.stdout.strip()).resolve() == Path(sitl.__file__).resolve()
+
+
+@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="needs two CPUs")
+def test_at_full_speed_both_programs_run_the_same_placement_trials(launcher):
+    p = launcher.start("sitl", ["-m", "sitl.sitl_main", "--sensors", "mocap", "--autopilot", "standin",
+                                "--speedup", "0", "--duration", "30", "-i", str(free_instance()), "-v"])
+    assert p.wait(60) == 0, launcher.text("sitl", "err")
+    err = launcher.text("sitl", "err")
+
+    def trials(program: str) -> list[tuple[float, float]]:  # the split's and the pair's time per frame
+        found = re.findall(rf"{program} \w+: placement: \w+.*?: (\d+) us per frame in the split, (\d+) in the pair",
+                           err)
+        return [(float(split), float(pair)) for split, pair in found]
+
+    vehicle, autopilot = trials("mmc-vehicle"), trials("mmc-autopilot")
+    assert len(vehicle) >= 2, err  # 30 s of vehicle time: a trial after 1 s, the next 5 s later at the latest
+    assert len(autopilot) == len(vehicle)
+    for (vs, vp), (as_, ap) in zip(vehicle, autopilot):  # the same windows, timed at each end
+        assert as_ == pytest.approx(vs, rel=0.2) and ap == pytest.approx(vp, rel=0.2)

@@ -73,17 +73,22 @@ def parse_cpus(text: str) -> frozenset[int]:
 CPU_PAIR = "pair"
 #: ``mmc-sitl --cpu any``: the scheduler places the two programs.
 CPU_ANY = "any"
+#: ``mmc-sitl --cpu auto`` (the default): at ``--speedup 0`` with one pair and two CPUs or more, the
+#: pair's CPU to start, and a CPU each with a busy-poll tried in timed trials (``--cpu-adapt``);
+#: otherwise :data:`CPU_PAIR`.
+CPU_AUTO = "auto"
 
 
 def parse_placement(text: str) -> frozenset[int] | str:
-    """argparse type of ``mmc-sitl --cpu``: :data:`CPU_PAIR`, :data:`CPU_ANY` or a CPU list (:func:`parse_cpus`)."""
+    """argparse type of ``mmc-sitl --cpu``: :data:`CPU_AUTO`, :data:`CPU_PAIR`, :data:`CPU_ANY` or a CPU list
+    (:func:`parse_cpus`)."""
     word = text.strip().lower()
-    if word in (CPU_PAIR, CPU_ANY):
+    if word in (CPU_AUTO, CPU_PAIR, CPU_ANY):
         return word
     try:
         return parse_cpus(text)
     except argparse.ArgumentTypeError:
-        raise argparse.ArgumentTypeError(f"must be {CPU_PAIR}, {CPU_ANY} or a CPU list such as 0, 0,1 or 0-3, "
+        raise argparse.ArgumentTypeError(f"must be {CPU_AUTO}, {CPU_PAIR}, {CPU_ANY} or a CPU list such as 0, 0,1 or 0-3, "
                                          f"got {text!r}") from None
 
 
@@ -173,10 +178,12 @@ _LOCKSTEP_OPTIONS = (
     ("--cpu", {"type": parse_cpus},
      ("pin the program to these CPUs, e.g. 0 (give both programs the same ones: a hand-over between two CPUs "
       "costs a wake-up; default: the scheduler places them)"),
-     ("where the two programs run: pair (default: both on one CPU, the last allowed one for instance 0, the "
-      "one before for instance 1, ...: a hand-over within a CPU is a context switch, between two it wakes an "
-      "idle CPU, which on virtual machines can take ten times longer; the other CPUs stay free for clients), "
-      "any (the scheduler places them), or CPUs to pin both to, e.g. 0")),
+     ("where the two programs run: auto (default: as pair, and at --speedup 0 with one pair and two CPUs or "
+      "more the vehicle and the autopilot on a CPU each, both busy-polling, tried from time to time and kept "
+      "while faster), pair (both on one CPU, the last allowed one for instance 0, the one before for "
+      "instance 1, ...: a hand-over within a CPU is a context switch, between two it wakes an idle CPU, which "
+      "on virtual machines can take ten times longer; the other CPUs stay free for clients), any (the "
+      "scheduler places them), or CPUs to pin both to, e.g. 0")),
 )
 
 
@@ -191,7 +198,7 @@ def add_lockstep_options(parser: argparse.ArgumentParser, *, launcher: bool = Fa
     """
     for name, keywords, program_help, launcher_help in _LOCKSTEP_OPTIONS:
         if launcher and name == "--cpu":
-            keywords = {"type": parse_placement, "default": CPU_PAIR, "metavar": "pair|any|LIST"}
+            keywords = {"type": parse_placement, "default": CPU_AUTO, "metavar": "auto|pair|any|LIST"}
         parser.add_argument(name, **keywords, help=launcher_help if launcher else program_help)
 
 
@@ -200,10 +207,47 @@ def add_link_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("-i", "--instance", type=int, default=0,
                         help="instance N: sim port 4560+N, system id 1+N")
     add_lockstep_options(parser)
+    parser.add_argument("--cpu-adapt", type=_adapt, metavar="P,V,A",
+                        help="start on CPU P (give the other program the same option) and try, in timed trials, "
+                             "the vehicle on CPU V and the autopilot on CPU A with a busy-poll; keep the faster "
+                             "(mmc-sitl --cpu auto; docs/protocol.md)")
     parser.add_argument("--stats-json", help="write the link counters and the outcome to this JSON file at exit")
     parser.add_argument("--test-drop-rate", type=float, default=0.0,
                         help="TEST ONLY: drop this fraction of outgoing sim-link datagrams")
     parser.add_argument("--test-drop-seed", type=int, default=1, help="TEST ONLY: seed of the dropped datagrams")
+
+
+def _adapt(text: str) -> tuple[int, int, int]:
+    """argparse type of ``--cpu-adapt`` (:func:`firmware_py.interface.placement.parse_adapt`)."""
+    from .placement import parse_adapt
+
+    try:
+        return parse_adapt(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def adaptive_placement(args: argparse.Namespace, role: int, endpoint):
+    """The :class:`~firmware_py.interface.placement.AdaptivePlacement` of ``--cpu-adapt`` for the program
+    of ``role`` (0 the vehicle, 1 the autopilot) whose busy-poll ``endpoint.set_spin`` sets, or
+    None; it moves the program to the pair's CPU at once.
+
+    Raises
+    ------
+    LinkError
+        If ``--cpu`` is given too, or a CPU is not allowed to this process.
+    """
+    if getattr(args, "cpu_adapt", None) is None:
+        return None
+    from .placement import AdaptivePlacement
+
+    if args.cpu is not None:
+        raise LinkError("--cpu-adapt places the program itself: it does not go with --cpu")
+    pair, vehicle, autopilot = args.cpu_adapt
+    allowed = set(os.sched_getaffinity(0))
+    if not {pair, vehicle, autopilot} <= allowed:
+        raise LinkError(f"--cpu-adapt {pair},{vehicle},{autopilot}: CPUs allowed here are {_allowed_cpus()}")
+    return AdaptivePlacement(role, pair, (vehicle, autopilot), endpoint.set_spin, pin=pin_cpus)
 
 
 def add_scenario_options(parser: argparse.ArgumentParser, *, launcher: bool = False) -> None:

@@ -190,6 +190,7 @@ class DatagramEndpoint:
         self.core_watch = core_watch if core_watch is not None or not spin_adaptive else CoreWatch(os.cpu_count() or 1)
         #: Whether the next waiting receive spins first (adaptive: the last one was quick).
         self.spinning = spin_s > 0.0
+        self._forced = False  # set_spin: busy-poll whatever the cores' load
         self._probe_in = PROBE_EVERY  # adaptive, not spinning: receives until one spins long, to try again
         self._grace = 0  # receives left that spin after a probe found the peer answering
         self.drop_rate = drop_rate
@@ -208,6 +209,19 @@ class DatagramEndpoint:
         self.sock.setblocking(True)
         self.address = self.sock.getsockname()
         self._timeout_ms = 0  # the SO_RCVTIMEO set; 0 (block forever) is never set
+
+    def set_spin(self, spin_s: float) -> None:
+        """Busy-poll ``spin_s`` before every waiting receive from now on, whatever the load (0: never).
+
+        For a placement that gives this program a CPU of its own
+        (:class:`firmware_py.interface.placement.AdaptivePlacement`); the adaptive spin is off.
+        """
+        if not 0.0 <= spin_s <= 1.0:
+            raise ValueError(f"spin time must be within [0, 1] s, got {spin_s!r}")
+        self.spin_s = spin_s
+        self.spin_adaptive = False
+        self.spinning = spin_s > 0.0
+        self._forced = spin_s > 0.0
 
     def send(self, data: bytes, address: tuple[str, int]) -> None:
         """Send one datagram (or drop it, when loss injection is on)."""
@@ -253,7 +267,7 @@ class DatagramEndpoint:
             if self._probe_in <= 0:  # a probe: spin long enough for a peer that blocks to wake and answer
                 self._probe_in = PROBE_EVERY
                 probe = True
-        if (self.spinning or probe) and (self.core_watch is None or self.core_watch.free()):
+        if (self.spinning or probe) and (self._forced or self.core_watch is None or self.core_watch.free()):
             spin_end = start + min(self.spin_s * (PROBE_SPINS if probe else 1), timeout_s)
             yield_cpu = os.sched_yield
             while clock() < spin_end:

@@ -79,7 +79,7 @@ class VehicleLink:
             except LinkError:
                 self.endpoint.close()
                 raise
-        self.peer: tuple[str, int] | None = None
+        self.peer: tuple[str, int] | bytes | None = None  # (host, port) on udp, an abstract name on unix
         #: Set when the autopilot announced the end of the run: its STATUSTEXT, or "".
         self.peer_finished: str | None = None
         self._peer_text = ""
@@ -88,7 +88,7 @@ class VehicleLink:
         #: An :class:`~firmware_py.interface.placement.AdaptivePlacement` told of every frame, or None.
         self.placement = None
 
-    def wait_for_autopilot(self) -> tuple[str, int]:
+    def wait_for_autopilot(self) -> tuple[str, int] | bytes:
         """Wait for the autopilot's HEARTBEAT and lock onto its address.
 
         Raises

@@ -134,3 +134,34 @@ def test_mmc_sitl_asks_both_programs_for_the_adaptive_placement_only_where_it_ca
         vehicle, autopilot = _children_options(argv)
         assert "--cpu-adapt" not in vehicle + autopilot
         assert _option(vehicle, "--cpu") == _option(autopilot, "--cpu") == str(pair_cpu(3))
+
+
+def test_the_programs_refuse_a_cpu_adapt_they_cannot_follow():
+    import argparse
+
+    from firmware_py.interface.process import adaptive_placement
+    from firmware_py.interface.transport import LinkError
+
+    class Endpoint:
+        def __init__(self):
+            self.spins = []
+
+        def set_spin(self, spin_s):
+            self.spins.append(spin_s)
+
+    allowed = sorted(os.sched_getaffinity(0))
+    assert adaptive_placement(argparse.Namespace(cpu_adapt=None, cpu=None), 0, Endpoint()) is None
+    with pytest.raises(LinkError, match="does not go with --cpu"):
+        adaptive_placement(argparse.Namespace(cpu_adapt=(0, 0, 1), cpu=frozenset({0})), 0, Endpoint())
+    with pytest.raises(LinkError, match="CPUs allowed here are"):
+        adaptive_placement(argparse.Namespace(cpu_adapt=(4096, 4096, 4095), cpu=None), 1, Endpoint())
+    if len(allowed) >= 2:
+        before = os.sched_getaffinity(0)
+        try:
+            endpoint = Endpoint()
+            placement = adaptive_placement(argparse.Namespace(cpu_adapt=(allowed[-1], allowed[-1], allowed[0]),
+                                                              cpu=None), 1, endpoint)
+            assert placement.placement == PAIR and os.sched_getaffinity(0) == {allowed[-1]}  # moved at once
+            assert endpoint.spins == [0.0]
+        finally:
+            os.sched_setaffinity(0, before)

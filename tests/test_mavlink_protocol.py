@@ -658,3 +658,86 @@ def test_each_declared_failure_clears_its_units_health_bit(flying):
         assert not telemetry.sys_status().onboard_control_sensors_health & bit, name
         failed.clear()
         assert telemetry.sys_status().onboard_control_sensors_health & bit, name
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _heartbeat():
+    return M.MAVLink_heartbeat_message(M.MAV_TYPE_GENERIC, M.MAV_AUTOPILOT_GENERIC, 0, 0, M.MAV_STATE_STANDBY, 3)
+
+
+def test_a_destination_nobody_listens_at_is_held_off_and_heard_again_once_bound(monkeypatch):
+    import socket
+
+    from firmware_py.mavlink import link as link_module
+    from firmware_py.mavlink.link import LinkConfig, UdpLink
+
+    monkeypatch.setattr(link_module, "REFUSED_HOLD_S", 0.2)
+    port = _free_port()
+    link = UdpLink(LinkConfig("api", ("127.0.0.1", 0), ("127.0.0.1", port)), system_id=1)
+    try:
+        for _ in range(20):  # nobody bound the port: the kernel refuses, the link stops sending
+            link.send(_heartbeat())
+            link.receive(time.monotonic())
+            time.sleep(0.001)
+        c = link.counters
+        assert ("127.0.0.1", port) in link.refused and c.tx_held >= 15 and c.tx_datagrams <= 3 and c.tx_errors == 0
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as listener:
+            listener.bind(("127.0.0.1", port))
+            listener.settimeout(0.02)
+            heard, t0 = None, time.monotonic()
+            while heard is None and time.monotonic() - t0 < 2.0:  # a guard only: the hold is 0.2 s
+                link.send(_heartbeat())
+                link.receive(time.monotonic())
+                try:
+                    heard = listener.recv(512)
+                except socket.timeout:
+                    pass
+            assert heard is not None and time.monotonic() - t0 < 1.0
+            sent = c.tx_datagrams
+            for _ in range(5):
+                link.send(_heartbeat())
+            assert c.tx_datagrams == sent + 5 and ("127.0.0.1", port) not in link.refused
+    finally:
+        link.close()
+
+
+def test_a_refused_destination_costs_the_listening_one_nothing(monkeypatch):
+    import socket
+
+    from firmware_py.mavlink import link as link_module
+    from firmware_py.mavlink.link import LinkConfig, UdpLink
+
+    monkeypatch.setattr(link_module, "REFUSED_HOLD_S", 5.0)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as client:
+        client.bind(("127.0.0.1", 0))
+        client.settimeout(1.0)
+        nobody = ("127.0.0.1", _free_port())
+        link = UdpLink(LinkConfig("gcs", ("127.0.0.1", 0), nobody), system_id=1)
+        try:
+            client.sendto(M.MAVLink(None, 255, 190).heartbeat_encode(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0,
+                                                                       0).pack(M.MAVLink(None, 255, 190)),
+                          link.local_address)
+            deadline = time.monotonic() + 1.0
+            while not link.peers and time.monotonic() < deadline:  # the client becomes a peer
+                link.receive(time.monotonic())
+            assert client.getsockname() in link.peers
+            for _ in range(30):  # every datagram goes to both: the refused one's error must not cost the other's
+                link.send(_heartbeat())
+            got = 0
+            while True:
+                try:
+                    client.recv(512)
+                    got += 1
+                except socket.timeout:
+                    break
+            assert got == 30
+            assert nobody in link.refused and link.counters.tx_held >= 27
+        finally:
+            link.close()

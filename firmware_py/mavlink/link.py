@@ -17,6 +17,7 @@ import ipaddress
 import logging
 import select
 import socket
+import sys
 import time
 from dataclasses import dataclass, field
 
@@ -34,6 +35,12 @@ MAX_DATAGRAM = 8192
 #: Largest datagram a bundle is cut into (bytes): below a typical path MTU, as PX4's
 #: MAVLink module batches the frames of one cycle.
 BUNDLE_BYTES = 1400
+#: A destination the kernel reported nobody listens at (ICMP port unreachable, through
+#: ``IP_RECVERR``) gets nothing for this long (wall clock), then one datagram again: a ground
+#: station that starts later hears the link within this time, as it hears a HEARTBEAT.
+REFUSED_HOLD_S = 1.0
+_IP_RECVERR = getattr(socket, "IP_RECVERR", 11) if hasattr(socket, "IPPROTO_IP") else None
+_SOCKADDR_ERRNO = 0  # offset of ee_errno in struct sock_extended_err
 
 
 _NOT_WIRE = object()
@@ -115,6 +122,7 @@ class LinkCounters:
     tx_messages: int = 0
     tx_datagrams: int = 0
     tx_errors: int = 0
+    tx_held: int = 0  # datagrams not sent to a destination nobody listens at (REFUSED_HOLD_S)
     by_reason: dict = field(default_factory=dict)
 
     def reject(self, reason: str) -> None:
@@ -154,6 +162,15 @@ class UdpLink:
             self.sock.close()
             raise
         self.sock.setblocking(False)
+        #: Destinations nobody listens at, and until when (monotonic s) they get nothing.
+        self.refused: dict[tuple[str, int], float] = {}
+        self._recverr = False
+        if _IP_RECVERR is not None:
+            try:  # the kernel tells which destination refused a datagram (loopback: nobody bound the port)
+                self.sock.setsockopt(socket.IPPROTO_IP, _IP_RECVERR, 1)
+                self._recverr = True
+            except OSError:
+                pass
         self.local_address: tuple[str, int] = self.sock.getsockname()
         self._readable = select.poll()
         self._readable.register(self.sock, select.POLLIN)
@@ -168,10 +185,12 @@ class UdpLink:
         log.info("MAVLink link %s on udp://%s:%d, first peer %s", self.name, *self.local_address, config.remote)
 
     # ------------------------------------------------------------------ receive
-    def receive(self, now_wall_s: float, max_datagrams: int = 64, max_time_s: float = 0.003, ready: bool = False):
+    def receive(self, now_wall_s: float, max_datagrams: int = 64, max_time_s: float = 0.003,
+                ready: bool | int = False):
         """Read what is waiting, within the budget.
 
-        ``ready``: the caller has just polled the socket readable (see :meth:`fileno`).
+        ``ready``: the caller has just polled the socket (see :meth:`fileno`): True, or the poll's
+        events (``POLLERR``: refusals to read first, :meth:`take_errors`).
 
         Returns
         -------
@@ -179,8 +198,15 @@ class UdpLink:
             Decoded messages that passed the signing check, in arrival order.
         """
         out = []
-        if self._closed or not (ready or self._readable.poll(0)):  # polled every frame: mostly nothing there
+        if self._closed:
             return out
+        if not ready:
+            events = self._readable.poll(0)  # polled every frame: mostly nothing there
+            if not events:
+                return out
+            ready = events[0][1]
+        if ready & select.POLLERR:  # refused datagrams reported: which destinations
+            self.take_errors()
         deadline = time.perf_counter() + max_time_s
         c = self.counters
         for _ in range(max_datagrams):
@@ -360,14 +386,53 @@ class UdpLink:
 
     def _send_datagram(self, data: bytes, frames: int, addr: tuple[str, int] | None) -> None:
         c = self.counters
+        refused = self.refused
         for dest in ([addr] if addr is not None else self.destinations()):
+            if refused and dest in refused:
+                if time.monotonic() < refused[dest]:
+                    c.tx_held += 1
+                    continue
+                del refused[dest]  # try again: the one datagram tells whether someone listens now
+            for attempt in (0, 1):
+                try:
+                    self.sock.sendto(data, dest)
+                    c.tx_messages += frames
+                    c.tx_datagrams += 1
+                except ConnectionRefusedError:  # an earlier datagram's refusal, reported now: this one is not sent
+                    self.take_errors()
+                    if attempt == 0 and dest not in self.refused:
+                        continue
+                    c.tx_held += 1
+                except OSError as exc:
+                    c.tx_errors += 1
+                    log.debug("link %s: send to %s failed: %s", self.name, dest, exc)
+                break
+
+    def take_errors(self) -> None:
+        """Read the refusals the kernel queued (``IP_RECVERR``): their destinations are held off.
+
+        Each refused destination gets nothing for :data:`REFUSED_HOLD_S` (wall clock), then one
+        datagram to try again. Called when the socket polls with ``POLLERR`` or a send reports
+        an earlier refusal.
+        """
+        if not self._recverr or self._closed:
+            return
+        until = time.monotonic() + REFUSED_HOLD_S
+        while True:
             try:
-                self.sock.sendto(data, dest)
-                c.tx_messages += frames
-                c.tx_datagrams += 1
+                _, ancillary, _, dest = self.sock.recvmsg(1, 256, socket.MSG_ERRQUEUE)
+            except (BlockingIOError, InterruptedError):
+                return
             except OSError as exc:
-                c.tx_errors += 1
-                log.debug("link %s: send to %s failed: %s", self.name, dest, exc)
+                log.debug("link %s: reading the error queue: %s", self.name, exc)
+                return
+            for level, kind, data in ancillary:
+                if level == socket.IPPROTO_IP and kind == _IP_RECVERR and len(data) >= 4 and \
+                        int.from_bytes(data[_SOCKADDR_ERRNO:_SOCKADDR_ERRNO + 4], sys.byteorder) == errno.ECONNREFUSED:
+                    if dest not in self.refused:
+                        log.debug("link %s: nobody listens at %s:%d; holding its datagrams for %g s",
+                                  self.name, dest[0], dest[1], REFUSED_HOLD_S)
+                    self.refused[dest] = until
 
     def close(self) -> None:
         """Close the socket (idempotent)."""

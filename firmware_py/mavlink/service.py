@@ -295,9 +295,9 @@ class GcsService:
                     self.broadcast_wire(msg_id, values)
             if now_wall_s >= self._next_rx_s:  # at most every RX_PERIOD_S of wall clock: mostly nothing there
                 self._next_rx_s = now_wall_s + RX_PERIOD_S
-                for fd, _ in self._readable.poll(0):  # one system call for every link
+                for fd, events in self._readable.poll(0):  # one system call for every link
                     link = self._link_of_fd[fd]
-                    for msg, addr, _ in link.receive(now_wall_s, self.max_datagrams_per_poll, ready=True):
+                    for msg, addr, _ in link.receive(now_wall_s, self.max_datagrams_per_poll, ready=events):
                         self._handle(link, addr, msg)
             self._vehicle_checks(now_wall_s)
             self.params.poll()

@@ -37,8 +37,9 @@ MAX_DATAGRAM = 8192
 BUNDLE_BYTES = 1400
 #: A destination the kernel reported nobody listens at (ICMP port unreachable, through
 #: ``IP_RECVERR``) gets nothing for this long (wall clock), then one datagram again: a ground
-#: station that starts later hears the link within this time, as it hears a HEARTBEAT.
-REFUSED_HOLD_S = 1.0
+#: station that starts later hears the link within this time (short against the 1 s between
+#: HEARTBEATs it waits for), and nobody costs 4 datagrams per second instead of 20 per vehicle second.
+REFUSED_HOLD_S = 0.25
 _IP_RECVERR = getattr(socket, "IP_RECVERR", 11) if hasattr(socket, "IPPROTO_IP") else None
 _SOCKADDR_ERRNO = 0  # offset of ee_errno in struct sock_extended_err
 

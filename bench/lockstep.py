@@ -40,7 +40,7 @@ from firmware_py.interface.hil_codec import ActuatorScale, command_message, fram
 from firmware_py.interface.ids import AUTOPILOT_COMPONENT, ID_HIL_ACTUATOR_CONTROLS, ID_HIL_SENSOR, VEHICLE_COMPONENT
 from firmware_py.interface.messages import ActuatorCommand, SensorFrame
 from firmware_py.interface.process import parse_cpus, parse_spin, pin_cpus
-from firmware_py.interface.transport import SIM_LINKS, UNIX_AVAILABLE, DatagramEndpoint, sim_address
+from firmware_py.interface.transport import DEFAULT_SIM_LINK, SIM_LINKS, DatagramEndpoint, sim_address
 
 PY = sys.executable
 FRAME_S = 0.004
@@ -242,7 +242,7 @@ def main(argv=None) -> int:
     parser.add_argument("--cpu", default="0", help="CPU of the one-CPU runs (both programs pinned to it)")
     parser.add_argument("--repeat", type=int, default=3, help="two-process runs per placement (the median is shown)")
     parser.add_argument("--log-dir", help="the autopilot's --log-dir in the RSS run (ULog flight logging on)")
-    parser.add_argument("--sim-link", choices=SIM_LINKS, default="unix" if UNIX_AVAILABLE else "udp",
+    parser.add_argument("--sim-link", choices=SIM_LINKS, default=DEFAULT_SIM_LINK,
                         help="the sim link's sockets (default: mmc-sitl's, unix on Linux)")
     parser.add_argument("--echo", type=int, help=argparse.SUPPRESS)
     parser.add_argument("--echo-cpu", type=parse_cpus, help=argparse.SUPPRESS)

@@ -215,7 +215,8 @@ class AutopilotLink:
              ID_HEARTBEAT, ID_STATUSTEXT),
             self.stats,
         )
-        self.endpoint = DatagramEndpoint(bind_port, self.stats, spin_s, drop_rate, drop_seed, spin_adaptive, kind=sim_link)
+        self.endpoint = DatagramEndpoint(bind_port, self.stats, spin_s, drop_rate, drop_seed, spin_adaptive,
+                                         kind=sim_link)
         self.address = self.endpoint.address
         self.last_time_usec = -1
         self.frames = 0

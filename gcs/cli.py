@@ -448,8 +448,9 @@ def _fly(args: argparse.Namespace) -> int:
     print(f"figure-8 flown ({label}): RMS error {m.pos_rms_m:.4f} m, max {m.pos_max_m:.4f} m, "
           f"mass peak {m.mass_peak_m:.4f} m, {m.sim_s:.1f} s of vehicle time in {wall:.1f} s")
     if math.isfinite(outcome.flight_speedup):
-        print(f"the flight (arm to disarm): {outcome.flight_sim_s:.1f} s of vehicle time in {outcome.flight_wall_s:.2f} s "
-              f"wall, {outcome.flight_speedup:.1f}x real time; before it (connect, parameters, upload, estimator) "
+        print(f"the flight (arm to disarm): {outcome.flight_sim_s:.1f} s of vehicle time in "
+              f"{outcome.flight_wall_s:.2f} s wall, {outcome.flight_speedup:.1f}x real time; before it (connect, "
+              f"parameters, upload, estimator) "
               f"{flown_at - started - outcome.flight_wall_s:.2f} s")
     print(f"results: {out}\n  recording: {recorder.tlog_path}, {recorder.csv_path}\n  report:    {paths['report']}\n"
           f"  summary:   {paths['summary']}")

@@ -30,7 +30,7 @@ from firmware_py.interface.process import (
     CPU_ANY, CPU_AUTO, CPU_PAIR, add_lockstep_options, add_scenario_options, child_env, die_with_parent, format_spin,
     nonnegative_float, pair_cpu, parse_home, pin_cpus, positive_float, python_module, scenario_conflicts,
 )
-from firmware_py.interface.transport import SIM_LINKS, UNIX_AVAILABLE, PeerAborted, describe_address, sim_address
+from firmware_py.interface.transport import DEFAULT_SIM_LINK, SIM_LINKS, PeerAborted, describe_address, sim_address
 from firmware_py.mavlink.signing_options import gcs_signing_argv, prepare_gcs_signing
 from .instances import Pair, instance_args, stop_all, supervise
 from .vehicle_main import add_vehicle_options
@@ -59,7 +59,7 @@ def build_parser() -> argparse.ArgumentParser:
                         help="1: real time (default), N: N times faster, 0: as fast as possible")
     parser.add_argument("--duration", type=positive_float, help="stop after this many seconds of vehicle time")
     add_lockstep_options(parser, launcher=True)
-    parser.add_argument("--sim-link", choices=SIM_LINKS, default="unix" if UNIX_AVAILABLE else "udp",
+    parser.add_argument("--sim-link", choices=SIM_LINKS, default=DEFAULT_SIM_LINK,
                         help="how the autopilot reaches the vehicle: unix (default on Linux: the socket named after "
                              "the sim port, no IP stack on the way) or udp (127.0.0.1:4560+i; the vehicle serves "
                              "both, its UDP port stays open for other simulators' autopilots)")
@@ -109,8 +109,7 @@ def adaptive_cpus(args: argparse.Namespace) -> tuple[int, int, int] | None:
     """
     if args.cpu != CPU_AUTO or args.speedup != 0.0 or getattr(args, "count", 1) > 1 or args.split_cpus is not None:
         return None
-    allowed = sorted(os.sched_getaffinity(0))
-    if len(allowed) < 2:
+    if len(os.sched_getaffinity(0)) < 2:
         return None
     pair = pair_cpu(args.instance)
     return pair, pair, pair_cpu(args.instance + 1)

@@ -21,7 +21,7 @@ import time
 from .framing import LinkStats
 from .ids import HOST
 
-__all__ = ["SIM_LINKS", "UNIX_AVAILABLE", "CoreWatch", "DatagramEndpoint", "LinkError", "LinkTimeout", "PeerAborted",
+__all__ = ["DEFAULT_SIM_LINK", "SIM_LINKS", "UNIX_AVAILABLE", "CoreWatch", "DatagramEndpoint", "LinkError", "LinkTimeout", "PeerAborted",
            "describe_address", "runnable_tasks", "sim_address", "unix_name"]
 
 log = logging.getLogger(__name__)
@@ -39,6 +39,8 @@ _TIMEVAL = struct.Struct("@ll")  # struct timeval of SO_RCVTIMEO
 SIM_LINKS = ("udp", "unix")
 #: Whether this platform has datagram sockets in an abstract namespace (Linux).
 UNIX_AVAILABLE = sys.platform.startswith("linux") and hasattr(socket, "AF_UNIX")
+#: What ``mmc-sitl`` uses: ``unix`` where the platform has it.
+DEFAULT_SIM_LINK = "unix" if UNIX_AVAILABLE else "udp"
 
 
 def unix_name(port: int) -> bytes:
@@ -190,7 +192,6 @@ class DatagramEndpoint:
         self.core_watch = core_watch if core_watch is not None or not spin_adaptive else CoreWatch(os.cpu_count() or 1)
         #: Whether the next waiting receive spins first (adaptive: the last one was quick).
         self.spinning = spin_s > 0.0
-        self._forced = False  # set_spin: busy-poll whatever the cores' load
         self._probe_in = PROBE_EVERY  # adaptive, not spinning: receives until one spins long, to try again
         self._grace = 0  # receives left that spin after a probe found the peer answering
         self.drop_rate = drop_rate
@@ -198,7 +199,6 @@ class DatagramEndpoint:
         if kind == "unix" and not UNIX_AVAILABLE:
             raise LinkError("the unix sim link needs Linux (abstract socket names); use --sim-link udp")
         local = sim_address(kind, port) if port else ((HOST, 0) if kind == "udp" else "")
-        self.kind = kind
         self.sock = socket.socket(socket.AF_INET if kind == "udp" else socket.AF_UNIX, socket.SOCK_DGRAM)
         try:
             self.sock.bind(local)
@@ -221,7 +221,6 @@ class DatagramEndpoint:
         self.spin_s = spin_s
         self.spin_adaptive = False
         self.spinning = spin_s > 0.0
-        self._forced = spin_s > 0.0
 
     def send(self, data: bytes, address: tuple[str, int]) -> None:
         """Send one datagram (or drop it, when loss injection is on)."""
@@ -267,7 +266,7 @@ class DatagramEndpoint:
             if self._probe_in <= 0:  # a probe: spin long enough for a peer that blocks to wake and answer
                 self._probe_in = PROBE_EVERY
                 probe = True
-        if (self.spinning or probe) and (self._forced or self.core_watch is None or self.core_watch.free()):
+        if (self.spinning or probe) and (not self.spin_adaptive or self.core_watch is None or self.core_watch.free()):
             spin_end = start + min(self.spin_s * (PROBE_SPINS if probe else 1), timeout_s)
             yield_cpu = os.sched_yield
             while clock() < spin_end:

@@ -41,7 +41,6 @@ BUNDLE_BYTES = 1400
 #: HEARTBEATs it waits for), and nobody costs 4 datagrams per second instead of 20 per vehicle second.
 REFUSED_HOLD_S = 0.25
 _IP_RECVERR = getattr(socket, "IP_RECVERR", 11) if hasattr(socket, "IPPROTO_IP") else None
-_SOCKADDR_ERRNO = 0  # offset of ee_errno in struct sock_extended_err
 
 
 _NOT_WIRE = object()
@@ -428,8 +427,9 @@ class UdpLink:
                 log.debug("link %s: reading the error queue: %s", self.name, exc)
                 return
             for level, kind, data in ancillary:
+                # struct sock_extended_err begins with ee_errno (native uint32)
                 if level == socket.IPPROTO_IP and kind == _IP_RECVERR and len(data) >= 4 and \
-                        int.from_bytes(data[_SOCKADDR_ERRNO:_SOCKADDR_ERRNO + 4], sys.byteorder) == errno.ECONNREFUSED:
+                        int.from_bytes(data[:4], sys.byteorder) == errno.ECONNREFUSED:
                     if dest not in self.refused:
                         log.debug("link %s: nobody listens at %s:%d; holding its datagrams for %g s",
                                   self.name, dest[0], dest[1], REFUSED_HOLD_S)

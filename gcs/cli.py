@@ -154,6 +154,9 @@ def build_parser() -> argparse.ArgumentParser:
     paper.add_argument("--no-progress", action="store_true", help="no progress bar")
     paper.add_argument("--no-animations", action="store_true",
                        help="no animation.gif of the nominal runs (the report shows them)")
+    paper.add_argument("--two-programs", action="store_true",
+                       help="fly each run on the vehicle and autopilot programs over the sim link (default: "
+                            "mmc-sitl --inprocess, the same flight in one process, about twice as fast)")
 
     fly = sub.add_parser(
         "fly", formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -258,7 +261,7 @@ def _paper(args: argparse.Namespace) -> int:
                          settings=tuple(args.settings or SETTING_NAMES), omega_rad_s=args.omega,
                          loops=args.loops, ramp_periods=args.ramp_periods, sensors=args.sensors, seed=args.seed,
                          jobs=args.jobs, stop_after_window=args.measured_only,
-                         animations=not args.no_animations)
+                         animations=not args.no_animations, two_programs=args.two_programs)
     out = Path(args.out).resolve()
     try:
         config.validate()

@@ -1,7 +1,9 @@
 """The paper's experiment: the vertical figure-8 under Table 1's conditions, both controllers, two settings.
 
-:func:`run_paper` starts its own SITL instances (``mmc-sitl`` in lockstep at full speed,
-each on a free instance number and its own UDP ports: :mod:`gcs.sitl_process`), flies the
+:func:`run_paper` starts its own SITL instances (``mmc-sitl --inprocess`` in lockstep at full
+speed, each on a free instance number and its own UDP ports: :mod:`gcs.sitl_process`; the
+vehicle and the autopilot in one process, the same flight as the two programs'
+(:attr:`PaperConfig.two_programs`) at about twice the speed), flies the
 paper's vertical figure-8 under the nominal plant and each of Table 1's conditions with this
 autopilot's controller (``lqr``) and the paper's baseline (``paper``) in each setting of
 :mod:`gcs.settings` (``authors``: the authors' simulation, airborne at rest at the origin
@@ -108,6 +110,10 @@ class PaperConfig:
         fifth less wall time; the authors' runs always end there).
     sitl_command : sequence of str, optional
         Launcher (default ``python -m sitl.sitl_main``).
+    two_programs : bool
+        Fly each run on the two programs (``mmc-vehicle`` and ``mmc-autopilot`` over the sim
+        link) instead of ``mmc-sitl --inprocess`` (the default: the same code and flight, at
+        about twice the speed when two runs and their ground stations share two cores).
     animations : bool
         Render ``animation.gif`` of each nominal run's measured window (``mmc-gcs paper
         --no-animations`` skips them); the report shows them.
@@ -127,6 +133,7 @@ class PaperConfig:
     stop_after_window: bool = False
     sitl_command: Sequence[str] | None = None
     animations: bool = True
+    two_programs: bool = False
 
     def validate(self) -> None:
         """Raise ValueError for unknown settings, conditions or controllers, or bad numbers."""
@@ -189,8 +196,10 @@ def _fly_case(case: _Case, out_dir: str, config: PaperConfig, setting: Setting) 
 
     options = ["--condition", case.condition, "--controller", controller, "--sensors", config.sensors,
                "--seed", str(config.seed)]
-    if _worker_slot is not None:  # the pairs of the runs flown at once on different CPUs, whatever their instance
-        options += ["--cpu", str(pair_cpu(_worker_slot))]
+    if not config.two_programs:
+        options.append("--inprocess")
+    if _worker_cpu is not None:  # the runs flown at once on different CPUs, whatever their instance
+        options += ["--cpu", str(_worker_cpu)]
     if setting.airframe is not None:
         options += ["--airframe", setting.airframe]
     outcome = FlightOutcome(status="not started")
@@ -256,7 +265,7 @@ def _fly_case(case: _Case, out_dir: str, config: PaperConfig, setting: Setting) 
 
 
 _progress_queue = None
-_worker_slot: int | None = None  # this worker's number, 0 .. jobs - 1: where its SITLs run
+_worker_cpu: int | None = None  # the CPU of this worker and its SITLs (``pair_cpu`` of its number)
 
 #: The animation of a nominal run in the report: the measured window at this speed-up (vehicle
 #: seconds per second), frame rate and size; a few seconds of a worker's time per run.
@@ -282,15 +291,19 @@ def _worker_init(level: int, progress_queue, log_queue, slots) -> None:
 
     The records are written by the parent (:func:`_relay_logs`), with its handlers, so that
     they go above its progress bar instead of through it. ``slots`` (a shared counter) numbers
-    the workers: worker k's SITL pairs run on the CPU ``mmc-sitl --cpu pair`` gives instance k,
-    so that the runs flown at once never share a CPU while another stays idle (the instances
-    themselves are drawn at random).
+    the workers: worker k and its SITLs run on the CPU ``mmc-sitl --cpu pair`` gives instance
+    k, so that the runs flown at once never share a CPU while another stays idle (the instances
+    themselves are drawn at random), and a worker's analysis and plots never take the CPU of
+    another worker's flight. A worker and its SITL hand over each other's datagrams on one CPU.
     """
-    global _progress_queue, _worker_slot
+    global _progress_queue, _worker_cpu
     _progress_queue = progress_queue
     with slots.get_lock():
-        _worker_slot = slots.value
+        slot = slots.value
         slots.value += 1
+    _worker_cpu = pair_cpu(slot)
+    with contextlib.suppress(OSError, AttributeError):
+        os.sched_setaffinity(0, {_worker_cpu})
     root = logging.getLogger()
     root.handlers = [logging.handlers.QueueHandler(log_queue)]
     root.setLevel(level)
@@ -427,8 +440,9 @@ def _append_method(report: Path, config: PaperConfig, settings: Mapping[str, Set
         lines.append(f"- Setting `{name}`: " + " ".join(setting.description))
     lines += [
         f"- SITL: `mmc-sitl --speedup {config.speedup:g} --sensors {config.sensors} --seed {config.seed} "
-        "--condition <condition> --controller <controller> [--airframe authors.toml]`, lockstep, one instance per "
-        f"run on its own ports, {jobs} at a time; {wall_s:.0f} s wall clock in all.",
+        "--condition <condition> --controller <controller> [--airframe authors.toml]"
+        + ("`, vehicle and autopilot as two programs" if config.two_programs else " --inprocess`")
+        + f", lockstep, one instance per run on its own ports, {jobs} at a time; {wall_s:.0f} s wall clock in all.",
         "- Parameters set before each flight: " + ", ".join(f"`{k}` = {v:g}" for k, v in config.params.items())
         + " (a brisk take-off and landing; the figure-8 has its own timing).",
     ]

@@ -220,6 +220,21 @@ def test_paper_flies_whole_missions_unless_measured_only(tmp_path, monkeypatch, 
     assert seen[0].stop_after_window is measured_only
 
 
+@pytest.mark.parametrize("option, two_programs", [((), False), (("--two-programs",), True)])
+def test_paper_flies_in_one_process_unless_told_two_programs(tmp_path, monkeypatch, option, two_programs):
+    import gcs.paper
+
+    seen = []
+
+    def capture(out, config, **kw):
+        seen.append(config)
+        raise ValueError("captured")
+
+    monkeypatch.setattr(gcs.paper, "run_paper", capture)
+    assert cli.main(["paper", "--out", str(tmp_path), *option]) == cli.EXIT_USAGE
+    assert seen[0].two_programs is two_programs
+
+
 def test_paper_refuses_unknown_conditions_and_controllers(tmp_path, capsys):
     assert cli.main(["paper", "--conditions", "nominal,cond9", "--out", str(tmp_path)]) == cli.EXIT_USAGE
     assert "cond9" in capsys.readouterr().err

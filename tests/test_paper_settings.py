@@ -4,7 +4,9 @@ and the independent re-implementation of the authors' closed loop (bench/authors
 
 from __future__ import annotations
 
+import dataclasses
 import importlib.util
+import logging
 import math
 import sys
 from pathlib import Path
@@ -251,11 +253,14 @@ def test_reimplementation_sags_by_the_thrust_deficit_over_the_altitude_gain():
     assert nominal["tilt_max_rad"] < 0.2
 
 
-def test_each_paper_worker_flies_its_sitl_pairs_on_a_cpu_of_its_own(monkeypatch, tmp_path):
+def test_each_paper_worker_and_its_sitls_run_on_a_cpu_of_its_own(monkeypatch, tmp_path):
+    import multiprocessing
+    import queue
+
     import gcs.paper as paper
     from firmware_py.interface.process import pair_cpu
 
-    seen = []
+    seen, pinned = [], []
 
     class Stop(Exception):
         pass
@@ -265,16 +270,32 @@ def test_each_paper_worker_flies_its_sitl_pairs_on_a_cpu_of_its_own(monkeypatch,
         raise Stop
 
     monkeypatch.setattr(paper, "SitlProcess", capture)
+    monkeypatch.setattr(paper, "_worker_cpu", None)  # _worker_init sets these globals: restored after the test
+    monkeypatch.setattr(paper, "_progress_queue", None)
+    monkeypatch.setattr(paper.os, "sched_setaffinity", lambda pid, cpus: pinned.append((pid, set(cpus))))
+    monkeypatch.setattr(paper.signal, "signal", lambda *a: None)
+    monkeypatch.setattr(logging.getLogger(), "handlers", list(logging.getLogger().handlers))
+    level = logging.getLogger().level
     config = PaperConfig(settings=("realistic",), conditions=("nominal",), controllers=("lqr",))
     setting = config.make_settings()["realistic"]
     case = paper._Case("realistic", "nominal", "lqr")
-    for slot in (0, 1):
-        monkeypatch.setattr(paper, "_worker_slot", slot)
-        with pytest.raises(Stop):
-            paper._fly_case(case, str(tmp_path), config, setting)
+    slots = multiprocessing.Value("i", 0)
+    try:
+        for _ in range(2):
+            paper._worker_init(logging.INFO, None, queue.Queue(), slots)
+            with pytest.raises(Stop):
+                paper._fly_case(case, str(tmp_path), config, setting)
+    finally:
+        logging.getLogger().setLevel(level)
+    assert slots.value == 2
     cpus = [options[options.index("--cpu") + 1] for options in seen]
     assert cpus == [str(pair_cpu(0)), str(pair_cpu(1))]
-    monkeypatch.setattr(paper, "_worker_slot", None)  # outside a worker pool: the launcher's own placement
+    assert pinned == [(0, {pair_cpu(0)}), (0, {pair_cpu(1)})]  # each worker on its SITLs' CPU
+    assert all("--inprocess" in options for options in seen)  # vehicle and autopilot in one process
+    with pytest.raises(Stop):
+        paper._fly_case(case, str(tmp_path), dataclasses.replace(config, two_programs=True), setting)
+    assert "--inprocess" not in seen[-1]
+    monkeypatch.setattr(paper, "_worker_cpu", None)  # outside a worker pool: the launcher's own placement
     with pytest.raises(Stop):
         paper._fly_case(case, str(tmp_path), config, setting)
     assert "--cpu" not in seen[-1]

@@ -51,7 +51,7 @@ log = logging.getLogger("mmc-gcs")
 
 _EPILOG = """\
 examples:
-  mmc-gcs paper                          the paper's experiment into ./results/paper (about two minutes)
+  mmc-gcs paper                          the paper's experiment into ./results/paper (under a minute)
   mmc-gcs paper --settings authors --conditions nominal,cond3 --controllers paper --out /tmp/quick
   mmc-sitl --speedup 0 &                 then, in the same shell:
   mmc-gcs fly --out results/fly          the paper's figure-8 on that SITL

@@ -16,7 +16,7 @@ Figs. 5-7), and writes the comparison, the settings side by side, the overlay pl
 
 A run that fails (a flip, a ground strike, a failsafe) is a result with its reason; a run
 that cannot be flown at all (the SITL does not start) is listed as failed; every finished
-run's files stay. To keep the experiment short (twenty runs in about two minutes on two
+run's files stay. To keep the experiment short (twenty runs in under a minute on two
 cores) the realistic figure-8 is one full-amplitude loop after a one-period amplitude ramp,
 preceded by a brisk take-off (:data:`PAPER_PARAMS`), and the authors' runs end after their
 measured loop; :attr:`PaperConfig.stop_after_window` (``mmc-gcs paper --measured-only``)

@@ -205,8 +205,10 @@ def test_unknown_options_are_usage_errors(argv, expected, capsys):
     assert expected in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("option, measured_only", [((), False), (("--measured-only",), True)])
-def test_paper_flies_whole_missions_unless_measured_only(tmp_path, monkeypatch, option, measured_only):
+@pytest.mark.parametrize("option, measured_only, two_programs", [
+    ((), False, False), (("--measured-only",), True, False), (("--two-programs",), False, True)])
+def test_paper_flies_whole_missions_in_one_process_unless_told(tmp_path, monkeypatch, option, measured_only,
+                                                                two_programs):
     import gcs.paper
 
     seen = []
@@ -218,20 +220,6 @@ def test_paper_flies_whole_missions_unless_measured_only(tmp_path, monkeypatch, 
     monkeypatch.setattr(gcs.paper, "run_paper", capture)
     assert cli.main(["paper", "--out", str(tmp_path), *option]) == cli.EXIT_USAGE
     assert seen[0].stop_after_window is measured_only
-
-
-@pytest.mark.parametrize("option, two_programs", [((), False), (("--two-programs",), True)])
-def test_paper_flies_in_one_process_unless_told_two_programs(tmp_path, monkeypatch, option, two_programs):
-    import gcs.paper
-
-    seen = []
-
-    def capture(out, config, **kw):
-        seen.append(config)
-        raise ValueError("captured")
-
-    monkeypatch.setattr(gcs.paper, "run_paper", capture)
-    assert cli.main(["paper", "--out", str(tmp_path), *option]) == cli.EXIT_USAGE
     assert seen[0].two_programs is two_programs
 
 

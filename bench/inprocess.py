@@ -39,16 +39,16 @@ class Figure8Flight:
     def __init__(self, altitude_m: float = 1.4) -> None:
         import math
 
+        from firmware_py.commander import MissionLeg
         from firmware_py.navigation.trajectory import paper_figure8
 
         self.altitude_m = altitude_m
+        self._leg = MissionLeg  # imported here: an import statement in the per-frame call cost 2 us a frame
         self.figure8 = paper_figure8(centre_altitude_m=1.5, ramp_s=2.0 * math.pi / 0.4)
         self.phase = "wait"
         self.marks: dict[str, tuple[float, float]] = {}
 
     def __call__(self, software, frame, command) -> None:
-        from firmware_py.commander import MissionLeg
-
         t = frame.time_us * 1e-6
         commander = software.autopilot.commander
         if self.phase == "wait":
@@ -57,7 +57,7 @@ class Figure8Flight:
         elif self.phase == "takeoff":
             if commander.mode.value == "hold":
                 figure8 = self.figure8
-                commander.set_mission([MissionLeg(0, "figure-8", lambda start: figure8)])
+                commander.set_mission([self._leg(0, "figure-8", lambda start: figure8)])
                 commander.start_mission()
                 self.marks["start"] = (t, time.perf_counter())
                 self.phase = "figure-8"

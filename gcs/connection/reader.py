@@ -4,7 +4,8 @@ A lockstep SITL at full speed sends several hundred messages per second of wall 
 the socket is read continuously by a thread of its own: :class:`Reader` waits for
 datagrams (``select``, 50 ms at most), reads what is waiting (up to 512 datagrams a
 batch), parses each datagram on its own (a truncated frame is dropped with its datagram,
-not glued to the next one) and hands the batch to the session. After every wake-up it
+not glued to the next one; :func:`gcs.connection.decode.decode_datagram`, pymavlink's messages
+at half pymavlink's cost) and hands the batch to the session. After every wake-up it
 calls the session's ``on_wake`` (the ground station's heartbeat is sent from there).
 """
 
@@ -18,7 +19,9 @@ import threading
 import time
 from typing import Any, Callable
 
-from firmware_py.mavlink.dialect import mavlink, reset_parser
+from firmware_py.mavlink.dialect import mavlink
+
+from .decode import decode_datagram
 
 __all__ = ["MAX_DATAGRAM", "Reader"]
 
@@ -95,9 +98,8 @@ class Reader:
                 break
             if len(data) > MAX_DATAGRAM:
                 continue
-            reset_parser(self._parser)
             try:
-                msgs = self._parser.parse_buffer(data) or []
+                msgs = decode_datagram(data, self._parser)
             except Exception:  # a malformed datagram must not end the session
                 log.debug("unparsable datagram from %s", addr)
                 continue

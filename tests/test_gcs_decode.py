@@ -1,0 +1,171 @@
+"""The ground station's datagram decoder gives exactly what pymavlink's parser gives."""
+
+from __future__ import annotations
+
+import math
+import random
+
+import pytest
+
+from firmware_py.mavlink.dialect import mavlink, reset_parser
+from gcs.connection.decode import decode_datagram
+
+_INT_RANGES = {"int8_t": (-128, 127), "uint8_t": (0, 255), "int16_t": (-32768, 32767), "uint16_t": (0, 65535),
+               "int32_t": (-2**31, 2**31 - 1), "uint32_t": (0, 2**32 - 1), "int64_t": (-2**63, 2**63 - 1),
+               "uint64_t": (0, 2**64 - 1), "uint8_t_mavlink_version": (0, 255)}
+
+
+def _value(rng: random.Random, ftype: str, zero: bool):
+    if ftype == "char":
+        return b""
+    if ftype in ("float", "double"):
+        return 0.0 if zero else rng.choice([rng.uniform(-1e3, 1e3), 1.5, -0.0, math.inf])
+    lo, hi = _INT_RANGES[ftype]
+    return 0 if zero else rng.randint(lo, hi)
+
+
+def _random_message(cls, rng: random.Random, zero_tail: bool = False):
+    """A message of class ``cls`` with random fields (trailing zeros when ``zero_tail``: MAVLink 2 trims them)."""
+    args = []
+    names = cls.fieldnames
+    lengths = dict(zip(cls.ordered_fieldnames, cls.array_lengths))  # array_lengths go in wire order
+    for k, (name, ftype) in enumerate(zip(names, cls.fieldtypes)):
+        length = lengths[name]
+        zero = zero_tail and k >= len(names) // 2
+        if ftype == "char":
+            text = "" if zero else "".join(rng.choice("abcXYZ019 ") for _ in range(rng.randint(0, max(1, length))))
+            args.append(text.encode()[:max(1, length)])
+        elif length:
+            args.append([_value(rng, ftype, zero) for _ in range(length)])
+        else:
+            args.append(_value(rng, ftype, zero))
+    return cls(*args)
+
+
+def _frames(msgs, seed: int = 0) -> bytes:
+    mav = mavlink.MAVLink(None, srcSystem=7, srcComponent=1)
+    mav.seq = seed % 256
+    return b"".join(bytes(m.pack(mav)) for m in msgs)
+
+
+def _parser():
+    parser = mavlink.MAVLink(None)
+    parser.robust_parsing = True  # as the ground station's reader parses
+    return parser
+
+
+def _reference(data: bytes) -> list:
+    parser = _parser()
+    reset_parser(parser)
+    return parser.parse_buffer(data) or []
+
+
+def _same(ours: list, theirs: list) -> None:
+    assert [m.get_type() for m in ours] == [m.get_type() for m in theirs]
+    for a, b in zip(ours, theirs):
+        assert type(a) is type(b)
+        if a.get_type() == "BAD_DATA":
+            continue
+        assert repr(a.to_dict()) == repr(b.to_dict())  # repr: NaN and -0.0 compared exactly
+        assert bytes(a.get_msgbuf()) == bytes(b.get_msgbuf())
+        assert vars(a._header) == vars(b._header)
+        assert (a._crc, a._signed, a._payload) == (b._crc, b._signed, b._payload)
+        assert (a.get_srcSystem(), a.get_srcComponent(), a.get_seq()) == (b.get_srcSystem(), b.get_srcComponent(),
+                                                                          b.get_seq())
+
+
+def _packable(cls) -> bool:
+    try:
+        _frames([_random_message(cls, random.Random(0))])
+    except Exception:
+        return False
+    return True
+
+
+_CLASSES = [cls for _, cls in sorted(mavlink.mavlink_map.items()) if _packable(cls)]
+
+
+def test_every_message_type_decodes_as_pymavlink_decodes_it():
+    rng = random.Random(1)
+    assert len(_CLASSES) > 200
+    for cls in _CLASSES:
+        for zero_tail in (False, True):
+            data = _frames([_random_message(cls, rng, zero_tail)])
+            ours = decode_datagram(data, _parser())
+            _same(ours, _reference(data))
+            assert len(ours) == 1 and ours[0].get_type() != "BAD_DATA", cls.msgname
+
+
+def test_a_bundle_of_many_frames_decodes_in_order():
+    rng = random.Random(2)
+    msgs = [_random_message(rng.choice(_CLASSES), rng) for _ in range(40)]
+    data = _frames(msgs)
+    ours = decode_datagram(data, _parser())
+    _same(ours, _reference(data))
+    assert len(ours) == 40
+
+
+@pytest.mark.parametrize("damage", ["crc", "truncated", "garbage_tail", "garbage_head", "unknown_id", "v1",
+                                    "signed", "length"])
+def test_what_it_does_not_take_goes_to_pymavlink_with_the_same_result(damage):
+    rng = random.Random(3)
+    msgs = [_random_message(rng.choice(_CLASSES), rng) for _ in range(6)]
+    good = [_frames([m], seed=k) for k, m in enumerate(msgs)]
+    if damage == "crc":
+        bad = bytearray(good[2])
+        bad[-1] ^= 0x5A
+        good[2] = bytes(bad)
+    elif damage == "truncated":
+        good[-1] = good[-1][:-3]
+    elif damage == "garbage_tail":
+        good.append(b"\x01\x02\xfd\x05")
+    elif damage == "garbage_head":
+        good.insert(0, b"\x00\x11")
+    elif damage == "unknown_id":
+        bad = bytearray(good[1])
+        bad[7:10] = (0xF0, 0xFF, 0x00)
+        good[1] = bytes(bad)
+    elif damage == "v1":
+        mav1 = mavlink.MAVLink(None, srcSystem=7, srcComponent=1)
+        mav1.WIRE_PROTOCOL_VERSION = "1.0"
+        good[3] = bytes(mavlink.MAVLink_heartbeat_message(2, 12, 0, 0, 3, 3).pack(mav1, force_mavlink1=True))
+    elif damage == "signed":
+        signer = mavlink.MAVLink(None, srcSystem=7, srcComponent=1)
+        signer.signing.secret_key = bytes(range(32))
+        signer.signing.link_id = 1
+        signer.signing.sign_outgoing = True
+        signer.signing.timestamp = 1
+        good[2] = bytes(mavlink.MAVLink_heartbeat_message(2, 12, 0, 0, 3, 3).pack(signer))
+    elif damage == "length":
+        bad = bytearray(good[1])
+        bad[1] = (bad[1] + 3) % 256
+        good[1] = bytes(bad)
+    data = b"".join(good)
+    _same(decode_datagram(data, _parser()), _reference(data))
+
+
+def test_the_parser_it_hands_over_to_starts_from_the_frame_it_did_not_take():
+    parser = _parser()
+    parser.parse_buffer(b"\xfd\x09\x00")  # a partial frame left from an earlier datagram
+    heartbeat = mavlink.MAVLink_heartbeat_message(2, 12, 0, 0, 3, 3)
+    mav1 = mavlink.MAVLink(None, srcSystem=7, srcComponent=1)
+    data = bytes(heartbeat.pack(mav1, force_mavlink1=True))
+    ours = decode_datagram(data, parser)
+    assert [m.get_type() for m in ours] == ["HEARTBEAT"]
+
+
+def test_a_parser_that_checks_signatures_parses_the_whole_datagram():
+    key = bytes(range(32))
+    frames = _frames([mavlink.MAVLink_heartbeat_message(2, 12, 0, 0, 3, 3)] * 2)  # unsigned
+
+    def checking(allow: bool):
+        parser = _parser()
+        parser.signing.secret_key = key
+        parser.signing.allow_unsigned_callback = (lambda mav, msg_id: allow)
+        return parser
+
+    for allow in (False, True):
+        ours = decode_datagram(frames, checking(allow))
+        reference = checking(allow)
+        _same(ours, reference.parse_buffer(frames) or [])
+        assert [m.get_type() for m in ours] == (["HEARTBEAT"] * 2 if allow else ["BAD_DATA"] * 2)

@@ -76,6 +76,8 @@ _EPOCH_USEC = 10**15
 #: A vehicle clock that runs back by more than this is taken as a restart.
 _CLOCK_RESET_S = 5.0
 _LINK_SENT = 3
+_VALUE_COLUMNS = COLUMNS[1:]  # a row's values, after its time
+_TLOG_TIME = struct.Struct(">Q")  # a .tlog record's timestamp, big-endian microseconds
 
 
 class RecorderError(Exception):
@@ -179,6 +181,8 @@ class Recorder:
         self.rows_written = 0
         self._rows: list[tuple] | None = [] if keep_rows else None
         self._state: dict[str, Any] = dict.fromkeys(COLUMNS[1:])
+        self._last_values: tuple | None = None  # the last row written and its text, for the next one
+        self._last_line: list[str] = []
         self._clock: float | None = None
         self._offset_s = 0.0
         self._next_k = 0
@@ -232,19 +236,26 @@ class Recorder:
         ValueError
             If the message has no frame bytes (it was never packed).
         """
-        self._check_open()
-        if msg.get_type() == "BAD_DATA":
+        if self._error is not None or self._closed:
+            self._check_open()
+        mtype = msg.get_type()
+        if mtype == "BAD_DATA":
             return
         frame = msg.get_msgbuf()
         if not frame:
-            raise ValueError(f"{msg.get_type()} has no frame bytes; pack it with msg.pack(mav) first")
+            raise ValueError(f"{mtype} has no frame bytes; pack it with msg.pack(mav) first")
         if timestamp_s is None:
             timestamp_s = getattr(msg, "_timestamp", None) or time.time()
         usec = (int(timestamp_s * 1.0e6) & ~3) | (_LINK_SENT if outgoing else 0)
-        self._write(self.tlog_path, self._tlog.write, struct.pack(">Q", usec) + bytes(frame))
+        try:
+            self._tlog.write(_TLOG_TIME.pack(usec) + frame)
+        except OSError as exc:
+            self._fail(self.tlog_path, exc)
         self.messages_written += 1
         if not outgoing and (self.system_id is None or msg.get_srcSystem() == self.system_id):
-            self._tabulate(msg)
+            handler = _HANDLERS.get(mtype)
+            if handler is not None:
+                self._tabulate(msg, handler)
             if self._ulog is not None:
                 self._write(self.ulog_path, self._ulog.record, msg)
         self._maybe_flush()
@@ -403,18 +414,26 @@ class Recorder:
             if t_row > t or (t_row == t and not inclusive):
                 return
             if values is None:
-                values = tuple(self._state[c] for c in COLUMNS[1:])
-                line = [_format(v) for v in values]
+                state = self._state
+                values = tuple(state[c] for c in _VALUE_COLUMNS)
+                line = self._format_row(values)
             self._write(self.csv_path, self._csv.writerow, [f"{t_row:.6f}", *line])
             if self._rows is not None:
                 self._rows.append((t_row, *values))
             self.rows_written += 1
             self._next_k += 1
 
-    def _tabulate(self, msg: Any) -> None:
-        handler = _HANDLERS.get(msg.get_type())
-        if handler is None:
-            return
+    def _format_row(self, values: tuple) -> list[str]:
+        """The text of a row: a value held since the last row (the same object) keeps its text."""
+        last = self._last_values
+        if last is None:
+            line = [_format(v) for v in values]
+        else:
+            line = [text if v is held else _format(v) for v, held, text in zip(values, last, self._last_line)]
+        self._last_values, self._last_line = values, line
+        return line
+
+    def _tabulate(self, msg: Any, handler) -> None:
         updates = handler(self, msg)
         if updates is None:
             return

@@ -397,22 +397,29 @@ class FaultModel:
             value = self._delayed(s, t_us, value)
         changes["baro_pressure_pa"], changes["baro_altitude_m"], changes["temperature_c"] = value
 
-    def _gps(self, s, kind, frame, changes, t_us) -> None:
-        fix = frame.gps
+    def _timed(self, s, kind, field: str, fix, changes, t_us) -> bool:
+        """The faults of a timed fix (``field`` "gps" or "pose") that do not look into it: off, delayed.
+
+        Returns True if ``kind`` was one of them (or there is no fix for the others to alter).
+        """
         if kind == "off":
             if fix is not None:
-                changes["gps"] = None
-            return
+                changes[field] = None
+            return True
         if kind == "delayed":
             if fix is not None:
                 s.line.append(fix)
             delay_us = round(self.params.SIM_FLT_DELAY * 1e6)
             if s.line and s.line[0].time_us <= t_us - delay_us:
-                changes["gps"] = s.line.popleft()
+                changes[field] = s.line.popleft()
             elif fix is not None:
-                changes["gps"] = None
-            return
-        if fix is None:
+                changes[field] = None
+            return True
+        return fix is None
+
+    def _gps(self, s, kind, frame, changes, t_us) -> None:
+        fix = frame.gps
+        if self._timed(s, kind, "gps", fix, changes, t_us):
             return
         if kind == "stuck":
             if s.held is None:
@@ -433,20 +440,7 @@ class FaultModel:
 
     def _vio(self, s, kind, frame, changes, t_us) -> None:
         pose = frame.pose
-        if kind == "off":
-            if pose is not None:
-                changes["pose"] = None
-            return
-        if kind == "delayed":
-            if pose is not None:
-                s.line.append(pose)
-            delay_us = round(self.params.SIM_FLT_DELAY * 1e6)
-            if s.line and s.line[0].time_us <= t_us - delay_us:
-                changes["pose"] = s.line.popleft()
-            elif pose is not None:
-                changes["pose"] = None
-            return
-        if pose is None:
+        if self._timed(s, kind, "pose", pose, changes, t_us):
             return
         if kind == "stuck":
             if s.held is None:

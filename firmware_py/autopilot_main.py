@@ -102,10 +102,12 @@ def build_services(args: argparse.Namespace, software: FlightSoftware) -> list[L
 
 
 class TruthForwarder:
-    """Forwards the vehicle's ground truth (HIL_STATE_QUATERNION) to the ground-station links.
+    """Forwards the vehicle's ground truth (HIL_STATE_QUATERNION) to the ground-station links that ask.
 
     SITL only, for logs and metrics (as a simulator's ground-truth topic): the ground
-    station records it next to the estimate. Sent once per new truth sample.
+    station's recorder asks for it (MAV_CMD_SET_MESSAGE_INTERVAL) and records it next to the
+    estimate. Each new truth sample goes to the links that asked, at most once per their
+    interval; while no link asked, the truth is not even encoded.
     """
 
     def __init__(self, service, software: FlightSoftware) -> None:
@@ -114,11 +116,16 @@ class TruthForwarder:
         self._last_us = -1
 
     def __call__(self, software: FlightSoftware, frame: SensorFrame, command: ActuatorCommand) -> None:
+        telemetry = self.service.telemetry
+        if ID_HIL_STATE_QUATERNION not in telemetry.forwarding:
+            return
         values = software.truth_message
         if values is None or values[0] == self._last_us:
             return
         self._last_us = values[0]
-        self.service.queue_wire(ID_HIL_STATE_QUATERNION, values)
+        links = telemetry.forward_links(ID_HIL_STATE_QUATERNION, values[0])
+        if links:
+            self.service.queue_wire(ID_HIL_STATE_QUATERNION, values, links)
 
 
 def build_software(args: argparse.Namespace, airframe: Airframe, home) -> FlightSoftware:

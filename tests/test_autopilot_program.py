@@ -63,6 +63,21 @@ def _param(name):
     return action
 
 
+def _asking_for_truth(action):
+    """``action``, after asking the API link for the ground truth (which no link sends unasked)."""
+    def asking(send, msgs):
+        acked = any(m.get_type() == "COMMAND_ACK" and m.command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL
+                    and m.result == mavlink.MAV_RESULT_ACCEPTED for m in msgs)
+        if not acked:
+            if not any(m.get_type() == "HIL_STATE_QUATERNION" for m in msgs):
+                send(mavlink.MAVLink_command_long_message(1 + INSTANCE, 1, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                                                          mavlink.MAVLINK_MSG_ID_HIL_STATE_QUATERNION, 20_000,
+                                                          0, 0, 0, 0, 0))
+            return None
+        return action(send, msgs)
+    return asking
+
+
 def test_parameters_persist_across_restarts_and_truth_reaches_the_gcs(tmp_path):
     path = tmp_path / "params.json"
 
@@ -74,10 +89,18 @@ def test_parameters_persist_across_restarts_and_truth_reaches_the_gcs(tmp_path):
                                                mavlink.MAV_PARAM_TYPE_REAL32))
         return None
 
-    value, seen = _session(path, set_alt)
+    def truth_then_alt(send, msgs):
+        if not any(m.get_type() == "HIL_STATE_QUATERNION" for m in msgs):
+            return None
+        return set_alt(send, msgs)
+
+    value, seen = _session(path, _asking_for_truth(truth_then_alt))
     assert value == 2.5
     types = {m.get_type() for m in seen}
     assert {"HEARTBEAT", "ATTITUDE", "LOCAL_POSITION_NED", "HIL_STATE_QUATERNION"} <= types
+    first_truth = next(k for k, m in enumerate(seen) if m.get_type() == "HIL_STATE_QUATERNION")
+    first_ack = next(k for k, m in enumerate(seen) if m.get_type() == "COMMAND_ACK")
+    assert first_ack < first_truth  # none before it was asked for
     heartbeat = next(m for m in seen if m.get_type() == "HEARTBEAT")
     assert heartbeat.get_srcSystem() == 1 + INSTANCE and heartbeat.type == mavlink.MAV_TYPE_COAXIAL
     value, _ = _session(path, _param("MIS_TAKEOFF_ALT"))
@@ -88,6 +111,6 @@ def test_inprocess_mode_also_forwards_the_ground_truth():
     def truth(send, msgs):
         return next((m for m in msgs if m.get_type() == "HIL_STATE_QUATERNION"), None)
 
-    msg, seen = _session(None, truth, extra=("--inprocess",))
+    msg, seen = _session(None, _asking_for_truth(truth), extra=("--inprocess",))
     assert msg is not None, sorted({m.get_type() for m in seen})
     assert msg.get_srcSystem() == 1 + INSTANCE and abs(msg.attitude_quaternion[0]) > 0.9

@@ -342,6 +342,66 @@ def test_broadcasts_leave_on_the_bundle_grid_at_the_default_rates():
         v.close()
 
 
+
+def test_the_ground_truth_goes_only_to_links_that_asked_at_their_interval(vehicle):
+    """HIL_STATE_QUATERNION (the SITL's ground truth) is forwarded to a link only after it asked
+    with SET_MESSAGE_INTERVAL, each sample at most once per its interval; unasked, the truth is
+    not even encoded."""
+    from firmware_py.autopilot_main import TruthForwarder
+
+    v = vehicle
+    g, a = v.clients["gcs"], v.clients["api"]
+    reads = []
+    current = {"values": None}
+
+    class Software:  # what the forwarder reads of the flight software
+        @property
+        def truth_message(self):
+            reads.append(1)
+            return current["values"]
+
+    forwarder = TruthForwarder(v.service, Software())
+    _, values = _truth_wire(v)
+    t0 = (v.service.vehicle_time_us // 100_000 + 1) * 100_000
+
+    def samples(count: int, start_us: int) -> None:  # new truth samples 24 ms apart, each with a poll
+        for k in range(count):
+            current["values"] = (start_us + 24_000 * k, *values[1:])
+            forwarder(Software(), None, None)
+            v.step()
+        v.service.flush()
+        g.drain()
+        a.drain()
+
+    def truths(client, since):
+        return [m.time_usec for m in client.of_type("HIL_STATE_QUATERNION", since)]
+
+    v.run(0.5)
+    since_g, since_a = len(g.received), len(a.received)
+    samples(10, t0)
+    assert truths(g, since_g) == truths(a, since_a) == [] and not reads  # nobody asked: not even encoded
+    assert send_command(v, g, M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_HIL_STATE_QUATERNION, 20_000).result \
+        == M.MAV_RESULT_ACCEPTED
+    assert send_command(v, a, M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_HIL_STATE_QUATERNION, 100_000).result \
+        == M.MAV_RESULT_ACCEPTED
+    since_g, since_a = len(g.received), len(a.received)
+    samples(10, t0 + 1_000_000)
+    start = t0 + 1_000_000
+    assert truths(g, since_g) == [start + 24_000 * k for k in range(10)]  # 20 ms: every sample (24 ms apart)
+    assert truths(a, since_a) == [start, start + 120_000, start + 216_000]  # 100 ms: on its grid
+    # GET_MESSAGE_INTERVAL reports each link's own interval; -1 and 0 (its default) turn it off.
+    since = len(a.received)
+    send_command(v, a, M.MAV_CMD_GET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_HIL_STATE_QUATERNION)
+    assert v.wait_message(a, "MESSAGE_INTERVAL", since=since).interval_us == 100_000
+    send_command(v, g, M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_HIL_STATE_QUATERNION, -1)
+    send_command(v, a, M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_HIL_STATE_QUATERNION, 0)
+    since = len(g.received)
+    send_command(v, g, M.MAV_CMD_GET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_HIL_STATE_QUATERNION)
+    assert v.wait_message(g, "MESSAGE_INTERVAL", since=since).interval_us == -1
+    since_g, since_a, count = len(g.received), len(a.received), len(reads)
+    samples(5, t0 + 2_000_000)
+    assert truths(g, since_g) == truths(a, since_a) == [] and len(reads) == count
+
 class _Spy:
     """A socket whose sendto reports each datagram first."""
 

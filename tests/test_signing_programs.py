@@ -85,7 +85,8 @@ def test_a_keyed_receiver_takes_every_frame_for_a_minute_of_mixed_traffic(tmp_pa
     assert status == 0, log[-3000:]
     assert "GCS link signed (key file" in log
     assert traffic.t_s >= 59.0, f"reached t = {traffic.t_s} s"
-    assert strict.frames > 8000 and strict.types["HIL_STATE_QUATERNION"] > 2500, strict.types
+    # the truth from the first request on: 42 samples per vehicle second for about a minute
+    assert strict.frames > 8000 and strict.types["HIL_STATE_QUATERNION"] > 2400, strict.types
     assert {"PARAM_VALUE", "COMMAND_ACK", "MISSION_REQUEST_INT", "MISSION_ITEM_INT", "PING", "STATUSTEXT",
             "AUTOPILOT_VERSION", "ATTITUDE"} <= set(strict.types)
     assert strict.dropped == 0 and strict.not_increasing == 0, (strict.dropped, strict.not_increasing)

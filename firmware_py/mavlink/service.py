@@ -164,7 +164,7 @@ class GcsService:
         self._next_expiry_s = -math.inf
         self._home = None
         self._baro_fault = False  # the estimator's barometer fault, as last announced
-        self._queued: list[tuple[int, tuple]] = []
+        self._queued: list[tuple[int, tuple, list | None]] = []
         self._readable = select.poll()
         self._link_of_fd = {}
         for link in self.links:
@@ -291,8 +291,12 @@ class GcsService:
             # value at the vehicle time it has reached when the value arrives.
             if self._queued:
                 queued, self._queued = self._queued, []
-                for msg_id, values in queued:
-                    self.broadcast_wire(msg_id, values)
+                for msg_id, values, to in queued:
+                    if to is None:
+                        self.broadcast_wire(msg_id, values)
+                    else:
+                        for link in to:
+                            link.send_wire(msg_id, values)
             if now_wall_s >= self._next_rx_s:  # at most every RX_PERIOD_S of wall clock: mostly nothing there
                 self._next_rx_s = now_wall_s + RX_PERIOD_S
                 for fd, events in self._readable.poll(0):  # one system call for every link
@@ -369,10 +373,11 @@ class GcsService:
         for link in self.links:
             link.send_wire(msg_id, values)
 
-    def queue_wire(self, msg_id: int, values: tuple) -> None:
-        """Broadcast a message (wire values) with the next :meth:`poll`, in its datagrams."""
+    def queue_wire(self, msg_id: int, values: tuple, links: list | None = None) -> None:
+        """Send a message (wire values) with the next :meth:`poll`, in its datagrams, on ``links``
+        (default: broadcast on every link)."""
         if not self._closed:
-            self._queued.append((msg_id, values))
+            self._queued.append((msg_id, values, links))
 
     def statustext(self, severity: int, text: str, link: UdpLink | None = None, addr=None) -> None:
         """STATUSTEXT (chunked above 50 characters) to one peer, or to everyone."""

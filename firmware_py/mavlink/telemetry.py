@@ -7,6 +7,11 @@ MAV_CMD_SET_MESSAGE_INTERVAL (``-1`` off, ``0`` default) and read with
 MAV_CMD_GET_MESSAGE_INTERVAL; any message listed in :attr:`Telemetry.builders` can also be
 requested once with MAV_CMD_REQUEST_MESSAGE.
 
+The simulator's ground truth (HIL_STATE_QUATERNION, :data:`FORWARDED`) is not built here but
+forwarded as the vehicle sends it, and only on a link that asked for it with
+MAV_CMD_SET_MESSAGE_INTERVAL: nothing goes to a client that did not ask (PX4 sends no ground
+truth on its links either); ``mmc-gcs``'s recorder asks for it.
+
 ACTUATOR_OUTPUT_STATUS carries the paper's actuator variables (Figs. 7 and 9):
 ``actuator[0:4]`` = commanded Omega_1, Omega_2 (rad/s), chi, upsilon (m); ``[4:8]`` = the
 same measured (ESC telemetry, servo feedback). SERVO_OUTPUT_RAW gives the commands as
@@ -28,7 +33,7 @@ from .dialect import mavlink
 from .link import wire_values
 from .modes import MODES, custom_mode_of, mode_info
 
-__all__ = ["Telemetry", "DEFAULT_RATES_HZ", "CAPABILITIES", "FLIGHT_SW_VERSION"]
+__all__ = ["Telemetry", "DEFAULT_RATES_HZ", "CAPABILITIES", "FLIGHT_SW_VERSION", "FORWARDED"]
 
 M = mavlink
 #: Default stream rates (Hz of vehicle time) on every link.
@@ -55,6 +60,8 @@ CAPABILITIES = (M.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | M.MAV_PROTOCOL_CAPABILITY_M
 #: flight_sw_version: 0.1.0, release (major << 24 | minor << 16 | patch << 8 | type 255).
 FLIGHT_SW_VERSION = (0 << 24) | (1 << 16) | (0 << 8) | 255
 _MIN_INTERVAL_US = 1000
+#: Messages forwarded from the vehicle as they arrive (not built here), each on the links that asked.
+FORWARDED = frozenset({M.MAVLINK_MSG_ID_HIL_STATE_QUATERNION})
 _ZEROS24 = (0.0,) * 24
 _UINT16_MAX = 65535
 
@@ -131,6 +138,10 @@ class Telemetry:
     def __init__(self, service) -> None:
         self.service = service
         self.streams: dict[str, dict[int, list]] = {}
+        #: Per link, the forwarded messages it asked for: ``[interval_us, next due or None]``.
+        self.forwarded: dict[str, dict[int, list]] = {}
+        #: The forwarded messages some link asked for (one check per frame while none did).
+        self.forwarding: frozenset[int] = frozenset()
         self._cache: dict[int, object] = {}
         self._wire: dict[int, tuple] = {}  # (wire values or None, message or None) of those built this poll
         self._last_t_us: int | None = None
@@ -168,10 +179,19 @@ class Telemetry:
     def add_link(self, link) -> None:
         """Give ``link`` the default streams."""
         self.streams[link.name] = {mid: [int(round(1e6 / hz)), None] for mid, hz in DEFAULT_RATES_HZ.items()}
+        self.forwarded[link.name] = {}
         self._next_due_us = -math.inf
 
     def set_interval(self, link, msg_id: int, interval_us: float) -> bool:
         """MAV_CMD_SET_MESSAGE_INTERVAL; False if the message is not available."""
+        if msg_id in FORWARDED:  # its default is off
+            table = self.forwarded[link.name]
+            if interval_us > 0:
+                table[msg_id] = [max(int(interval_us), _MIN_INTERVAL_US), None]
+            else:
+                table.pop(msg_id, None)
+            self.forwarding = frozenset(mid for t in self.forwarded.values() for mid in t)
+            return True
         if msg_id not in self.builders or msg_id in (M.MAVLINK_MSG_ID_HEARTBEAT, M.MAVLINK_MSG_ID_AUTOPILOT_VERSION):
             return False
         table = self.streams[link.name]
@@ -190,12 +210,29 @@ class Telemetry:
 
     def get_interval(self, link, msg_id: int) -> int:
         """MESSAGE_INTERVAL.interval_us: > 0 streaming, -1 off, 0 not available."""
+        if msg_id in FORWARDED:
+            entry = self.forwarded[link.name].get(msg_id)
+            return entry[0] if entry else -1
         if msg_id not in self.builders:
             return 0
         if msg_id == M.MAVLINK_MSG_ID_HEARTBEAT:
             return 1_000_000
         entry = self.streams[link.name].get(msg_id)
         return entry[0] if entry else -1
+
+    def forward_links(self, msg_id: int, t_us: int) -> list:
+        """The links to forward a sample of ``msg_id`` taken at vehicle time ``t_us`` to: those that
+        asked for it, each at most once per interval (on the interval's grid, as the streams)."""
+        out = []
+        for link in self.service.links:
+            entry = self.forwarded[link.name].get(msg_id)
+            if entry is None:
+                continue
+            period, due = entry
+            if due is None or t_us >= due or t_us < due - period:  # due, new, or the vehicle restarted
+                entry[1] = t_us - t_us % period + period
+                out.append(link)
+        return out
 
     def build(self, msg_id: int):
         """The message ``msg_id`` now (built once per poll), or None if unavailable."""

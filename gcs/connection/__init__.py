@@ -37,6 +37,10 @@ software (no estimator, control law, commander or simulator).
 
 from __future__ import annotations
 
+import logging
+
+from firmware_py.mavlink.dialect import mavlink
+
 from .commands import Commands
 from .endpoint import Endpoint, parse_endpoint
 from .errors import (
@@ -66,6 +70,13 @@ __all__ = [
     "WaitTimeout",
     "parse_endpoint",
 ]
+
+log = logging.getLogger(__name__)
+
+#: The rate a recording session asks for the SITL's ground truth at (HIL_STATE_QUATERNION, not
+#: sent unless asked): the recorder's table rate; the SITL forwards each of its samples (about
+#: 42 per vehicle second) within it.
+TRUTH_RATE_HZ = 50.0
 
 
 class Connection(Waits, Commands, Params, Missions):
@@ -99,3 +110,22 @@ class Connection(Waits, Commands, Params, Missions):
     GcsError
         If the port cannot be bound.
     """
+
+    def connect(self, timeout_s: float = 10.0) -> "Connection":
+        """Start reading and wait (wall clock) for the autopilot's HEARTBEAT; when recording, ask
+        for the SITL's ground truth (:data:`TRUTH_RATE_HZ`; a vehicle that refuses it is recorded
+        without, as a real one).
+
+        Raises
+        ------
+        VehicleNotFound
+            If no HEARTBEAT arrives within ``timeout_s``.
+        """
+        super().connect(timeout_s)
+        if self.recorder is not None:
+            try:
+                self.command_long(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAVLINK_MSG_ID_HIL_STATE_QUATERNION,
+                                  1e6 / TRUTH_RATE_HZ, retry_s=0.5, retries=1)
+            except CommandFailed as exc:
+                log.info("no ground truth from this vehicle (%s): the recording has no truth columns", exc)
+        return self

@@ -107,6 +107,7 @@ class MixedTraffic:
         self.armed = False
         self.took_off = self.landed = False
         self.interval_changes = 0
+        self.truth_asked = False
 
     # ------------------------------------------------------------------ frames
     def _pack(self, msg) -> bytes:
@@ -165,6 +166,9 @@ class MixedTraffic:
         if t >= nxt["heartbeat"]:
             nxt["heartbeat"] = t + 0.5
             out.append(self._pack(M.MAVLink_heartbeat_message(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, 0, 3)))
+        if not self.truth_asked:  # the ground truth, which no link sends unasked
+            self.truth_asked = True
+            out.append(self._command(M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_HIL_STATE_QUATERNION, 20_000))
         if t >= nxt["param_set"]:  # the case: a PARAM_SET and a COMMAND_LONG in one datagram
             nxt["param_set"] = t + 0.5
             value = round(1.0 + 0.01 * (len(self.param_sets) % 100), 4)

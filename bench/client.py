@@ -36,6 +36,7 @@ if str(ROOT) not in sys.path:
 
 from firmware_py.interface.process import child_env, python_module
 from gcs.sitl_process import free_instance
+from host import describe_host
 
 PY = sys.executable
 _TICKS = os.sysconf("SC_CLK_TCK")
@@ -148,7 +149,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     options = shlex.split(args.sitl)
     print(f"client benchmark: mmc-sitl --speedup 0 {args.sitl}; take-off, {args.hover:g} s hover, landing; "
-          f"load average {' '.join(f'{x:.2f}' for x in os.getloadavg())} on {os.cpu_count()} cores", flush=True)
+          f"{describe_host()}", flush=True)
     everything = {}
     for client in args.clients.split(","):
         runs = []
@@ -172,7 +173,7 @@ def main(argv: list[str] | None = None) -> int:
                                                                                      {}).items())
               + (f"; {mid['lost']} frames lost" if "lost" in mid else "")
               + (f"; failed: {failed}" if failed else ""), flush=True)
-    print(f"load average at the end {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
+    print(f"at the end: {describe_host()}")
     if args.json:
         args.json.write_text(json.dumps(everything, indent=1), encoding="utf-8")
     return 0

@@ -28,6 +28,8 @@ ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
+from host import describe_host  # noqa: E402 (bench/ is on the path of a benchmark script)
+
 
 class Figure8Flight:
     """Link service: arm, take off, fly the paper's figure-8 as a mission leg, end the run.
@@ -134,8 +136,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--gcs", action="store_true", help="also fly with the ground-station links")
     parser.add_argument("--sensors", default="gps", help="sensor preset")
     args = parser.parse_args(argv)
-    print(f"in-process figure-8 ({args.sensors}); load average {' '.join(f'{x:.2f}' for x in os.getloadavg())}",
-          flush=True)
+    print(f"in-process figure-8 ({args.sensors}); {describe_host()}", flush=True)
     for gcs in ((False, True) if args.gcs else (False,)):
         runs = [fly(gcs, args.sensors) for _ in range(args.repeat)]
         fig = statistics.median(r["figure8_rtf"] for r in runs)
@@ -146,7 +147,7 @@ def main(argv: list[str] | None = None) -> int:
         if gcs:
             line += f"; GcsService.poll {statistics.median(r['poll_us'] for r in runs):.1f} us CPU per frame"
         print(line, flush=True)
-    print(f"load average at the end {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
+    print(f"at the end: {describe_host()}")
     return 0
 
 

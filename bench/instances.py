@@ -28,6 +28,8 @@ ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
+from host import describe_host  # noqa: E402 (bench/ is on the path of a benchmark script)
+
 from firmware_py.interface.process import child_env, python_module
 from gcs.sitl_process import instance_free
 
@@ -79,8 +81,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeat", type=int, default=1)
     parser.add_argument("--sitl", default="", help="more mmc-sitl options, one string")
     args = parser.parse_args(argv)
-    print(f"mmc-sitl --count N --speedup {args.speedup:g} --duration {args.duration:g} {args.sitl}; load average "
-          f"{' '.join(f'{x:.2f}' for x in os.getloadavg())} on {os.cpu_count()} cores", flush=True)
+    print(f"mmc-sitl --count N --speedup {args.speedup:g} --duration {args.duration:g} {args.sitl}; "
+          f"{describe_host()}", flush=True)
     for count in (int(c) for c in args.counts.split(",")):
         for _ in range(args.repeat):
             r = run(count, args.duration, args.speedup, args.sitl.split())

@@ -41,6 +41,7 @@ from firmware_py.interface.ids import AUTOPILOT_COMPONENT, ID_HIL_ACTUATOR_CONTR
 from firmware_py.interface.messages import ActuatorCommand, SensorFrame
 from firmware_py.interface.process import parse_cpus, parse_spin, pin_cpus
 from firmware_py.interface.transport import DEFAULT_SIM_LINK, SIM_LINKS, DatagramEndpoint, sim_address
+from host import describe_host
 
 PY = sys.executable
 FRAME_S = 0.004
@@ -254,7 +255,7 @@ def main(argv=None) -> int:
     spin_s = parse_spin(args.spin)[0]
     kinds = ["standin"] + (["real"] if _real_available() else [])
     print(f"lockstep benchmark: 1 kHz physics, 250 Hz frames, speedup 0, --spin {args.spin}, {args.sim_link} sim link; "
-          f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
+          f"{describe_host()}")
     placements = ((None, "any CPU"), (args.cpu, f"CPU {args.cpu}"))
     allowed = sorted(os.sched_getaffinity(0))
     split = (str(allowed[0]), str(allowed[1])) if len(allowed) >= 2 else None

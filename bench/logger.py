@@ -15,7 +15,6 @@ The machines are shared and noisy: read ratios and orders of magnitude.
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 import tempfile
 import time
@@ -24,6 +23,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
+
+from host import describe_host  # noqa: E402 (bench/ is on the path of a benchmark script)
 
 
 class _Timed:
@@ -139,7 +140,7 @@ def main(argv=None) -> int:
     parser.add_argument("--rss", type=float, default=0.0, help="simulated seconds of the two-process RSS run (0: skip)")
     args = parser.parse_args(argv)
     print(f"flight-logger benchmark: SDLOG_* defaults, in-process, gps sensors, 250 Hz frames; "
-          f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
+          f"{describe_host()}")
     costs = []
     with tempfile.TemporaryDirectory() as tmp:
         steady = bench_steady(str(Path(tmp) / "steady"))

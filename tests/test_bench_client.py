@@ -38,3 +38,12 @@ def test_the_projects_client_flies_the_same_flight():
     result = bench_client.run_once("gcs", hover_s=1.0, sitl_options=[], wall_guard_s=120.0)
     assert result["ok"], result.get("error")
     assert result["vehicle_s"] > 2.0 and result["messages"]["all"] > 0
+
+
+def test_every_benchmark_line_names_the_hosts_load_and_speed(monkeypatch):
+    import host
+
+    monkeypatch.setattr(host, "reference_loop_s", lambda: 1.234)
+    assert host.describe_host().endswith("; reference loop 1.23 s")
+    assert host.describe_host(reference=False).startswith("load average ")
+    assert "reference" not in host.describe_host(reference=False)

@@ -2,45 +2,13 @@
 
 from __future__ import annotations
 
-import math
 import random
 
 import pytest
 
 from firmware_py.mavlink.dialect import mavlink, reset_parser
 from gcs.connection.decode import decode_datagram
-
-_INT_RANGES = {"int8_t": (-128, 127), "uint8_t": (0, 255), "int16_t": (-32768, 32767), "uint16_t": (0, 65535),
-               "int32_t": (-2**31, 2**31 - 1), "uint32_t": (0, 2**32 - 1), "int64_t": (-2**63, 2**63 - 1),
-               "uint64_t": (0, 2**64 - 1), "uint8_t_mavlink_version": (0, 255)}
-
-
-def _value(rng: random.Random, ftype: str, zero: bool):
-    if ftype == "char":
-        return b""
-    if ftype in ("float", "double"):
-        return 0.0 if zero else rng.choice([rng.uniform(-1e3, 1e3), 1.5, -0.0, math.inf])
-    lo, hi = _INT_RANGES[ftype]
-    return 0 if zero else rng.randint(lo, hi)
-
-
-def _random_message(cls, rng: random.Random, zero_tail: bool = False):
-    """A message of class ``cls`` with random fields (trailing zeros when ``zero_tail``: MAVLink 2 trims them)."""
-    args = []
-    names = cls.fieldnames
-    lengths = dict(zip(cls.ordered_fieldnames, cls.array_lengths))  # array_lengths go in wire order
-    for k, (name, ftype) in enumerate(zip(names, cls.fieldtypes)):
-        length = lengths[name]
-        zero = zero_tail and k >= len(names) // 2
-        if ftype == "char":
-            text = "" if zero else "".join(rng.choice("abcXYZ019 ") for _ in range(rng.randint(0, max(1, length))))
-            args.append(text.encode()[:max(1, length)])
-        elif length:
-            args.append([_value(rng, ftype, zero) for _ in range(length)])
-        else:
-            args.append(_value(rng, ftype, zero))
-    return cls(*args)
-
+from support.messages import packable_classes, random_message
 
 def _frames(msgs, seed: int = 0) -> bytes:
     mav = mavlink.MAVLink(None, srcSystem=7, srcComponent=1)
@@ -74,15 +42,7 @@ def _same(ours: list, theirs: list) -> None:
                                                                           b.get_seq())
 
 
-def _packable(cls) -> bool:
-    try:
-        _frames([_random_message(cls, random.Random(0))])
-    except Exception:
-        return False
-    return True
-
-
-_CLASSES = [cls for _, cls in sorted(mavlink.mavlink_map.items()) if _packable(cls)]
+_CLASSES = packable_classes()
 
 
 def test_every_message_type_decodes_as_pymavlink_decodes_it():
@@ -90,7 +50,7 @@ def test_every_message_type_decodes_as_pymavlink_decodes_it():
     assert len(_CLASSES) > 200
     for cls in _CLASSES:
         for zero_tail in (False, True):
-            data = _frames([_random_message(cls, rng, zero_tail)])
+            data = _frames([random_message(cls, rng, zero_tail)])
             ours = decode_datagram(data, _parser())
             _same(ours, _reference(data))
             assert len(ours) == 1 and ours[0].get_type() != "BAD_DATA", cls.msgname
@@ -98,7 +58,7 @@ def test_every_message_type_decodes_as_pymavlink_decodes_it():
 
 def test_a_bundle_of_many_frames_decodes_in_order():
     rng = random.Random(2)
-    msgs = [_random_message(rng.choice(_CLASSES), rng) for _ in range(40)]
+    msgs = [random_message(rng.choice(_CLASSES), rng) for _ in range(40)]
     data = _frames(msgs)
     ours = decode_datagram(data, _parser())
     _same(ours, _reference(data))
@@ -109,7 +69,7 @@ def test_a_bundle_of_many_frames_decodes_in_order():
                                     "signed", "length"])
 def test_what_it_does_not_take_goes_to_pymavlink_with_the_same_result(damage):
     rng = random.Random(3)
-    msgs = [_random_message(rng.choice(_CLASSES), rng) for _ in range(6)]
+    msgs = [random_message(rng.choice(_CLASSES), rng) for _ in range(6)]
     good = [_frames([m], seed=k) for k, m in enumerate(msgs)]
     if damage == "crc":
         bad = bytearray(good[2])

@@ -801,3 +801,28 @@ def test_a_refused_destination_costs_the_listening_one_nothing(monkeypatch):
             assert nobody in link.refused and link.counters.tx_held >= 27
         finally:
             link.close()
+
+
+def test_a_link_frames_every_message_as_pymavlink_does_in_sequence():
+    """UdpLink.pack frames a message without character fields from its wire values: pymavlink's
+    bytes, the sequence numbers continuing across both paths."""
+    import random
+
+    from firmware_py.mavlink.link import LinkConfig, UdpLink, wire_values
+    from support.messages import packable_classes, random_message
+
+    rng = random.Random(5)
+    link = UdpLink(LinkConfig("t", ("127.0.0.1", 0), None), system_id=3, component_id=1)
+    reference = M.MAVLink(None, srcSystem=3, srcComponent=1)
+    try:
+        wire = 0
+        for cls in packable_classes() * 2:  # past 255: the sequence number wraps on both paths
+            msg = random_message(cls, rng)
+            wire += wire_values(msg) is not None
+            ours = link.pack(msg)
+            theirs = bytes(msg.pack(reference))
+            reference.seq = (reference.seq + 1) & 0xFF
+            assert ours == theirs, cls.msgname
+        assert wire > 150  # most go the wire path
+    finally:
+        link.close()

@@ -292,8 +292,18 @@ class UdpLink:
 
     def pack(self, msg) -> bytes:
         """Encode ``msg`` as this link's next unsigned frame (sequence number); a signing link
-        signs it when it leaves (:meth:`Signing.sign <firmware_py.mavlink.signing.Signing.sign>`)."""
+        signs it when it leaves (:meth:`Signing.sign <firmware_py.mavlink.signing.Signing.sign>`).
+
+        A message without character fields is framed from its wire values (the same bytes,
+        about 3 µs against pymavlink's 25-30 µs: heartbeats, acks, mission progress)."""
         tx = self._tx
+        values = wire_values(msg)
+        if values is not None:
+            packer = self._packer
+            packer.seq = tx.seq
+            buf = packer.pack(((type(msg).id, values),))  # not msg.id: some messages have a field "id"
+            tx.seq = packer.seq
+            return buf
         buf = msg.pack(tx)
         tx.seq = (tx.seq + 1) & 0xFF
         return buf

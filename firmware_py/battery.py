@@ -36,8 +36,9 @@ PARAMS: tuple[ParamDef, ...] = (
 )
 
 _DEFAULTS = {p.name: p.default for p in PARAMS}
-#: Vehicle time between two updates of the estimate, and between two reports to the commander (µs).
-UPDATE_US, REPORT_US = 20_000, 100_000
+#: Vehicle time between two updates of the estimate, and between two reports to the commander (µs):
+#: the failsafes' rate (a pack's charge changes over minutes).
+UPDATE_US, REPORT_US = 100_000, 100_000
 
 
 @dataclass(frozen=True)

@@ -181,8 +181,6 @@ class Recorder:
         self.rows_written = 0
         self._rows: list[tuple] | None = [] if keep_rows else None
         self._state: dict[str, Any] = dict.fromkeys(COLUMNS[1:])
-        self._last_values: tuple | None = None  # the last row written and its text, for the next one
-        self._last_line: list[str] = []
         self._clock: float | None = None
         self._offset_s = 0.0
         self._next_k = 0
@@ -416,22 +414,12 @@ class Recorder:
             if values is None:
                 state = self._state
                 values = tuple(state[c] for c in _VALUE_COLUMNS)
-                line = self._format_row(values)
+                line = [_format(v) for v in values]
             self._write(self.csv_path, self._csv.writerow, [f"{t_row:.6f}", *line])
             if self._rows is not None:
                 self._rows.append((t_row, *values))
             self.rows_written += 1
             self._next_k += 1
-
-    def _format_row(self, values: tuple) -> list[str]:
-        """The text of a row: a value held since the last row (the same object) keeps its text."""
-        last = self._last_values
-        if last is None:
-            line = [_format(v) for v in values]
-        else:
-            line = [text if v is held else _format(v) for v, held, text in zip(values, last, self._last_line)]
-        self._last_values, self._last_line = values, line
-        return line
 
     def _tabulate(self, msg: Any, handler) -> None:
         updates = handler(self, msg)

@@ -332,22 +332,16 @@ class MissionService:
             self._reached(c.mission[-1].index)
 
     def _progress_key(self) -> tuple:
-        """What the reports of :meth:`poll` depend on, besides an upload in progress (the mission and
-        the list of reached items by identity: the commander replaces them)."""
+        """What the reports of :meth:`poll` depend on, besides an upload in progress."""
         c = self.commander
-        return (c.mode, c.mission_leg, len(c.reached), c.mission, c.reached, self.current, len(self.items),
+        return (c.mode, c.mission_leg, len(c.reached), id(c.mission), id(c.reached), self.current, len(self.items),
                 len(self._reported))
 
     def poll(self, now_wall_s: float) -> None:
         """Upload retries and timeouts; MISSION_ITEM_REACHED and MISSION_CURRENT on change."""
         up = self.upload
-        k = self._polled_key
-        if up is None and k is not None:  # nothing changed since the last poll (most frames): compared in place
-            c = self.commander
-            if (c.mode is k[0] and c.mission_leg == k[1] and c.reached is k[4] and len(c.reached) == k[2]
-                    and c.mission is k[3] and self.current == k[5] and len(self.items) == k[6]
-                    and len(self._reported) == k[7]):
-                return
+        if up is None and self._progress_key() == self._polled_key:
+            return  # nothing changed since the last poll (most frames)
         if up is not None and now_wall_s - up.last_request_s > RETRY_S:
             if up.tries >= RETRIES:
                 self._abort(mavlink.MAV_MISSION_OPERATION_CANCELLED, "the client stopped sending items")

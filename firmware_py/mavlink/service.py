@@ -164,7 +164,7 @@ class GcsService:
         self._next_expiry_s = -math.inf
         self._home = None
         self._baro_fault = False  # the estimator's barometer fault, as last announced
-        self._queued: list[tuple[int, tuple, list | None]] = []
+        self._queued: list[tuple[int, tuple, Sequence[UdpLink]]] = []
         self._readable = select.poll()
         self._link_of_fd = {}
         for link in self.links:
@@ -292,11 +292,8 @@ class GcsService:
             if self._queued:
                 queued, self._queued = self._queued, []
                 for msg_id, values, to in queued:
-                    if to is None:
-                        self.broadcast_wire(msg_id, values)
-                    else:
-                        for link in to:
-                            link.send_wire(msg_id, values)
+                    for link in to:
+                        link.send_wire(msg_id, values)
             if now_wall_s >= self._next_rx_s:  # at most every RX_PERIOD_S of wall clock: mostly nothing there
                 self._next_rx_s = now_wall_s + RX_PERIOD_S
                 for fd, events in self._readable.poll(0):  # one system call for every link
@@ -377,7 +374,7 @@ class GcsService:
         """Send a message (wire values) with the next :meth:`poll`, in its datagrams, on ``links``
         (default: broadcast on every link)."""
         if not self._closed:
-            self._queued.append((msg_id, values, links))
+            self._queued.append((msg_id, values, self.links if links is None else links))
 
     def statustext(self, severity: int, text: str, link: UdpLink | None = None, addr=None) -> None:
         """STATUSTEXT (chunked above 50 characters) to one peer, or to everyone."""

@@ -74,8 +74,7 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 #: The rate a recording session asks for the SITL's ground truth at (HIL_STATE_QUATERNION, not
-#: sent unless asked): the recorder's table rate; the SITL forwards each of its samples (about
-#: 42 per vehicle second) within it.
+#: sent unless asked): the recorder's table rate, and the vehicle's default ``--truth-rate``.
 TRUTH_RATE_HZ = 50.0
 
 

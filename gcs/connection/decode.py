@@ -43,8 +43,9 @@ class _Plan:
         self.unpack = cls.unpacker.unpack
         self.size = cls.unpacker.size
         self.extra = bytes((cls.crc_extra,))
-        self.assemble = _assembler(cls, self.unpack(bytes(self.size)))
-        probe = self.assemble(self.unpack(bytes(self.size)))
+        zeros = self.unpack(bytes(self.size))
+        self.assemble = _assembler(cls, zeros)
+        probe = self.assemble(zeros)
         self.strings = tuple(i for i, value in enumerate(probe) if isinstance(value, bytes))
 
 
